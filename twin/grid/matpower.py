@@ -1,0 +1,302 @@
+"""Reader for MATPOWER case files (``.m``), conversion block included.
+
+MATPOWER's radial distribution cases (case33bw, case69, case85, case118zh,
+case141) state branch impedances in ohms and loads in kW (case141: kVA at a
+power factor) and end with a few MATLAB statements that convert them to p.u.
+and MW. A plain matrix parser that skips those statements yields loads 1000x
+too large. This reader therefore runs that block too, through a small
+evaluator that understands the statements these files use and rejects, with
+file and line, any statement it does not understand, so a case is never read
+half-converted.
+
+Only the data tables are read (``baseMVA``, ``bus``, ``gen``, ``branch``,
+``gencost``); other fields (names, areas, user fields) are skipped.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from twin.errors import CaseError
+
+# MATPOWER column indices (0-based), named as in idx_bus / idx_brch / idx_gen.
+BUS_COLUMNS = ("BUS_I", "BUS_TYPE", "PD", "QD", "GS", "BS", "BUS_AREA", "VM", "VA",
+               "BASE_KV", "ZONE", "VMAX", "VMIN")
+BRANCH_COLUMNS = ("F_BUS", "T_BUS", "BR_R", "BR_X", "BR_B", "RATE_A", "RATE_B", "RATE_C",
+                  "TAP", "SHIFT", "BR_STATUS", "ANGMIN", "ANGMAX")
+GEN_COLUMNS = ("GEN_BUS", "PG", "QG", "QMAX", "QMIN", "VG", "MBASE", "GEN_STATUS",
+               "PMAX", "PMIN")
+_MIN_COLUMNS = {"bus": 13, "branch": 11, "gen": 10, "gencost": 4}
+_BUS_TYPE_NAMES = {"PQ": 1, "PV": 2, "REF": 3, "NONE": 4}
+_INDEX = {name: i for cols in (BUS_COLUMNS, BRANCH_COLUMNS, GEN_COLUMNS)
+          for i, name in enumerate(cols)}
+
+
+@dataclass(frozen=True)
+class MatpowerCase:
+    """The tables of a MATPOWER case after its conversion block, in MATPOWER units (MW, MVAr, p.u.)."""
+
+    name: str
+    path: str
+    base_mva: float
+    bus: np.ndarray
+    gen: np.ndarray
+    branch: np.ndarray
+    gencost: np.ndarray | None
+    conversions: tuple[str, ...]
+    """The conversion statements that were applied, as written in the file."""
+
+
+def read_matpower(path: str | Path) -> MatpowerCase:
+    """Read a MATPOWER ``.m`` case file and apply its trailing conversion statements.
+
+    Raises :class:`~twin.errors.CaseError` naming the file, table, row and line
+    for a malformed, truncated or unsupported file.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except OSError as exc:
+        raise CaseError(f"cannot read case file: {exc.strerror}", file=str(path)) from None
+    return parse_matpower(text, name=path.stem, path=str(path))
+
+
+def parse_matpower(text: str, *, name: str = "case", path: str = "<string>") -> MatpowerCase:
+    """Parse the text of a MATPOWER case file (see :func:`read_matpower`)."""
+    statements = _statements(text, path)
+    tables: dict[str, np.ndarray] = {}
+    scalars: dict[str, float] = {}
+    conversions: list[str] = []
+    evaluator = _Evaluator(tables, scalars, path)
+    for stmt, line in statements:
+        m = re.fullmatch(r"mpc\.(\w+)\s*=\s*(.*)", stmt, flags=re.S)
+        if m and m.group(1) in _MIN_COLUMNS and m.group(2).lstrip().startswith("["):
+            tables[m.group(1)] = _matrix(m.group(2), m.group(1), path, line)
+        elif m and m.group(1) == "baseMVA":
+            scalars["baseMVA"] = evaluator.scalar(m.group(2), line)
+        elif m:
+            pass  # other mpc fields (version, bus_name, areas, user data): not used by twin
+        elif re.match(r"function\b", stmt):
+            pass
+        elif re.fullmatch(r"\[[\w\s,]*\]\s*=\s*idx_(bus|brch|gen|cost)", stmt):
+            pass  # column-index definitions: known to the reader already
+        else:
+            if "mpc." in stmt and any(t not in tables for t in ("bus", "branch")):
+                raise CaseError(f"statement before the bus and branch tables: {stmt!r}",
+                                file=path, line=line)
+            evaluator.execute(stmt, line)
+            conversions.append(stmt)
+
+    if "baseMVA" not in scalars:
+        raise CaseError("no 'mpc.baseMVA = ...;' statement", file=path)
+    for table in ("bus", "gen", "branch"):
+        if table not in tables:
+            raise CaseError(f"no 'mpc.{table} = [...];' table (truncated file?)", file=path)
+    base_mva = scalars["baseMVA"]
+    if not (base_mva > 0 and math.isfinite(base_mva)):
+        raise CaseError(f"baseMVA must be a positive number, got {base_mva}", file=path)
+    return MatpowerCase(name=name, path=path, base_mva=float(base_mva), bus=tables["bus"],
+                        gen=tables["gen"], branch=tables["branch"],
+                        gencost=tables.get("gencost"), conversions=tuple(conversions))
+
+
+def _statements(text: str, path: str) -> list[tuple[str, int]]:
+    """Split MATLAB text into statements (comments and continuations removed), with start lines.
+
+    A bracketed matrix is one statement; inside it a line break separates rows as ``;`` does.
+    """
+    out: list[tuple[str, int]] = []
+    buf: list[str] = []
+    depth = 0
+    start = 1
+
+    def flush() -> None:
+        stmt = "".join(buf).strip()
+        if stmt:
+            out.append((stmt, start))
+        buf.clear()
+
+    for lineno, raw in enumerate(text.splitlines(), start=1):
+        line = _strip_comment(raw).rstrip()
+        cont = line.endswith("...")
+        if cont:
+            line = line[:-3]
+        for ch in line:
+            if depth == 0 and not "".join(buf).strip() and not ch.isspace():
+                start = lineno
+            if ch in "[{(":
+                depth += 1
+            elif ch in "]})":
+                depth -= 1
+            if ch == ";" and depth == 0:
+                flush()
+            else:
+                buf.append(ch)
+        if depth > 0:
+            buf.append(" " if cont else ";")
+        elif not cont:
+            flush()
+        else:
+            buf.append(" ")
+    if depth != 0 or "".join(buf).strip():
+        pending = "".join(buf).strip()
+        m = re.match(r"mpc\.(\w+)", pending)
+        raise CaseError("file ends inside this statement: an unclosed '[' or '(' (truncated file?)",
+                        file=path, table=m.group(1) if m else None, line=start)
+    return out
+
+
+def _strip_comment(line: str) -> str:
+    in_str = False
+    for i, ch in enumerate(line):
+        if ch == "'":
+            # a quote after an identifier or bracket is a transpose, not a string
+            prev = line[i - 1] if i else " "
+            if not in_str and (prev.isalnum() or prev in ")]_'"):
+                continue
+            in_str = not in_str
+        elif ch == "%" and not in_str:
+            return line[:i]
+    return line
+
+
+_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|[+-]?(?:Inf|inf|NaN|nan)")
+
+
+def _matrix(body: str, table: str, path: str, line: int) -> np.ndarray:
+    body = body.strip()
+    if not (body.startswith("[") and body.endswith("]")):
+        raise CaseError("expected a matrix '[ ... ]'", file=path, table=table, line=line)
+    rows: list[list[float]] = []
+    for raw in body[1:-1].split(";"):
+        raw = raw.strip()
+        if not raw:
+            continue
+        tokens = [t for t in re.split(r"[\s,]+", raw) if t]
+        values = []
+        for tok in tokens:
+            if not _NUMBER.fullmatch(tok):
+                raise CaseError(f"not a number: {tok!r}", file=path, table=table,
+                                row=len(rows) + 1, line=line)
+            values.append(float(tok))
+        rows.append(values)
+    if not rows:
+        raise CaseError("table is empty", file=path, table=table, line=line)
+    width = len(rows[0])
+    for i, r in enumerate(rows, start=1):
+        if len(r) != width:
+            raise CaseError(f"has {len(r)} columns where row 1 has {width} (truncated row?)",
+                            file=path, table=table, row=i, line=line)
+    if width < _MIN_COLUMNS[table]:
+        raise CaseError(f"has {width} columns; MATPOWER needs at least {_MIN_COLUMNS[table]}",
+                        file=path, table=table, line=line)
+    return np.array(rows, dtype=float)
+
+
+class _Evaluator:
+    """Runs the conversion statements of a case file on its tables.
+
+    Understands assignments ``NAME = expr`` and ``mpc.TABLE(:, COLS) = expr``
+    where expr uses numbers, + - * / ^, parentheses, sin/cos/tan/asin/acos/
+    atan/sqrt/abs, MATPOWER column names, earlier names, ``mpc.baseMVA`` and
+    ``mpc.TABLE(rows, COLS)`` with rows ``:`` or an integer.
+    """
+
+    _FUNCS = {"sin": np.sin, "cos": np.cos, "tan": np.tan, "asin": np.arcsin,
+              "acos": np.arccos, "atan": np.arctan, "sqrt": np.sqrt, "abs": np.abs}
+
+    def __init__(self, tables: dict[str, np.ndarray], scalars: dict[str, float],
+                 path: str) -> None:
+        self.tables = tables
+        self.vars: dict[str, object] = {}
+        self.scalars = scalars
+        self.path = path
+
+    def scalar(self, expr: str, line: int) -> float:
+        value = self._eval(expr, line)
+        if np.ndim(value) != 0:
+            raise CaseError(f"expected a number, got {expr!r}", file=self.path, line=line)
+        return float(value)
+
+    def execute(self, stmt: str, line: int) -> None:
+        m = re.fullmatch(r"mpc\.(\w+)\s*\(\s*:\s*,\s*(.+?)\s*\)\s*=\s*(.+)", stmt, flags=re.S)
+        if m:
+            table, cols_src, expr = m.groups()
+            cols = self._columns(table, cols_src, line)
+            value = np.asarray(self._eval(expr, line), dtype=float)
+            target = self.tables[table]
+            if value.ndim == 1 and value.shape[0] == target.shape[0]:
+                value = value[:, None]
+            try:
+                target[:, cols] = np.broadcast_to(value, target[:, cols].shape)
+            except ValueError:
+                raise CaseError(f"shape mismatch in {stmt!r}", file=self.path,
+                                line=line) from None
+            return
+        m = re.fullmatch(r"([A-Za-z_]\w*)\s*=\s*(.+)", stmt, flags=re.S)
+        if m and m.group(1) not in _INDEX:
+            self.vars[m.group(1)] = self._eval(m.group(2), line)
+            return
+        raise CaseError(f"unsupported MATLAB statement (twin reads only the conversion "
+                        f"statements MATPOWER's radial cases use): {stmt!r}",
+                        file=self.path, line=line)
+
+    def _columns(self, table: str, src: str, line: int) -> list[int]:
+        if table not in self.tables:
+            raise CaseError(f"unknown table mpc.{table}", file=self.path, line=line)
+        names = [t for t in re.split(r"[\s,\[\]]+", src) if t]
+        cols = []
+        for n in names:
+            if n in _INDEX:
+                cols.append(_INDEX[n])
+            elif re.fullmatch(r"\d+", n):
+                cols.append(int(n) - 1)
+            else:
+                raise CaseError(f"unknown column {n!r} of mpc.{table}", file=self.path,
+                                line=line)
+        ncol = self.tables[table].shape[1]
+        for c in cols:
+            if not 0 <= c < ncol:
+                raise CaseError(f"column {c + 1} outside mpc.{table} ({ncol} columns)",
+                                file=self.path, line=line)
+        return cols
+
+    def _eval(self, expr: str, line: int):
+        py = expr
+
+        def table_ref(m: re.Match) -> str:
+            table, rows, cols = m.group(1), m.group(2).strip(), m.group(3)
+            idx = self._columns(table, cols, line)
+            if rows == ":":
+                return f"__T[{table!r}][:, {idx!r}]"
+            if re.fullmatch(r"\d+", rows):
+                r = int(rows) - 1
+                if not 0 <= r < self.tables[table].shape[0]:
+                    raise CaseError(f"row {rows} outside mpc.{table}", file=self.path,
+                                    line=line)
+                return f"__T[{table!r}][{r}, {idx!r}]"
+            raise CaseError(f"unsupported row index {rows!r}", file=self.path, line=line)
+
+        py = re.sub(r"mpc\.(\w+)\s*\(\s*([^,()]+)\s*,\s*(\[[^\]]*\]|[^()]+?)\s*\)", table_ref, py)
+        py = py.replace("mpc.baseMVA", repr(self.scalars.get("baseMVA", float("nan"))))
+        py = py.replace("^", "**").replace(".*", "*").replace("./", "/")
+        if "mpc." in py or re.search(r"[^\w\s.+\-*/(),\[\]:'{}_]", py):
+            raise CaseError(f"unsupported expression {expr!r}", file=self.path, line=line)
+        names = {"__T": self.tables, **self._FUNCS, **self.vars,
+                 **{k: v for k, v in _INDEX.items()}, **_BUS_TYPE_NAMES,
+                 "pi": math.pi, "Inf": math.inf}
+        for ident in re.findall(r"(?<![\w.'])([A-Za-z_]\w*)", py):
+            if ident not in names:
+                raise CaseError(f"unknown name {ident!r} in {expr!r}", file=self.path,
+                                line=line)
+        try:
+            value = eval(py, {"__builtins__": {}}, names)  # noqa: S307 - names are whitelisted above
+        except Exception as exc:  # a malformed expression in the user's file
+            raise CaseError(f"cannot evaluate {expr!r}: {exc}", file=self.path,
+                            line=line) from None
+        return value

@@ -1,0 +1,484 @@
+"""AC power flow: :func:`solve` for one operating point, :func:`solve_batch` for B at once.
+
+The slack (substation) bus holds its voltage magnitude and angle 0. A
+generator with ``voltage_control`` holds its bus voltage at its setpoint (a PV
+bus, the paper's action [p, v]); one without injects a set (p, q) (a PQ bus).
+Loads are constant power.
+
+A point that does not converge (too heavily loaded, singular, diverging) is a
+result with ``converged == False`` and its last finite state, never an
+exception and never a NaN.
+
+Both calls take the same arguments; in :func:`solve_batch` each may carry a
+leading batch axis (B rows) or be shared by all rows. The batched call is one
+call of a compiled kernel over all rows, on all cores.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+from twin.errors import TopologyError
+from twin.grid import _newton, _radial
+from twin.grid.network import Network, describe_loop
+
+METHODS = ("auto", "radial", "newton")
+STATUS_NAMES = {_radial.CONVERGED: "converged", _radial.MAX_ITER: "max_iter",
+                _radial.SINGULAR: "singular", _radial.DIVERGED: "diverged"}
+
+
+def solve(net: Network, *, p_load_mw=None, q_load_mvar=None, gen_p_mw=None, gen_vm_pu=None,
+          gen_q_mvar=None, gen_in_service=None, voltage_control=None, slack_vm_pu=None,
+          v_init=None, method: str = "auto", tol_mva: float = 1e-8,
+          max_iter: int = 20) -> "PowerFlowResult":
+    """Solve the AC power flow of ``net`` at one operating point.
+
+    Parameters
+    ----------
+    p_load_mw, q_load_mvar : array (n_bus,), optional
+        Bus loads; default the case's loads.
+    gen_p_mw, gen_vm_pu, gen_q_mvar : array (n_gen,), optional
+        Generator active power, voltage setpoint (voltage-controlling units)
+        and reactive power (the others); default the network's setpoints.
+    gen_in_service : bool array (n_gen,), optional
+        Units out of service inject nothing and hold no voltage.
+    voltage_control : bool array (n_gen,), optional
+        Which units hold their bus voltage (PV) instead of a set q (PQ).
+    slack_vm_pu : float, optional
+        Substation voltage; default the case's.
+    v_init : complex array (n_bus,), optional
+        Initial guess (a warm start); default a flat start.
+    method : {"auto", "radial", "newton"}
+        ``radial``: Newton factored along the tree (radial networks only, fastest);
+        ``newton``: sparse Newton on the admittance matrix (any topology);
+        ``auto``: ``radial`` where the network is radial.
+    tol_mva : float
+        Largest allowed power mismatch at any bus, MW and MVAr (as pandapower's
+        ``tolerance_mva``); 1e-8 MVA is 1e-10 p.u. at 100 MVA.
+    max_iter : int
+        Newton iterations at most; a point that needs more is not converged.
+    """
+    return solve_batch(net, p_load_mw=p_load_mw, q_load_mvar=q_load_mvar, gen_p_mw=gen_p_mw,
+                       gen_vm_pu=gen_vm_pu, gen_q_mvar=gen_q_mvar,
+                       gen_in_service=gen_in_service, voltage_control=voltage_control,
+                       slack_vm_pu=slack_vm_pu, v_init=v_init, method=method, tol_mva=tol_mva,
+                       max_iter=max_iter, _single=True)
+
+
+def solve_batch(net: Network, *, p_load_mw=None, q_load_mvar=None, gen_p_mw=None,
+                gen_vm_pu=None, gen_q_mvar=None, gen_in_service=None, voltage_control=None,
+                slack_vm_pu=None, v_init=None, method: str = "auto", tol_mva: float = 1e-8,
+                max_iter: int = 20, batch_size: int | None = None,
+                _single: bool = False) -> "PowerFlowResult":
+    """Solve B operating points at once; arguments as :func:`solve` with an optional leading axis B.
+
+    Every row equals the single solve of the same inputs (the same kernel runs
+    each row). ``batch_size`` sets B when no argument has a batch axis.
+    """
+    n, g = net.n_bus, net.n_gen
+    gens = net.gens
+    if _single:
+        rows = 1
+    else:
+        rows = batch_size or 1
+        for a, width in ((p_load_mw, n), (q_load_mvar, n), (gen_p_mw, g), (gen_vm_pu, g),
+                         (gen_q_mvar, g), (gen_in_service, g), (voltage_control, g),
+                         (v_init, n)):
+            if a is not None and np.ndim(a) == 2:
+                rows = max(rows, np.shape(a)[0])
+        if slack_vm_pu is not None and np.ndim(slack_vm_pu) == 1:
+            rows = max(rows, np.shape(slack_vm_pu)[0])
+
+    def arg(a, default, width, name, dtype=float):
+        if a is None:
+            return np.broadcast_to(default, (rows, width))
+        a = np.asarray(a, dtype=dtype)
+        if a.shape[-1:] != (width,) or a.ndim > 2 or (a.ndim == 2 and a.shape[0] not in (1, rows)):
+            raise ValueError(f"{name}: expected shape ({width},) or (B, {width}), got {a.shape}")
+        return np.broadcast_to(a, (rows, width))
+
+    p_load = arg(p_load_mw, net.p_load_mw, n, "p_load_mw")
+    q_load = arg(q_load_mvar, net.q_load_mvar, n, "q_load_mvar")
+    gp = arg(gen_p_mw, gens.p_set_mw, g, "gen_p_mw")
+    gv = arg(gen_vm_pu, gens.vm_set_pu, g, "gen_vm_pu")
+    gq = arg(gen_q_mvar, gens.q_set_mvar, g, "gen_q_mvar")
+    active = arg(gen_in_service, True, g, "gen_in_service", bool)
+    vctl = arg(voltage_control, gens.voltage_control, g, "voltage_control", bool)
+    if slack_vm_pu is None:
+        slack_vm = np.full(rows, net.slack_vm_pu)
+    else:
+        slack_vm = np.broadcast_to(np.asarray(slack_vm_pu, dtype=float), (rows,))
+
+    base = net.base_mva
+    cg = net._gen_incidence  # (n_gen, n_bus)
+    pv_gen = active & vctl
+    pq_gen = active & ~vctl
+    s_gen = (gp * active + 1j * (gq * pq_gen)) @ cg
+    s_spec = (s_gen - p_load - 1j * q_load) / base
+    n_pv = pv_gen.astype(float) @ cg
+    is_pv = n_pv > 0
+    if v_init is None:
+        vm = np.ones((rows, n))
+        va = np.zeros((rows, n))
+    else:
+        v0 = arg(v_init, 1.0, n, "v_init", complex)
+        vm = np.abs(v0).astype(float)
+        va = np.angle(v0)
+    if g:
+        vset = (gv * pv_gen) @ cg
+        with np.errstate(invalid="ignore", divide="ignore"):
+            vset = vset / n_pv
+        vm = np.where(is_pv, vset, vm)
+        if net._shared_gen_buses:
+            _check_shared_setpoints(net, gv, pv_gen, cg, n_pv, vset)
+    vm[:, net.slack] = slack_vm
+    va[:, net.slack] = 0.0
+    is_pv[:, net.slack] = True
+    vm = np.ascontiguousarray(vm)
+    va = np.ascontiguousarray(va)
+    s_spec = np.ascontiguousarray(s_spec)
+    is_pv = np.ascontiguousarray(is_pv)
+
+    status = np.empty(rows, dtype=np.int64)
+    iters = np.empty(rows, dtype=np.int64)
+    worst = np.empty(rows)
+    method = _resolve_method(net, method)
+    if method == "radial":
+        order, parent, y_diag, y_cp, y_pc = net._radial_arrays
+        kernel = _radial.solve_single if rows < 4 else _radial.solve_batch
+        kernel(order, parent, y_diag, y_cp, y_pc, s_spec, is_pv, vm, va, float(tol_mva) / net.base_mva,
+               int(max_iter), status, iters, worst)
+    else:
+        _newton.solve_batch(net.ybus, net.slack, s_spec, is_pv, vm, va, float(tol_mva) / net.base_mva,
+                            int(max_iter), status, iters, worst)
+    return PowerFlowResult(net=net, batched=not _single, v=vm * np.exp(1j * va),
+                           status=status, iterations=iters, mismatch_pu=worst,
+                           p_load_mw=p_load, q_load_mvar=q_load, gen_p_mw=gp * active,
+                           gen_q_set_mvar=gq, gen_in_service=active, gen_pv=pv_gen,
+                           method=method)
+
+
+def _resolve_method(net: Network, method: str) -> str:
+    if method not in METHODS:
+        raise ValueError(f"method {method!r} is not one of {', '.join(METHODS)}")
+    topo = net.topology
+    if method == "auto":
+        return "radial" if topo.is_radial else "newton"
+    if method == "radial" and not topo.is_radial:
+        loops = "; ".join(describe_loop(net, lp) for lp in topo.loops[:3])
+        raise TopologyError(f"method 'radial' needs a radial network, but {len(topo.loops)} "
+                            f"in-service branch(es) close a loop: {loops}. Open a branch of "
+                            "each loop (status 0) or use method='newton'",
+                            file=net.source, table="branch", row=topo.loops[0][0] + 1)
+    return method
+
+
+def _check_shared_setpoints(net, gv, pv_gen, cg, n_pv, vset) -> None:
+    sq = ((gv ** 2) * pv_gen) @ cg
+    with np.errstate(invalid="ignore", divide="ignore"):
+        spread = sq / n_pv - vset ** 2
+    bad = np.argwhere((n_pv > 1) & (spread > 1e-12))
+    if bad.size:
+        bus = int(bad[0][1])
+        names = [net.gens.name[k] for k in np.flatnonzero(net.gens.bus == bus)]
+        raise ValueError(f"generators {', '.join(names)} on bus {int(net.bus_id[bus])} hold "
+                         "different voltage setpoints; one bus has one voltage")
+
+
+@dataclass(frozen=True, eq=False)
+class PowerFlowResult:
+    """The solved state of one operating point (or of B, with a leading axis on every array).
+
+    Voltages and the convergence record are computed by the solve; branch
+    flows, losses, slack and generator reactive power are derived from them
+    on first access.
+    """
+
+    net: Network
+    batched: bool
+    v: np.ndarray
+    """Complex bus voltages, p.u. (B, n_bus)."""
+    status: np.ndarray
+    iterations: np.ndarray
+    mismatch_pu: np.ndarray
+    p_load_mw: np.ndarray
+    q_load_mvar: np.ndarray
+    gen_p_mw: np.ndarray
+    gen_q_set_mvar: np.ndarray
+    gen_in_service: np.ndarray
+    gen_pv: np.ndarray
+    method: str
+
+    def _out(self, a):
+        return a if self.batched else a[0]
+
+    # -- convergence --------------------------------------------------------
+    @property
+    def converged(self):
+        """True where the largest mismatch fell below the tolerance."""
+        return self._out(self.status == _radial.CONVERGED)
+
+    @property
+    def status_name(self):
+        names = np.array([STATUS_NAMES[int(s)] for s in self.status])
+        return self._out(names)
+
+    @property
+    def n_iter(self):
+        return self._out(self.iterations)
+
+    @property
+    def mismatch_mva(self):
+        """Largest remaining power mismatch of any bus, MVA (or MW / MVAr)."""
+        return self._out(self.mismatch_pu * self.net.base_mva)
+
+    # -- buses ----------------------------------------------------------------
+    @property
+    def vm_pu(self):
+        return self._out(np.abs(self.v))
+
+    @property
+    def va_rad(self):
+        return self._out(np.angle(self.v))
+
+    @property
+    def va_deg(self):
+        return self._out(np.degrees(np.angle(self.v)))
+
+    @cached_property
+    def _s_inj(self) -> np.ndarray:
+        """Complex power injected into the network at each bus, MVA (B, n)."""
+        cur = (self.net.ybus @ self.v.T).T
+        return self.v * np.conj(cur) * self.net.base_mva
+
+    @property
+    def p_inj_mw(self):
+        return self._out(self._s_inj.real)
+
+    @property
+    def q_inj_mvar(self):
+        return self._out(self._s_inj.imag)
+
+    @property
+    def slack_p_mw(self):
+        """Active power imported from the upstream grid at the slack bus."""
+        k = self.net.slack
+        return self._out(self._s_inj[:, k].real + self.p_load_mw[:, k])
+
+    @property
+    def slack_q_mvar(self):
+        k = self.net.slack
+        return self._out(self._s_inj[:, k].imag + self.q_load_mvar[:, k])
+
+    @property
+    def vm_violation(self):
+        """Load buses (all but the slack) outside their voltage limits, bool (B, n)."""
+        vm = np.abs(self.v)
+        bad = (vm < self.net.vm_min_pu - 1e-9) | (vm > self.net.vm_max_pu + 1e-9)
+        bad[:, self.net.slack] = False
+        return self._out(bad)
+
+    # -- branches ---------------------------------------------------------------
+    @cached_property
+    def _s_branch(self) -> tuple[np.ndarray, np.ndarray]:
+        net = self.net
+        yff, yft, ytf, ytt = net.branch_admittance
+        vf = self.v[:, net.f_bus]
+        vt = self.v[:, net.t_bus]
+        sf = vf * np.conj(yff * vf + yft * vt) * net.base_mva
+        st = vt * np.conj(ytf * vf + ytt * vt) * net.base_mva
+        return sf, st
+
+    @property
+    def p_from_mw(self):
+        return self._out(self._s_branch[0].real)
+
+    @property
+    def q_from_mvar(self):
+        return self._out(self._s_branch[0].imag)
+
+    @property
+    def p_to_mw(self):
+        return self._out(self._s_branch[1].real)
+
+    @property
+    def q_to_mvar(self):
+        return self._out(self._s_branch[1].imag)
+
+    @property
+    def s_from_mva(self):
+        return self._out(np.abs(self._s_branch[0]))
+
+    @property
+    def s_to_mva(self):
+        return self._out(np.abs(self._s_branch[1]))
+
+    def _current_ka(self, s, bus):
+        net = self.net
+        vm = np.abs(self.v[:, bus])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.abs(s) / (math.sqrt(3.0) * vm * net.base_kv[bus])
+
+    @property
+    def i_from_ka(self):
+        return self._out(self._current_ka(self._s_branch[0], self.net.f_bus))
+
+    @property
+    def i_to_ka(self):
+        return self._out(self._current_ka(self._s_branch[1], self.net.t_bus))
+
+    @property
+    def loading_percent(self):
+        """Larger end's apparent power over the rating, percent (0 where unrated)."""
+        s = np.maximum(np.abs(self._s_branch[0]), np.abs(self._s_branch[1]))
+        return self._out(100.0 * s / self.net.rate_mva)
+
+    @property
+    def branch_overload(self):
+        s = np.maximum(np.abs(self._s_branch[0]), np.abs(self._s_branch[1]))
+        return self._out(s > self.net.rate_mva * (1 + 1e-9))
+
+    @property
+    def branch_p_loss_mw(self):
+        sf, st = self._s_branch
+        return self._out((sf + st).real)
+
+    @property
+    def branch_q_loss_mvar(self):
+        sf, st = self._s_branch
+        return self._out((sf + st).imag)
+
+    @property
+    def p_loss_mw(self):
+        """Active losses of all branches, MW (Eq. active_power_loss)."""
+        sf, st = self._s_branch
+        return self._out((sf + st).real.sum(axis=1))
+
+    @property
+    def q_loss_mvar(self):
+        """Reactive losses of all branches, MVAr (Eq. reactive_power_loss, charging included)."""
+        sf, st = self._s_branch
+        return self._out((sf + st).imag.sum(axis=1))
+
+    @property
+    def p_shunt_mw(self):
+        vm2 = np.abs(self.v) ** 2
+        return self._out(vm2 @ self.net.gs_mw)
+
+    @property
+    def balance_error_mw(self):
+        """slack + generation - load - losses - shunt consumption (Eq. cons_active_power_balance)."""
+        res = (np.atleast_1d(self.slack_p_mw) + self.gen_p_mw.sum(axis=1)
+               - self.p_load_mw.sum(axis=1) - np.atleast_1d(self.p_loss_mw)
+               - np.atleast_1d(self.p_shunt_mw))
+        return self._out(res) if self.batched else res[0]
+
+    # -- generators -------------------------------------------------------------
+    @cached_property
+    def _gen_q(self) -> np.ndarray:
+        """Reactive output of every unit (B, n_gen): set for PQ units, solved for PV units.
+
+        Where several voltage-controlling units share a bus they share its
+        reactive power in proportion to their reactive ranges (equally when
+        the ranges are zero), after the bus's PQ units.
+        """
+        net = self.net
+        cg = net._gen_incidence
+        gens = net.gens
+        pq_gen = self.gen_in_service & ~self.gen_pv
+        q_fixed = self.gen_q_set_mvar * pq_gen
+        q_bus = self._s_inj.imag + self.q_load_mvar - q_fixed @ cg
+        span = np.maximum(gens.q_max_mvar - gens.q_min_mvar, 0.0)
+        span = np.where(np.isfinite(span) & (span > 0), span, 1.0)
+        w = self.gen_pv * span
+        wsum = w @ cg
+        with np.errstate(divide="ignore", invalid="ignore"):
+            share = np.where(self.gen_pv, w / (wsum @ cg.T), 0.0)
+        return q_fixed + share * (q_bus @ cg.T)
+
+    @property
+    def gen_q_mvar(self):
+        return self._out(self._gen_q)
+
+    @property
+    def gen_q_limits_mvar(self):
+        """(q_min, q_max) of each unit at its active output."""
+        lo, hi = self.net.gens.q_limits_mvar(self.gen_p_mw)
+        return self._out(lo), self._out(hi)
+
+    @property
+    def gen_q_violation(self):
+        """Units whose reactive output is outside their limits (in service only)."""
+        lo, hi = self.net.gens.q_limits_mvar(self.gen_p_mw)
+        q = self._gen_q
+        bad = ((q < lo - 1e-6) | (q > hi + 1e-6)) & self.gen_in_service
+        return self._out(bad)
+
+    # -- tables -----------------------------------------------------------------
+    def bus_table(self):
+        """Bus results as a DataFrame (single result), MATPOWER-like columns."""
+        import pandas as pd
+
+        self._require_single("bus_table")
+        net = self.net
+        return pd.DataFrame({
+            "bus": net.bus_id, "vm_pu": self.vm_pu, "va_deg": self.va_deg,
+            "p_load_mw": self.p_load_mw[0], "q_load_mvar": self.q_load_mvar[0],
+            "p_inj_mw": self.p_inj_mw, "q_inj_mvar": self.q_inj_mvar,
+            "vm_min_pu": net.vm_min_pu, "vm_max_pu": net.vm_max_pu,
+            "vm_violation": self.vm_violation,
+        })
+
+    def branch_table(self):
+        """Branch results as a DataFrame (single result); open branches carry zeros."""
+        import pandas as pd
+
+        self._require_single("branch_table")
+        net = self.net
+        return pd.DataFrame({
+            "from_bus": net.bus_id[net.f_bus], "to_bus": net.bus_id[net.t_bus],
+            "in_service": net.in_service,
+            "p_from_mw": self.p_from_mw, "q_from_mvar": self.q_from_mvar,
+            "p_to_mw": self.p_to_mw, "q_to_mvar": self.q_to_mvar,
+            "s_from_mva": self.s_from_mva, "s_to_mva": self.s_to_mva,
+            "i_from_ka": self.i_from_ka, "i_to_ka": self.i_to_ka,
+            "p_loss_mw": self.branch_p_loss_mw, "q_loss_mvar": self.branch_q_loss_mvar,
+            "rate_mva": net.rate_mva, "loading_percent": self.loading_percent,
+        })
+
+    def gen_table(self):
+        import pandas as pd
+
+        self._require_single("gen_table")
+        g = self.net.gens
+        lo, hi = self.gen_q_limits_mvar
+        return pd.DataFrame({
+            "name": g.name, "kind": g.kind, "bus": self.net.bus_id[g.bus],
+            "in_service": self.gen_in_service[0], "voltage_control": self.gen_pv[0],
+            "p_mw": self.gen_p_mw[0], "q_mvar": self.gen_q_mvar,
+            "q_min_mvar": lo, "q_max_mvar": hi, "vm_pu": self.vm_pu[g.bus],
+            "q_violation": self.gen_q_violation,
+        })
+
+    def _require_single(self, what: str) -> None:
+        if self.batched:
+            raise ValueError(f"{what}() is for a single result; index a batch with result[b]")
+
+    def __getitem__(self, b: int) -> "PowerFlowResult":
+        """Row ``b`` of a batched result, as a single result."""
+        if not self.batched:
+            raise TypeError("a single power-flow result has no rows to index")
+        sl = slice(b, b + 1) if b != -1 else slice(-1, None)
+        return PowerFlowResult(
+            net=self.net, batched=False, v=self.v[sl], status=self.status[sl],
+            iterations=self.iterations[sl], mismatch_pu=self.mismatch_pu[sl],
+            p_load_mw=self.p_load_mw[sl], q_load_mvar=self.q_load_mvar[sl],
+            gen_p_mw=self.gen_p_mw[sl], gen_q_set_mvar=self.gen_q_set_mvar[sl],
+            gen_in_service=self.gen_in_service[sl], gen_pv=self.gen_pv[sl], method=self.method)
+
+    def __len__(self) -> int:
+        return self.v.shape[0]
