@@ -233,9 +233,14 @@ class Network:
                     y_diag[f] += yff[k]
                     y_cp[i] += ytf[k]
                     y_pc[i] += yft[k]
-        parent = np.where(topo.parent < 0, 0, topo.parent)
-        return (np.ascontiguousarray(topo.order, dtype=np.int64),
-                np.ascontiguousarray(parent, dtype=np.int64), y_diag, y_cp, y_pc)
+        # by tree position: position k holds bus order[k]; the root is position 0
+        order = np.asarray(topo.order, dtype=np.int64)
+        pos = np.empty(n, dtype=np.int64)
+        pos[order] = np.arange(n)
+        parent = np.where(topo.parent[order] < 0, 0, pos[np.maximum(topo.parent[order], 0)])
+        return (order, np.ascontiguousarray(parent, dtype=np.int64),
+                np.ascontiguousarray(y_diag[order]), np.ascontiguousarray(y_cp[order]),
+                np.ascontiguousarray(y_pc[order]))
 
     # -- validation ---------------------------------------------------------
     def _check(self) -> None:

@@ -20,6 +20,7 @@ import math
 from dataclasses import dataclass
 from functools import cached_property
 
+import numba
 import numpy as np
 
 from twin.errors import TopologyError
@@ -113,53 +114,43 @@ def solve_batch(net: Network, *, p_load_mw=None, q_load_mvar=None, gen_p_mw=None
     else:
         slack_vm = np.broadcast_to(np.asarray(slack_vm_pu, dtype=float), (rows,))
 
-    base = net.base_mva
-    cg = net._gen_incidence  # (n_gen, n_bus)
     pv_gen = active & vctl
-    pq_gen = active & ~vctl
-    s_gen = (gp * active + 1j * (gq * pq_gen)) @ cg
-    s_spec = (s_gen - p_load - 1j * q_load) / base
-    n_pv = pv_gen.astype(float) @ cg
-    is_pv = n_pv > 0
+    if net._shared_gen_buses:
+        _check_shared_setpoints(net, gv, pv_gen)
     if v_init is None:
-        vm = np.ones((rows, n))
-        va = np.zeros((rows, n))
+        v0 = np.empty((0, n), dtype=complex)
     else:
         v0 = arg(v_init, 1.0, n, "v_init", complex)
-        vm = np.abs(v0).astype(float)
-        va = np.angle(v0)
-    if g:
-        vset = (gv * pv_gen) @ cg
-        with np.errstate(invalid="ignore", divide="ignore"):
-            vset = vset / n_pv
-        vm = np.where(is_pv, vset, vm)
-        if net._shared_gen_buses:
-            _check_shared_setpoints(net, gv, pv_gen, cg, n_pv, vset)
-    vm[:, net.slack] = slack_vm
-    va[:, net.slack] = 0.0
-    is_pv[:, net.slack] = True
-    vm = np.ascontiguousarray(vm)
-    va = np.ascontiguousarray(va)
-    s_spec = np.ascontiguousarray(s_spec)
-    is_pv = np.ascontiguousarray(is_pv)
-
+    inputs = (net.slack, float(net.base_mva), net.gens.bus, p_load, q_load, gp, gq, gv, active,
+              vctl, slack_vm, v0)
+    tol = float(tol_mva) / net.base_mva
+    v = np.empty((rows, n), dtype=complex)
     status = np.empty(rows, dtype=np.int64)
     iters = np.empty(rows, dtype=np.int64)
     worst = np.empty(rows)
     method = _resolve_method(net, method)
     if method == "radial":
         order, parent, y_diag, y_cp, y_pc = net._radial_arrays
-        kernel = _radial.solve_single if rows < 4 else _radial.solve_batch
-        kernel(order, parent, y_diag, y_cp, y_pc, s_spec, is_pv, vm, va, float(tol_mva) / net.base_mva,
-               int(max_iter), status, iters, worst)
+        if rows < 16:
+            _radial._solve_rows(0, rows, order, parent, y_diag, y_cp, y_pc, *inputs, tol,
+                                int(max_iter), v, status, iters, worst)
+        else:
+            chunks = np.linspace(0, rows, 8 * numba.get_num_threads() + 1).astype(np.int64)
+            _radial.solve_rows_parallel(chunks, order, parent, y_diag, y_cp, y_pc, *inputs,
+                                        tol, int(max_iter), v, status, iters, worst)
     else:
-        _newton.solve_batch(net.ybus, net.slack, s_spec, is_pv, vm, va, float(tol_mva) / net.base_mva,
-                            int(max_iter), status, iters, worst)
-    return PowerFlowResult(net=net, batched=not _single, v=vm * np.exp(1j * va),
-                           status=status, iterations=iters, mismatch_pu=worst,
-                           p_load_mw=p_load, q_load_mvar=q_load, gen_p_mw=gp * active,
-                           gen_q_set_mvar=gq, gen_in_service=active, gen_pv=pv_gen,
-                           method=method)
+        s_spec = np.empty((rows, n), dtype=complex)
+        is_pv = np.empty((rows, n), dtype=bool)
+        vm = np.empty((rows, n))
+        va = np.empty((rows, n))
+        _radial.assemble_rows(*inputs, s_spec, is_pv, vm, va)
+        _newton.solve_batch(net.ybus, net.slack, s_spec, is_pv, vm, va, tol, int(max_iter),
+                            status, iters, worst)
+        v[:] = vm * np.exp(1j * va)
+    return PowerFlowResult(net=net, batched=not _single, v=v, status=status, iterations=iters,
+                           mismatch_pu=worst, p_load_mw=p_load, q_load_mvar=q_load,
+                           gen_p_mw=gp * active, gen_q_set_mvar=gq, gen_in_service=active,
+                           gen_pv=pv_gen, method=method)
 
 
 def _resolve_method(net: Network, method: str) -> str:
@@ -177,7 +168,11 @@ def _resolve_method(net: Network, method: str) -> str:
     return method
 
 
-def _check_shared_setpoints(net, gv, pv_gen, cg, n_pv, vset) -> None:
+def _check_shared_setpoints(net, gv, pv_gen) -> None:
+    cg = net._gen_incidence
+    n_pv = pv_gen.astype(float) @ cg
+    with np.errstate(invalid="ignore", divide="ignore"):
+        vset = ((gv * pv_gen) @ cg) / n_pv
     sq = ((gv ** 2) * pv_gen) @ cg
     with np.errstate(invalid="ignore", divide="ignore"):
         spread = sq / n_pv - vset ** 2
