@@ -68,7 +68,7 @@ def load_system(system: str | Path) -> Network:
     for key in ("system", "case", "generators"):
         if key not in doc:
             problems.append(f"{key}: missing")
-    if problems:
+    if "case" not in doc:
         raise CaseError(_joined(problems), file=src)
 
     case = doc["case"]
@@ -80,7 +80,7 @@ def load_system(system: str | Path) -> Network:
     except CaseError as exc:
         raise CaseError(f"case: {exc}", file=src) from None
     base_mva = _number(doc, "base_mva", problems, positive=True, default=mpc.base_mva)
-    net = network_from_matpower(mpc, base_mva=base_mva, name=str(doc["system"]))
+    net = network_from_matpower(mpc, base_mva=base_mva, name=str(doc.get("system", path.stem)))
     base_kv = _number(doc, "base_kv", problems, positive=True, default=None)
     if base_kv is not None and abs(base_kv - net.base_kv[net.slack]) > 1e-9:
         problems.append(f"base_kv: {base_kv} differs from the case's {net.base_kv[net.slack]}")
@@ -146,7 +146,9 @@ def _pair(v, path: str, problems: list[str]) -> tuple[float, float]:
 
 
 def _generators(doc: dict, net: Network, problems: list[str]) -> Generators:
-    items = doc["generators"]
+    items = doc.get("generators")
+    if items is None:
+        return Generators.empty()
     defaults = doc.get("defaults", {}) or {}
     if not isinstance(defaults, dict):
         problems.append("defaults: must be a mapping kind -> settings")
