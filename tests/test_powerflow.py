@@ -114,7 +114,7 @@ def test_warm_start_from_a_nearby_point_needs_fewer_iterations(net):
     first = solve(net, **one)
     nearby = dict(one, p_load_mw=one["p_load_mw"] * 1.01, q_load_mvar=one["q_load_mvar"] * 1.01)
     cold = solve(net, **nearby)
-    warm = solve(net, **nearby, v_init=first.v[0])
+    warm = solve(net, **nearby, v_init=first.v)
     assert warm.converged and cold.converged and warm.n_iter < cold.n_iter
     np.testing.assert_allclose(warm.vm_pu, cold.vm_pu, atol=1e-9)
 
@@ -175,3 +175,28 @@ def test_result_tables_have_one_row_per_element():
     assert len(br) == net.n_branch
     assert br.loading_percent.notna().all()
     assert len(res.gen_table()) == net.n_gen
+
+
+def test_enforced_q_limits_hold_units_at_their_limits(net):
+    pts = converged_points(net, np.random.default_rng(7), 30)
+    free = solve_batch(net, **pts)
+    assert free.gen_q_violation.any()  # the draw does push units past their limits
+    res = solve_batch(net, **pts, enforce_q_limits=True)
+    ok = res.converged
+    assert ok.mean() >= 0.8
+    lo, hi = res.gen_q_limits_mvar
+    q = res.gen_q_mvar
+    assert not res.gen_q_violation[ok].any()
+    lim = res.gen_q_limited & ok[:, None]
+    assert lim.any()
+    at_limit = np.isclose(q, lo, atol=1e-9) | np.isclose(q, hi, atol=1e-9)
+    assert at_limit[lim].all()
+    # units that were not switched still hold their setpoints
+    hold = ~res.gen_q_limited & ok[:, None]
+    vm_units = res.vm_pu[:, net.gens.bus]
+    np.testing.assert_allclose(vm_units[hold], pts["gen_vm_pu"][hold], atol=1e-10)
+    assert np.max(np.abs(res.balance_error_mw[ok])) < 1e-8
+    # a single solve gives the same as its row of the batch
+    one = solve(net, **{k: v[0] for k, v in pts.items()}, enforce_q_limits=True)
+    np.testing.assert_allclose(one.vm_pu, res.vm_pu[0], atol=1e-9)
+    np.testing.assert_array_equal(one.gen_q_limited, res.gen_q_limited[0])

@@ -29,6 +29,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="scale every load by X (default 1)")
     ap.add_argument("--base-mva", type=float, default=None,
                     help="re-base a MATPOWER case (a system file sets its own base)")
+    ap.add_argument("--enforce-q-limits", action="store_true",
+                    help="hold units that exceed their reactive limits at the limit (PV -> PQ)")
     ap.add_argument("--units-off", action="store_true",
                     help="take every generator unit out of service (the case as published)")
     args = ap.parse_args(argv)
@@ -39,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         res = solve(net, p_load_mw=net.p_load_mw * args.load_scale,
                     q_load_mvar=net.q_load_mvar * args.load_scale, gen_in_service=active,
-                    method=args.method)
+                    method=args.method, enforce_q_limits=args.enforce_q_limits)
         elapsed = time.perf_counter() - t0
     except (TwinError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -71,11 +73,11 @@ def summary(net, res, elapsed_s: float) -> str:
                      "the figures below are the last iterate")
     vm = res.vm_pu
     lo, hi = int(np.argmin(vm)), int(np.argmax(vm))
-    load = res.p_load_mw[0].sum(), res.q_load_mvar[0].sum()
-    gen_p = res.gen_p_mw[0].sum()
+    load = res.p_load_mw.sum(), res.q_load_mvar.sum()
+    gen_p = res.gen_p_mw.sum()
     gen_q = res.gen_q_mvar.sum() if net.n_gen else 0.0
     rows = [("Total load", load[0], load[1]),
-            (f"Units ({int(res.gen_in_service[0].sum())} in service)", gen_p, gen_q),
+            (f"Units ({int(res.gen_in_service.sum())} in service)", gen_p, gen_q),
             ("Slack import", res.slack_p_mw, res.slack_q_mvar),
             ("Losses (I^2 Z)", res.p_loss_mw, res.q_loss_mvar)]
     lines += ["", "System summary", f"  {'':28s}{'MW':>12s}{'MVAr':>12s}"]
@@ -94,6 +96,9 @@ def summary(net, res, elapsed_s: float) -> str:
                      f"{int(res.branch_overload.sum())} branches over their rating")
     if net.n_gen:
         lines.append(f"  Units outside their reactive limits: {int(res.gen_q_violation.sum())}")
+        if res.gen_q_limited.any():
+            lines.append(f"  Units held at a reactive limit (PV -> PQ): "
+                         f"{int(res.gen_q_limited.sum())}")
     return "\n".join(lines)
 
 

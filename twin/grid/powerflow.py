@@ -35,7 +35,7 @@ STATUS_NAMES = {_radial.CONVERGED: "converged", _radial.MAX_ITER: "max_iter",
 def solve(net: Network, *, p_load_mw=None, q_load_mvar=None, gen_p_mw=None, gen_vm_pu=None,
           gen_q_mvar=None, gen_in_service=None, voltage_control=None, slack_vm_pu=None,
           v_init=None, method: str = "auto", tol_mva: float = 1e-8,
-          max_iter: int = 20) -> "PowerFlowResult":
+          max_iter: int = 20, enforce_q_limits: bool = False) -> "PowerFlowResult":
     """Solve the AC power flow of ``net`` at one operating point.
 
     Parameters
@@ -62,19 +62,25 @@ def solve(net: Network, *, p_load_mw=None, q_load_mvar=None, gen_p_mw=None, gen_
         ``tolerance_mva``); 1e-8 MVA is 1e-10 p.u. at 100 MVA.
     max_iter : int
         Newton iterations at most; a point that needs more is not converged.
+    enforce_q_limits : bool
+        Off (the default): every voltage-controlling unit holds its setpoint whatever
+        reactive power that takes, and ``gen_q_violation`` reports the units beyond
+        their limits (the paper's constraint, penalised by the reward). On: a unit
+        that would exceed its limits is held at the limit as a PQ unit and its bus
+        voltage floats (MATPOWER's ``enforce_q_lims``); ``gen_q_limited`` says which.
     """
     return solve_batch(net, p_load_mw=p_load_mw, q_load_mvar=q_load_mvar, gen_p_mw=gen_p_mw,
                        gen_vm_pu=gen_vm_pu, gen_q_mvar=gen_q_mvar,
                        gen_in_service=gen_in_service, voltage_control=voltage_control,
                        slack_vm_pu=slack_vm_pu, v_init=v_init, method=method, tol_mva=tol_mva,
-                       max_iter=max_iter, _single=True)
+                       max_iter=max_iter, enforce_q_limits=enforce_q_limits, _single=True)
 
 
 def solve_batch(net: Network, *, p_load_mw=None, q_load_mvar=None, gen_p_mw=None,
                 gen_vm_pu=None, gen_q_mvar=None, gen_in_service=None, voltage_control=None,
                 slack_vm_pu=None, v_init=None, method: str = "auto", tol_mva: float = 1e-8,
-                max_iter: int = 20, batch_size: int | None = None,
-                _single: bool = False) -> "PowerFlowResult":
+                max_iter: int = 20, enforce_q_limits: bool = False,
+                batch_size: int | None = None, _single: bool = False) -> "PowerFlowResult":
     """Solve B operating points at once; arguments as :func:`solve` with an optional leading axis B.
 
     Every row equals the single solve of the same inputs (the same kernel runs
@@ -114,43 +120,96 @@ def solve_batch(net: Network, *, p_load_mw=None, q_load_mvar=None, gen_p_mw=None
     else:
         slack_vm = np.broadcast_to(np.asarray(slack_vm_pu, dtype=float), (rows,))
 
-    pv_gen = active & vctl
     if net._shared_gen_buses:
-        _check_shared_setpoints(net, gv, pv_gen)
+        _check_shared_setpoints(net, gv, active & vctl)
     if v_init is None:
         v0 = np.empty((0, n), dtype=complex)
     else:
         v0 = arg(v_init, 1.0, n, "v_init", complex)
+    method = _resolve_method(net, method)
+    tol = float(tol_mva) / net.base_mva
+    rows_in = (p_load, q_load, gp, gq, gv, active, vctl, slack_vm, v0)
+    v, status, iters, worst = _run(net, method, rows_in, tol, int(max_iter))
+    limited = np.zeros((rows, g), dtype=bool)
+    if enforce_q_limits and g:
+        gq, vctl, limited = _enforce_q_limits(net, method, rows_in, tol, int(max_iter), v,
+                                              status, iters, worst)
+    return PowerFlowResult(net=net, batched=not _single, _v=v, _status=status, _iters=iters,
+                           _mismatch=worst, _p_load=p_load, _q_load=q_load,
+                           _gen_p=gp * active, _gen_q_set=gq, _gen_on=active,
+                           _gen_pv=active & vctl, _gen_limited=limited, method=method)
+
+
+def _run(net: Network, method: str, rows_in: tuple, tol: float, max_iter: int):
+    """One call of the chosen kernel on every row of ``rows_in``."""
+    p_load, q_load, gp, gq, gv, active, vctl, slack_vm, v0 = rows_in
+    rows, n = p_load.shape
     inputs = (net.slack, float(net.base_mva), net.gens.bus, p_load, q_load, gp, gq, gv, active,
               vctl, slack_vm, v0)
-    tol = float(tol_mva) / net.base_mva
     v = np.empty((rows, n), dtype=complex)
     status = np.empty(rows, dtype=np.int64)
     iters = np.empty(rows, dtype=np.int64)
     worst = np.empty(rows)
-    method = _resolve_method(net, method)
     if method == "radial":
         order, parent, y_diag, y_cp, y_pc = net._radial_arrays
         if rows < 16:
             _radial._solve_rows(0, rows, order, parent, y_diag, y_cp, y_pc, *inputs, tol,
-                                int(max_iter), v, status, iters, worst)
+                                max_iter, v, status, iters, worst)
         else:
             chunks = np.linspace(0, rows, 8 * numba.get_num_threads() + 1).astype(np.int64)
             _radial.solve_rows_parallel(chunks, order, parent, y_diag, y_cp, y_pc, *inputs,
-                                        tol, int(max_iter), v, status, iters, worst)
+                                        tol, max_iter, v, status, iters, worst)
     else:
         s_spec = np.empty((rows, n), dtype=complex)
         is_pv = np.empty((rows, n), dtype=bool)
         vm = np.empty((rows, n))
         va = np.empty((rows, n))
         _radial.assemble_rows(*inputs, s_spec, is_pv, vm, va)
-        _newton.solve_batch(net.ybus, net.slack, s_spec, is_pv, vm, va, tol, int(max_iter),
+        _newton.solve_batch(net.ybus, net.slack, s_spec, is_pv, vm, va, tol, max_iter,
                             status, iters, worst)
         v[:] = vm * np.exp(1j * va)
-    return PowerFlowResult(net=net, batched=not _single, v=v, status=status, iterations=iters,
-                           mismatch_pu=worst, p_load_mw=p_load, q_load_mvar=q_load,
-                           gen_p_mw=gp * active, gen_q_set_mvar=gq, gen_in_service=active,
-                           gen_pv=pv_gen, method=method)
+    return v, status, iters, worst
+
+
+def _enforce_q_limits(net, method, rows_in, tol, max_iter, v, status, iters, worst,
+                      max_rounds: int = 10):
+    """Switch voltage-holding units that exceed their reactive limits to PQ at the limit.
+
+    MATPOWER's ``enforce_q_lims`` scheme: solve, switch every violating unit of a
+    converged row to a fixed q at the limit it crossed (its bus voltage then floats),
+    re-solve those rows from their last voltages, until no unit violates. A switched
+    unit stays switched. Updates ``v``, ``status``, ``iters`` (summed over rounds) and
+    ``worst`` in place; returns the new (q setpoints, voltage control, switched) arrays.
+    """
+    p_load, q_load, gp, gq, gv, active, vctl, slack_vm, v0 = rows_in
+    gq = np.array(gq, dtype=float)
+    vctl = np.array(vctl, dtype=bool)
+    limited = np.zeros(vctl.shape, dtype=bool)
+    gens = net.gens
+    q_lo, q_hi = gens.q_limits_mvar(gp * active)
+    tol_mvar = 1e-6
+    for _ in range(max_rounds):
+        probe = PowerFlowResult(net=net, batched=True, _v=v, _status=status, _iters=iters,
+                                _mismatch=worst, _p_load=p_load, _q_load=q_load,
+                                _gen_p=gp * active, _gen_q_set=gq, _gen_on=active,
+                                _gen_pv=active & vctl, _gen_limited=limited, method=method)
+        q = probe._gen_q
+        pv = active & vctl & (status == _radial.CONVERGED)[:, None]
+        over = pv & (q > q_hi + tol_mvar)
+        under = pv & (q < q_lo - tol_mvar)
+        hit = over | under
+        rows = np.flatnonzero(hit.any(axis=1))
+        if not rows.size:
+            break
+        gq[hit] = np.where(over, q_hi, q_lo)[hit]
+        vctl[hit] = False
+        limited |= hit
+        sub = tuple(a[rows] for a in (p_load, q_load, gp, gq, gv, active, vctl, slack_vm)) + (
+            v[rows],)
+        v2, s2, i2, w2 = _run(net, method, sub, tol, max_iter)
+        v[rows], status[rows], worst[rows] = v2, s2, w2
+        iters[rows] += i2
+    return gq, vctl, limited
 
 
 def _resolve_method(net: Network, method: str) -> str:
@@ -195,60 +254,104 @@ class PowerFlowResult:
 
     net: Network
     batched: bool
-    v: np.ndarray
+    _v: np.ndarray
     """Complex bus voltages, p.u. (B, n_bus)."""
-    status: np.ndarray
-    iterations: np.ndarray
-    mismatch_pu: np.ndarray
-    p_load_mw: np.ndarray
-    q_load_mvar: np.ndarray
-    gen_p_mw: np.ndarray
-    gen_q_set_mvar: np.ndarray
-    gen_in_service: np.ndarray
-    gen_pv: np.ndarray
+    _status: np.ndarray
+    _iters: np.ndarray
+    _mismatch: np.ndarray
+    _p_load: np.ndarray
+    _q_load: np.ndarray
+    _gen_p: np.ndarray
+    _gen_q_set: np.ndarray
+    _gen_on: np.ndarray
+    _gen_pv: np.ndarray
+    """Units that held their bus voltage in the solved state (B, n_gen)."""
+    _gen_limited: np.ndarray
+    """Units switched to PQ at a reactive limit by ``enforce_q_limits`` (B, n_gen)."""
     method: str
 
     def _out(self, a):
         return a if self.batched else a[0]
 
+    # -- the solved operating point -------------------------------------------
+    @property
+    def v(self):
+        """Complex bus voltages, p.u."""
+        return self._out(self._v)
+
+    @property
+    def status(self):
+        return self._out(self._status)
+
+    @property
+    def iterations(self):
+        return self._out(self._iters)
+
+    @property
+    def p_load_mw(self):
+        return self._out(self._p_load)
+
+    @property
+    def q_load_mvar(self):
+        return self._out(self._q_load)
+
+    @property
+    def gen_p_mw(self):
+        """Active output of each unit (0 when out of service)."""
+        return self._out(self._gen_p)
+
+    @property
+    def gen_in_service(self):
+        return self._out(self._gen_on)
+
+    @property
+    def gen_pv(self):
+        """Units that held their bus voltage in the solved state."""
+        return self._out(self._gen_pv)
+
+    @property
+    def gen_q_limited(self):
+        """Units switched to PQ at a reactive limit by ``enforce_q_limits``."""
+        return self._out(self._gen_limited)
+
     # -- convergence --------------------------------------------------------
     @property
     def converged(self):
         """True where the largest mismatch fell below the tolerance."""
-        return self._out(self.status == _radial.CONVERGED)
+        return self._out(self._status == _radial.CONVERGED)
 
     @property
     def status_name(self):
-        names = np.array([STATUS_NAMES[int(s)] for s in self.status])
+        names = np.array([STATUS_NAMES[int(s)] for s in self._status])
         return self._out(names)
 
     @property
     def n_iter(self):
-        return self._out(self.iterations)
+        return self._out(self._iters)
 
     @property
     def mismatch_mva(self):
         """Largest remaining power mismatch of any bus, MVA (or MW / MVAr)."""
-        return self._out(self.mismatch_pu * self.net.base_mva)
+        return self._out(self._mismatch * self.net.base_mva)
 
     # -- buses ----------------------------------------------------------------
     @property
     def vm_pu(self):
-        return self._out(np.abs(self.v))
+        return self._out(np.abs(self._v))
 
     @property
     def va_rad(self):
-        return self._out(np.angle(self.v))
+        return self._out(np.angle(self._v))
 
     @property
     def va_deg(self):
-        return self._out(np.degrees(np.angle(self.v)))
+        return self._out(np.degrees(np.angle(self._v)))
 
     @cached_property
     def _s_inj(self) -> np.ndarray:
         """Complex power injected into the network at each bus, MVA (B, n)."""
-        cur = (self.net.ybus @ self.v.T).T
-        return self.v * np.conj(cur) * self.net.base_mva
+        cur = (self.net.ybus @ self._v.T).T
+        return self._v * np.conj(cur) * self.net.base_mva
 
     @property
     def p_inj_mw(self):
@@ -262,17 +365,17 @@ class PowerFlowResult:
     def slack_p_mw(self):
         """Active power imported from the upstream grid at the slack bus."""
         k = self.net.slack
-        return self._out(self._s_inj[:, k].real + self.p_load_mw[:, k])
+        return self._out(self._s_inj[:, k].real + self._p_load[:, k])
 
     @property
     def slack_q_mvar(self):
         k = self.net.slack
-        return self._out(self._s_inj[:, k].imag + self.q_load_mvar[:, k])
+        return self._out(self._s_inj[:, k].imag + self._q_load[:, k])
 
     @property
     def vm_violation(self):
         """Load buses (all but the slack) outside their voltage limits, bool (B, n)."""
-        vm = np.abs(self.v)
+        vm = np.abs(self._v)
         bad = (vm < self.net.vm_min_pu - 1e-9) | (vm > self.net.vm_max_pu + 1e-9)
         bad[:, self.net.slack] = False
         return self._out(bad)
@@ -282,8 +385,8 @@ class PowerFlowResult:
     def _s_branch(self) -> tuple[np.ndarray, np.ndarray]:
         net = self.net
         yff, yft, ytf, ytt = net.branch_admittance
-        vf = self.v[:, net.f_bus]
-        vt = self.v[:, net.t_bus]
+        vf = self._v[:, net.f_bus]
+        vt = self._v[:, net.t_bus]
         sf = vf * np.conj(yff * vf + yft * vt) * net.base_mva
         st = vt * np.conj(ytf * vf + ytt * vt) * net.base_mva
         return sf, st
@@ -314,7 +417,7 @@ class PowerFlowResult:
 
     def _current_ka(self, s, bus):
         net = self.net
-        vm = np.abs(self.v[:, bus])
+        vm = np.abs(self._v[:, bus])
         with np.errstate(divide="ignore", invalid="ignore"):
             return np.abs(s) / (math.sqrt(3.0) * vm * net.base_kv[bus])
 
@@ -361,14 +464,14 @@ class PowerFlowResult:
 
     @property
     def p_shunt_mw(self):
-        vm2 = np.abs(self.v) ** 2
+        vm2 = np.abs(self._v) ** 2
         return self._out(vm2 @ self.net.gs_mw)
 
     @property
     def balance_error_mw(self):
         """slack + generation - load - losses - shunt consumption (Eq. cons_active_power_balance)."""
-        res = (np.atleast_1d(self.slack_p_mw) + self.gen_p_mw.sum(axis=1)
-               - self.p_load_mw.sum(axis=1) - np.atleast_1d(self.p_loss_mw)
+        res = (np.atleast_1d(self.slack_p_mw) + self._gen_p.sum(axis=1)
+               - self._p_load.sum(axis=1) - np.atleast_1d(self.p_loss_mw)
                - np.atleast_1d(self.p_shunt_mw))
         return self._out(res) if self.batched else res[0]
 
@@ -384,15 +487,15 @@ class PowerFlowResult:
         net = self.net
         cg = net._gen_incidence
         gens = net.gens
-        pq_gen = self.gen_in_service & ~self.gen_pv
-        q_fixed = self.gen_q_set_mvar * pq_gen
-        q_bus = self._s_inj.imag + self.q_load_mvar - q_fixed @ cg
+        pq_gen = self._gen_on & ~self._gen_pv
+        q_fixed = self._gen_q_set * pq_gen
+        q_bus = self._s_inj.imag + self._q_load - q_fixed @ cg
         span = np.maximum(gens.q_max_mvar - gens.q_min_mvar, 0.0)
         span = np.where(np.isfinite(span) & (span > 0), span, 1.0)
-        w = self.gen_pv * span
+        w = self._gen_pv * span
         wsum = w @ cg
         with np.errstate(divide="ignore", invalid="ignore"):
-            share = np.where(self.gen_pv, w / (wsum @ cg.T), 0.0)
+            share = np.where(self._gen_pv, w / (wsum @ cg.T), 0.0)
         return q_fixed + share * (q_bus @ cg.T)
 
     @property
@@ -402,15 +505,15 @@ class PowerFlowResult:
     @property
     def gen_q_limits_mvar(self):
         """(q_min, q_max) of each unit at its active output."""
-        lo, hi = self.net.gens.q_limits_mvar(self.gen_p_mw)
+        lo, hi = self.net.gens.q_limits_mvar(self._gen_p)
         return self._out(lo), self._out(hi)
 
     @property
     def gen_q_violation(self):
         """Units whose reactive output is outside their limits (in service only)."""
-        lo, hi = self.net.gens.q_limits_mvar(self.gen_p_mw)
+        lo, hi = self.net.gens.q_limits_mvar(self._gen_p)
         q = self._gen_q
-        bad = ((q < lo - 1e-6) | (q > hi + 1e-6)) & self.gen_in_service
+        bad = ((q < lo - 1e-6) | (q > hi + 1e-6)) & self._gen_on
         return self._out(bad)
 
     # -- tables -----------------------------------------------------------------
@@ -422,7 +525,7 @@ class PowerFlowResult:
         net = self.net
         return pd.DataFrame({
             "bus": net.bus_id, "vm_pu": self.vm_pu, "va_deg": self.va_deg,
-            "p_load_mw": self.p_load_mw[0], "q_load_mvar": self.q_load_mvar[0],
+            "p_load_mw": self._p_load[0], "q_load_mvar": self._q_load[0],
             "p_inj_mw": self.p_inj_mw, "q_inj_mvar": self.q_inj_mvar,
             "vm_min_pu": net.vm_min_pu, "vm_max_pu": net.vm_max_pu,
             "vm_violation": self.vm_violation,
@@ -453,10 +556,10 @@ class PowerFlowResult:
         lo, hi = self.gen_q_limits_mvar
         return pd.DataFrame({
             "name": g.name, "kind": g.kind, "bus": self.net.bus_id[g.bus],
-            "in_service": self.gen_in_service[0], "voltage_control": self.gen_pv[0],
-            "p_mw": self.gen_p_mw[0], "q_mvar": self.gen_q_mvar,
+            "in_service": self._gen_on[0], "voltage_control": self._gen_pv[0],
+            "p_mw": self._gen_p[0], "q_mvar": self.gen_q_mvar,
             "q_min_mvar": lo, "q_max_mvar": hi, "vm_pu": self.vm_pu[g.bus],
-            "q_violation": self.gen_q_violation,
+            "q_violation": self.gen_q_violation, "q_limited": self._gen_limited[0],
         })
 
     def _require_single(self, what: str) -> None:
@@ -469,11 +572,12 @@ class PowerFlowResult:
             raise TypeError("a single power-flow result has no rows to index")
         sl = slice(b, b + 1) if b != -1 else slice(-1, None)
         return PowerFlowResult(
-            net=self.net, batched=False, v=self.v[sl], status=self.status[sl],
-            iterations=self.iterations[sl], mismatch_pu=self.mismatch_pu[sl],
-            p_load_mw=self.p_load_mw[sl], q_load_mvar=self.q_load_mvar[sl],
-            gen_p_mw=self.gen_p_mw[sl], gen_q_set_mvar=self.gen_q_set_mvar[sl],
-            gen_in_service=self.gen_in_service[sl], gen_pv=self.gen_pv[sl], method=self.method)
+            net=self.net, batched=False, _v=self._v[sl], _status=self._status[sl],
+            _iters=self._iters[sl], _mismatch=self._mismatch[sl],
+            _p_load=self._p_load[sl], _q_load=self._q_load[sl],
+            _gen_p=self._gen_p[sl], _gen_q_set=self._gen_q_set[sl],
+            _gen_on=self._gen_on[sl], _gen_pv=self._gen_pv[sl],
+            _gen_limited=self._gen_limited[sl], method=self.method)
 
     def __len__(self) -> int:
-        return self.v.shape[0]
+        return self._v.shape[0]
