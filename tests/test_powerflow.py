@@ -200,3 +200,36 @@ def test_enforced_q_limits_hold_units_at_their_limits(net):
     one = solve(net, **{k: v[0] for k, v in pts.items()}, enforce_q_limits=True)
     np.testing.assert_allclose(one.vm_pu, res.vm_pu[0], atol=1e-9)
     np.testing.assert_array_equal(one.gen_q_limited, res.gen_q_limited[0])
+
+
+def test_units_sharing_a_bus_split_its_reactive_power_by_range():
+    import dataclasses
+
+    from twin.grid import Generators
+
+    base = load_case("ieee33")
+    g = base.gens
+    extra = {f.name: getattr(g, f.name) for f in dataclasses.fields(Generators)}
+    # a second unit on T1's bus with another reactive range and the same setpoint
+    for k, v in extra.items():
+        extra[k] = tuple(v) + (v[0],) if isinstance(v, tuple) else np.append(v, v[0])
+    extra["name"] = g.name + ("T1b",)
+    extra["q_min_mvar"] = np.append(g.q_min_mvar, -0.1)
+    extra["q_max_mvar"] = np.append(g.q_max_mvar, 0.3)
+    extra["p_set_mw"] = np.append(g.p_set_mw, 0.0)  # reactive support only
+    extra["p_min_mw"] = np.append(g.p_min_mw, 0.0)
+    net = dataclasses.replace(base, gens=Generators(**extra))
+    res = solve(net)
+    assert res.converged
+    q = res.gen_q_mvar
+    q_bus = q[0] + q[-1]
+    lo, hi = net.gens.q_min_mvar[[0, -1]], net.gens.q_max_mvar[[0, -1]]
+    expect = lo + (q_bus - lo.sum()) * (hi - lo) / (hi - lo).sum()
+    np.testing.assert_allclose([q[0], q[-1]], expect, atol=1e-12)
+    # the two units together carry what one unit alone would
+    alone = solve(base)
+    assert q_bus == pytest.approx(alone.gen_q_mvar[0], abs=1e-8)
+    # different setpoints on one bus are refused
+    v = np.append(g.vm_set_pu, 1.01)
+    with pytest.raises(ValueError, match="different voltage setpoints"):
+        solve(net, gen_vm_pu=v)

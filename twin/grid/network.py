@@ -7,7 +7,7 @@ network). Per-operating-point quantities (loads, generator setpoints) are
 arguments of :func:`twin.grid.solve`, not state of the network.
 
 Units are in the names: ``p_mw``, ``q_mvar``, ``vm_pu``, ``rate_mva``. Branch
-impedances are in p.u. on ``base_mva`` and the slack bus's ``base_kv``.
+impedances are in p.u. on ``base_mva`` and the base voltage of their buses.
 """
 
 from __future__ import annotations

@@ -142,10 +142,12 @@ def solve_batch(net: Network, *, p_load_mw=None, q_load_mvar=None, gen_p_mw=None
 
 def _run(net: Network, method: str, rows_in: tuple, tol: float, max_iter: int):
     """One call of the chosen kernel on every row of ``rows_in``."""
-    p_load, q_load, gp, gq, gv, active, vctl, slack_vm, v0 = rows_in
+    # contiguous copies: one compiled specialisation of each kernel serves every call
+    p_load, q_load, gp, gq, gv, active, vctl, slack_vm, v0 = (np.ascontiguousarray(a)
+                                                             for a in rows_in)
     rows, n = p_load.shape
-    inputs = (net.slack, float(net.base_mva), net.gens.bus, p_load, q_load, gp, gq, gv, active,
-              vctl, slack_vm, v0)
+    inputs = (net.slack, float(net.base_mva), np.ascontiguousarray(net.gens.bus, np.int64),
+              p_load, q_load, gp, gq, gv, active, vctl, slack_vm, v0)
     v = np.empty((rows, n), dtype=complex)
     status = np.empty(rows, dtype=np.int64)
     iters = np.empty(rows, dtype=np.int64)
@@ -480,23 +482,24 @@ class PowerFlowResult:
     def _gen_q(self) -> np.ndarray:
         """Reactive output of every unit (B, n_gen): set for PQ units, solved for PV units.
 
-        Where several voltage-controlling units share a bus they share its
-        reactive power in proportion to their reactive ranges (equally when
-        the ranges are zero), after the bus's PQ units.
+        Where several voltage-controlling units share a bus, each takes its lower
+        limit plus a share of the rest in proportion to its reactive range
+        (MATPOWER's and pandapower's rule); equal shares where a range is not finite.
         """
         net = self.net
         cg = net._gen_incidence
         gens = net.gens
-        pq_gen = self._gen_on & ~self._gen_pv
-        q_fixed = self._gen_q_set * pq_gen
-        q_bus = self._s_inj.imag + self._q_load - q_fixed @ cg
-        span = np.maximum(gens.q_max_mvar - gens.q_min_mvar, 0.0)
-        span = np.where(np.isfinite(span) & (span > 0), span, 1.0)
-        w = self._gen_pv * span
-        wsum = w @ cg
+        pv = self._gen_pv
+        q_fixed = self._gen_q_set * (self._gen_on & ~pv)
+        q_bus = self._s_inj.imag + self._q_load - q_fixed @ cg  # to be shared by PV units
+        span = gens.q_max_mvar - gens.q_min_mvar
+        finite = bool(np.all(np.isfinite(span)))
+        q_min = np.where(pv, gens.q_min_mvar if finite else 0.0, 0.0)
+        w = pv * (np.maximum(span, 1e-9) if finite else 1.0)
         with np.errstate(divide="ignore", invalid="ignore"):
-            share = np.where(self._gen_pv, w / (wsum @ cg.T), 0.0)
-        return q_fixed + share * (q_bus @ cg.T)
+            share = np.where(pv, w / ((w @ cg) @ cg.T), 0.0)
+        rest = q_bus - q_min @ cg
+        return q_fixed + q_min + share * (rest @ cg.T)
 
     @property
     def gen_q_mvar(self):
