@@ -154,3 +154,8 @@ def test_system_unit_on_slack_bus_is_rejected(tmp_path):
     text = SYSTEM.replace("bus: 7,", "bus: 1,")
     with pytest.raises(CaseError, match=r"generators\[0\].bus: 1 is the slack bus"):
         load_system(write(tmp_path, text, "tiny.yaml"))
+
+
+def test_rebasing_a_system_is_refused_not_ignored():
+    with pytest.raises(ValueError, match="sets its own base"):
+        load_case("ieee33", base_mva=10)

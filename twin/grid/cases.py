@@ -59,6 +59,9 @@ def load_case(case: str | Path, *, base_mva: float | None = None) -> Network:
     if p.suffix in (".yaml", ".yml") or str(case) in _system_names():
         from twin.grid.systems import load_system
 
+        if base_mva is not None:
+            raise ValueError(f"{case}: a system file sets its own base (base_mva in the "
+                             "file); base_mva= applies to MATPOWER cases only")
         return load_system(case)
     mpc = read_matpower(case_path(case))
     return network_from_matpower(mpc, base_mva=base_mva)
