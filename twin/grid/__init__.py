@@ -10,7 +10,8 @@ from twin.grid.cases import SHIPPED_CASES, load_case
 from twin.grid.graph import (adjacency, chebyshev_polynomials, laplacian, normalized_laplacian,
                              scaled_laplacian)
 from twin.grid.network import Generators, Network, Topology
-from twin.grid.powerflow import PowerFlowResult, solve, solve_batch
+from twin.grid.powerflow import solve, solve_batch
+from twin.grid.results import PowerFlowResult
 from twin.grid.systems import SHIPPED_SYSTEMS, load_system
 
 __all__ = [

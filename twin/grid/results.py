@@ -1,0 +1,363 @@
+"""The result of a power flow: the solved voltages and everything derived from them.
+
+:class:`PowerFlowResult` holds what the solve computed (complex voltages, the
+convergence record, the operating point it was given); branch flows, losses,
+slack and unit reactive power are derived from those on first access. A
+single solve's arrays have no batch axis; a batched result's have a leading
+axis B, and ``result[b]`` is row b as a single result.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+from twin.grid import _radial
+from twin.grid.network import Network
+
+STATUS_NAMES = {_radial.CONVERGED: "converged", _radial.MAX_ITER: "max_iter",
+                _radial.SINGULAR: "singular", _radial.DIVERGED: "diverged"}
+
+
+@dataclass(frozen=True, eq=False)
+class PowerFlowResult:
+    """The solved state of one operating point (or of B, with a leading axis on every array).
+
+    Voltages and the convergence record are computed by the solve; branch
+    flows, losses, slack and generator reactive power are derived from them
+    on first access.
+    """
+
+    net: Network
+    batched: bool
+    _v: np.ndarray
+    """Complex bus voltages, p.u. (B, n_bus)."""
+    _status: np.ndarray
+    _iters: np.ndarray
+    _mismatch: np.ndarray
+    _p_load: np.ndarray
+    _q_load: np.ndarray
+    _gen_p: np.ndarray
+    _gen_q_set: np.ndarray
+    _gen_on: np.ndarray
+    _gen_pv: np.ndarray
+    """Units that held their bus voltage in the solved state (B, n_gen)."""
+    _gen_limited: np.ndarray
+    """Units switched to PQ at a reactive limit by ``enforce_q_limits`` (B, n_gen)."""
+    method: str
+
+    def _out(self, a):
+        return a if self.batched else a[0]
+
+    # -- the solved operating point -------------------------------------------
+    @property
+    def v(self):
+        """Complex bus voltages, p.u."""
+        return self._out(self._v)
+
+    @property
+    def status(self):
+        return self._out(self._status)
+
+    @property
+    def iterations(self):
+        return self._out(self._iters)
+
+    @property
+    def p_load_mw(self):
+        return self._out(self._p_load)
+
+    @property
+    def q_load_mvar(self):
+        return self._out(self._q_load)
+
+    @property
+    def gen_p_mw(self):
+        """Active output of each unit (0 when out of service)."""
+        return self._out(self._gen_p)
+
+    @property
+    def gen_in_service(self):
+        return self._out(self._gen_on)
+
+    @property
+    def gen_pv(self):
+        """Units that held their bus voltage in the solved state."""
+        return self._out(self._gen_pv)
+
+    @property
+    def gen_q_limited(self):
+        """Units switched to PQ at a reactive limit by ``enforce_q_limits``."""
+        return self._out(self._gen_limited)
+
+    # -- convergence --------------------------------------------------------
+    @property
+    def converged(self):
+        """True where the largest mismatch fell below the tolerance."""
+        return self._out(self._status == _radial.CONVERGED)
+
+    @property
+    def status_name(self):
+        names = np.array([STATUS_NAMES[int(s)] for s in self._status])
+        return self._out(names)
+
+    @property
+    def n_iter(self):
+        return self._out(self._iters)
+
+    @property
+    def mismatch_mva(self):
+        """Largest remaining power mismatch of any bus, MVA (or MW / MVAr)."""
+        return self._out(self._mismatch * self.net.base_mva)
+
+    # -- buses ----------------------------------------------------------------
+    @property
+    def vm_pu(self):
+        return self._out(np.abs(self._v))
+
+    @property
+    def va_rad(self):
+        return self._out(np.angle(self._v))
+
+    @property
+    def va_deg(self):
+        return self._out(np.degrees(np.angle(self._v)))
+
+    @cached_property
+    def _s_inj(self) -> np.ndarray:
+        """Complex power injected into the network at each bus, MVA (B, n)."""
+        cur = (self.net.ybus @ self._v.T).T
+        return self._v * np.conj(cur) * self.net.base_mva
+
+    @property
+    def p_inj_mw(self):
+        return self._out(self._s_inj.real)
+
+    @property
+    def q_inj_mvar(self):
+        return self._out(self._s_inj.imag)
+
+    @property
+    def slack_p_mw(self):
+        """Active power imported from the upstream grid at the slack bus."""
+        k = self.net.slack
+        return self._out(self._s_inj[:, k].real + self._p_load[:, k])
+
+    @property
+    def slack_q_mvar(self):
+        k = self.net.slack
+        return self._out(self._s_inj[:, k].imag + self._q_load[:, k])
+
+    @property
+    def vm_violation(self):
+        """Load buses (all but the slack) outside their voltage limits, bool (B, n)."""
+        vm = np.abs(self._v)
+        bad = (vm < self.net.vm_min_pu - 1e-9) | (vm > self.net.vm_max_pu + 1e-9)
+        bad[:, self.net.slack] = False
+        return self._out(bad)
+
+    # -- branches ---------------------------------------------------------------
+    @cached_property
+    def _s_branch(self) -> tuple[np.ndarray, np.ndarray]:
+        net = self.net
+        yff, yft, ytf, ytt = net.branch_admittance
+        vf = self._v[:, net.f_bus]
+        vt = self._v[:, net.t_bus]
+        sf = vf * np.conj(yff * vf + yft * vt) * net.base_mva
+        st = vt * np.conj(ytf * vf + ytt * vt) * net.base_mva
+        return sf, st
+
+    @property
+    def p_from_mw(self):
+        return self._out(self._s_branch[0].real)
+
+    @property
+    def q_from_mvar(self):
+        return self._out(self._s_branch[0].imag)
+
+    @property
+    def p_to_mw(self):
+        return self._out(self._s_branch[1].real)
+
+    @property
+    def q_to_mvar(self):
+        return self._out(self._s_branch[1].imag)
+
+    @property
+    def s_from_mva(self):
+        return self._out(np.abs(self._s_branch[0]))
+
+    @property
+    def s_to_mva(self):
+        return self._out(np.abs(self._s_branch[1]))
+
+    def _current_ka(self, s, bus):
+        net = self.net
+        vm = np.abs(self._v[:, bus])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.abs(s) / (math.sqrt(3.0) * vm * net.base_kv[bus])
+
+    @property
+    def i_from_ka(self):
+        return self._out(self._current_ka(self._s_branch[0], self.net.f_bus))
+
+    @property
+    def i_to_ka(self):
+        return self._out(self._current_ka(self._s_branch[1], self.net.t_bus))
+
+    @property
+    def loading_percent(self):
+        """Larger end's apparent power over the rating, percent (0 where unrated)."""
+        s = np.maximum(np.abs(self._s_branch[0]), np.abs(self._s_branch[1]))
+        return self._out(100.0 * s / self.net.rate_mva)
+
+    @property
+    def branch_overload(self):
+        s = np.maximum(np.abs(self._s_branch[0]), np.abs(self._s_branch[1]))
+        return self._out(s > self.net.rate_mva * (1 + 1e-9))
+
+    @property
+    def branch_p_loss_mw(self):
+        sf, st = self._s_branch
+        return self._out((sf + st).real)
+
+    @property
+    def branch_q_loss_mvar(self):
+        sf, st = self._s_branch
+        return self._out((sf + st).imag)
+
+    @property
+    def p_loss_mw(self):
+        """Active losses of all branches, MW (Eq. active_power_loss)."""
+        sf, st = self._s_branch
+        return self._out((sf + st).real.sum(axis=1))
+
+    @property
+    def q_loss_mvar(self):
+        """Reactive losses of all branches, MVAr (Eq. reactive_power_loss, charging included)."""
+        sf, st = self._s_branch
+        return self._out((sf + st).imag.sum(axis=1))
+
+    @property
+    def p_shunt_mw(self):
+        vm2 = np.abs(self._v) ** 2
+        return self._out(vm2 @ self.net.gs_mw)
+
+    @property
+    def balance_error_mw(self):
+        """slack + generation - load - losses - shunt consumption (Eq. cons_active_power_balance)."""
+        res = (np.atleast_1d(self.slack_p_mw) + self._gen_p.sum(axis=1)
+               - self._p_load.sum(axis=1) - np.atleast_1d(self.p_loss_mw)
+               - np.atleast_1d(self.p_shunt_mw))
+        return self._out(res) if self.batched else res[0]
+
+    # -- generators -------------------------------------------------------------
+    @cached_property
+    def _gen_q(self) -> np.ndarray:
+        """Reactive output of every unit (B, n_gen): set for PQ units, solved for PV units.
+
+        Where several voltage-controlling units share a bus, each takes its lower
+        limit plus a share of the rest in proportion to its reactive range
+        (MATPOWER's and pandapower's rule); equal shares where a range is not finite.
+        """
+        net = self.net
+        cg = net._gen_incidence
+        gens = net.gens
+        pv = self._gen_pv
+        q_fixed = self._gen_q_set * (self._gen_on & ~pv)
+        q_bus = self._s_inj.imag + self._q_load - q_fixed @ cg  # to be shared by PV units
+        span = gens.q_max_mvar - gens.q_min_mvar
+        finite = bool(np.all(np.isfinite(span)))
+        q_min = np.where(pv, gens.q_min_mvar if finite else 0.0, 0.0)
+        w = pv * (np.maximum(span, 1e-9) if finite else 1.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            share = np.where(pv, w / ((w @ cg) @ cg.T), 0.0)
+        rest = q_bus - q_min @ cg
+        return q_fixed + q_min + share * (rest @ cg.T)
+
+    @property
+    def gen_q_mvar(self):
+        return self._out(self._gen_q)
+
+    @property
+    def gen_q_limits_mvar(self):
+        """(q_min, q_max) of each unit at its active output."""
+        lo, hi = self.net.gens.q_limits_mvar(self._gen_p)
+        return self._out(lo), self._out(hi)
+
+    @property
+    def gen_q_violation(self):
+        """Units whose reactive output is outside their limits (in service only)."""
+        lo, hi = self.net.gens.q_limits_mvar(self._gen_p)
+        q = self._gen_q
+        bad = ((q < lo - 1e-6) | (q > hi + 1e-6)) & self._gen_on
+        return self._out(bad)
+
+    # -- tables -----------------------------------------------------------------
+    def bus_table(self):
+        """Bus results as a DataFrame (single result), MATPOWER-like columns."""
+        import pandas as pd
+
+        self._require_single("bus_table")
+        net = self.net
+        return pd.DataFrame({
+            "bus": net.bus_id, "vm_pu": self.vm_pu, "va_deg": self.va_deg,
+            "p_load_mw": self._p_load[0], "q_load_mvar": self._q_load[0],
+            "p_inj_mw": self.p_inj_mw, "q_inj_mvar": self.q_inj_mvar,
+            "vm_min_pu": net.vm_min_pu, "vm_max_pu": net.vm_max_pu,
+            "vm_violation": self.vm_violation,
+        })
+
+    def branch_table(self):
+        """Branch results as a DataFrame (single result); open branches carry zeros."""
+        import pandas as pd
+
+        self._require_single("branch_table")
+        net = self.net
+        return pd.DataFrame({
+            "from_bus": net.bus_id[net.f_bus], "to_bus": net.bus_id[net.t_bus],
+            "in_service": net.in_service,
+            "p_from_mw": self.p_from_mw, "q_from_mvar": self.q_from_mvar,
+            "p_to_mw": self.p_to_mw, "q_to_mvar": self.q_to_mvar,
+            "s_from_mva": self.s_from_mva, "s_to_mva": self.s_to_mva,
+            "i_from_ka": self.i_from_ka, "i_to_ka": self.i_to_ka,
+            "p_loss_mw": self.branch_p_loss_mw, "q_loss_mvar": self.branch_q_loss_mvar,
+            "rate_mva": net.rate_mva, "loading_percent": self.loading_percent,
+        })
+
+    def gen_table(self):
+        import pandas as pd
+
+        self._require_single("gen_table")
+        g = self.net.gens
+        lo, hi = self.gen_q_limits_mvar
+        return pd.DataFrame({
+            "name": g.name, "kind": g.kind, "bus": self.net.bus_id[g.bus],
+            "in_service": self._gen_on[0], "voltage_control": self._gen_pv[0],
+            "p_mw": self._gen_p[0], "q_mvar": self.gen_q_mvar,
+            "q_min_mvar": lo, "q_max_mvar": hi, "vm_pu": self.vm_pu[g.bus],
+            "q_violation": self.gen_q_violation, "q_limited": self._gen_limited[0],
+        })
+
+    def _require_single(self, what: str) -> None:
+        if self.batched:
+            raise ValueError(f"{what}() is for a single result; index a batch with result[b]")
+
+    def __getitem__(self, b: int) -> "PowerFlowResult":
+        """Row ``b`` of a batched result, as a single result."""
+        if not self.batched:
+            raise TypeError("a single power-flow result has no rows to index")
+        sl = slice(b, b + 1) if b != -1 else slice(-1, None)
+        return PowerFlowResult(
+            net=self.net, batched=False, _v=self._v[sl], _status=self._status[sl],
+            _iters=self._iters[sl], _mismatch=self._mismatch[sl],
+            _p_load=self._p_load[sl], _q_load=self._q_load[sl],
+            _gen_p=self._gen_p[sl], _gen_q_set=self._gen_q_set[sl],
+            _gen_on=self._gen_on[sl], _gen_pv=self._gen_pv[sl],
+            _gen_limited=self._gen_limited[sl], method=self.method)
+
+    def __len__(self) -> int:
+        return self._v.shape[0]
