@@ -165,6 +165,12 @@ def test_input_shapes_are_checked():
         solve(net, p_load_mw=np.ones(5))
     with pytest.raises(ValueError, match="method"):
         solve(net, method="gauss")
+    p = net.gens.p_set_mw.copy()
+    p[3] = np.nan
+    with pytest.raises(ValueError, match="gen_p_mw: not a finite number at row 0, column 3"):
+        solve(net, gen_p_mw=p)
+    with pytest.raises(ValueError, match="slack_vm_pu"):
+        solve(net, slack_vm_pu=-1.0)
 
 
 def test_result_tables_have_one_row_per_element():

@@ -100,7 +100,11 @@ def solve_batch(net: Network, *, p_load_mw=None, q_load_mvar=None, gen_p_mw=None
             return np.broadcast_to(default, (rows, width))
         a = np.asarray(a, dtype=dtype)
         if a.shape[-1:] != (width,) or a.ndim > 2 or (a.ndim == 2 and a.shape[0] not in (1, rows)):
-            raise ValueError(f"{name}: expected shape ({width},) or (B, {width}), got {a.shape}")
+            want = f"({width},)" if _single else f"({width},) or (B, {width})"
+            raise ValueError(f"{name}: expected shape {want}, got {a.shape}")
+        if dtype is not bool and not np.all(np.isfinite(a)):
+            bad = np.argwhere(~np.isfinite(np.atleast_2d(a)))[0]
+            raise ValueError(f"{name}: not a finite number at row {bad[0]}, column {bad[1]}")
         return np.broadcast_to(a, (rows, width))
 
     p_load = arg(p_load_mw, net.p_load_mw, n, "p_load_mw")
@@ -114,6 +118,8 @@ def solve_batch(net: Network, *, p_load_mw=None, q_load_mvar=None, gen_p_mw=None
         slack_vm = np.full(rows, net.slack_vm_pu)
     else:
         slack_vm = np.broadcast_to(np.asarray(slack_vm_pu, dtype=float), (rows,))
+        if not np.all((slack_vm > 0) & np.isfinite(slack_vm)):
+            raise ValueError(f"slack_vm_pu: must be positive and finite, got {slack_vm_pu}")
 
     if net._shared_gen_buses:
         _check_shared_setpoints(net, gv, active & vctl)
