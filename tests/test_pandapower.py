@@ -58,7 +58,7 @@ BRANCH_FLOWS = {"p_from_mw": "p_from_mw", "q_from_mvar": "q_from_mvar", "p_to_mw
                 "q_to_mvar": "q_to_mvar"}
 """twin result field -> pandapower res_line column."""
 
-# Base case without generators, from /work/shared/data/reference/summary_pandapower.csv
+# Base case without generators, as in tests/data/summary_pandapower.csv
 # (pandapower 3.5.6, tolerance 1e-8 MVA on the files' 10 MVA base).
 REFERENCE = {  # case: (P_loss_kW, P_slack_MW, Vmin_pu)
     "case33bw": (202.67711696929084, 3.917677116969291, 0.9130904816081991),
