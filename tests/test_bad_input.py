@@ -125,15 +125,17 @@ generators:
 
 
 def test_system_file_problems_are_listed_together(tmp_path):
-    text = SYSTEM.replace("base_mva: 100", "base_mva: 100\ncolour: blue") + (
+    text = SYSTEM.replace("base_mva: 100", "base_mva: 100\ncolour: blue").replace(
+        "min_mva: 1.0}", "min_mva: 1.0, floor: 2}") + (
         "  - {name: W1, kind: wind, bus: 99, p_max_mw: 0.6, s_factor: 1.15}\n"
         "  - {name: S1, kind: solar, bus: 16, p_max_mw: 0.4}\n"
         "  - {name: S2, kind: pv, bus: 17, p_max_mw: -0.4, s_factor: 1.1}\n")
     with pytest.raises(CaseError) as err:
         load_system(write(tmp_path, text, "tiny.yaml"))
     msg = str(err.value)
-    assert "4 problems" in msg
+    assert "5 problems" in msg
     assert "colour: unknown key" in msg
+    assert "branch_rating.floor: unknown key" in msg
     assert "generators[1].bus: 99 is not a bus" in msg
     assert "generators[2].kind: must be one of" in msg
     assert "generators[3].p_max_mw: must be > 0" in msg

@@ -63,7 +63,7 @@ def summary(net, res, elapsed_s: float) -> str:
     lines = [f"twin power flow: {net.name} ({net.n_bus} buses, {n_on} in-service branches, "
              f"{net.n_branch - n_on} open, {net.n_gen} units), base {net.base_mva:g} MVA, "
              f"{net.base_kv[net.slack]:g} kV"]
-    how = f"{res.method} Newton"
+    how = {"radial": "Newton factored along the tree", "newton": "sparse Newton"}[res.method]
     if res.converged:
         lines.append(f"Converged in {res.n_iter} iterations ({how}), largest mismatch "
                      f"{res.mismatch_mva:.2e} MVA, {elapsed_s * 1e3:.2f} ms")

@@ -87,6 +87,9 @@ def load_system(system: str | Path) -> Network:
     vm_lim = _pair(doc.get("load_vm_pu", [0.95, 1.05]), "load_vm_pu", problems)
     slack_vm = _number(doc, "slack_vm_pu", problems, positive=True, default=net.slack_vm_pu)
 
+    rating_spec = doc.get("branch_rating", {"rule": "case"})
+    if isinstance(rating_spec, dict):
+        _unknown(rating_spec, _RATING_KEYS, "branch_rating.", problems)
     gens = _generators(doc, net, problems)
     if problems:
         raise CaseError(_joined(problems), file=src)
@@ -97,7 +100,7 @@ def load_system(system: str | Path) -> Network:
                               slack_vm_pu=slack_vm,
                               notes={**net.notes, "system_file": src,
                                      "description": str(doc.get("description", ""))})
-    rate = _ratings(doc.get("branch_rating", {"rule": "case"}), net, problems)
+    rate = _ratings(rating_spec, net, problems)
     if problems:
         raise CaseError(_joined(problems), file=src)
     return dataclasses.replace(net, rate_mva=rate)
@@ -249,7 +252,6 @@ def _ratings(spec, net: Network, problems: list[str]) -> np.ndarray:
     if not isinstance(spec, dict):
         problems.append("branch_rating: must be a mapping")
         return net.rate_mva
-    _unknown(spec, _RATING_KEYS, "branch_rating.", problems)
     rule = spec.get("rule", "case")
     if rule not in RATING_RULES:
         problems.append(f"branch_rating.rule: must be one of {', '.join(RATING_RULES)}, "
