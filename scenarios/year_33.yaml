@@ -1,0 +1,15 @@
+# A year of hourly operation of the modified IEEE 33-bus system under the nominal controller:
+# RTS-79 load shape (the case's load is the annual peak), Weibull wind and lognormal solar.
+name: year_33
+description: IEEE 33-bus, 8760 h, stochastic weather, nominal controller
+network: ieee33
+start_hour: 0
+hours: 8760
+seed: 33
+controller: {name: nominal}
+load: {model: rts79}
+wind: {model: weibull, weibull_k: 2.0, weibull_c_m_s: 8.0, lag1_autocorr: 0.85}
+solar: {model: lognormal, latitude_deg: 35.0}
+evaluation: {episodes: 100, episode_hours: 100, seed: 7}
+outputs: {tables: [metrics, buses, generators, renewables], format: parquet, plots: true,
+          checkpoint_every_h: 1000}

@@ -1,0 +1,183 @@
+"""The component protocol: an FMI 2.0 co-simulation slave, batched over scenarios.
+
+Every part of the twin that advances in time (weather, load, thermal units, the
+grid, the controller stage, the metrics) is a :class:`Component`. Its life
+follows FMI 2.0 for co-simulation:
+
+=====================  ===========================================
+FMI 2.0                twin
+=====================  ===========================================
+fmi2Instantiate        ``__init__`` (parameters are fixed here)
+fmi2SetupExperiment    :meth:`Component.setup` (start hours, seeds)
+fmi2SetReal (inputs)   :meth:`Component.set_inputs`
+fmi2DoStep             :meth:`Component.do_step`
+fmi2GetReal (outputs)  :meth:`Component.outputs`
+fmi2Get/SetFMUstate    :meth:`Component.get_state` / ``set_state``
+=====================  ===========================================
+
+Batching: every input and output carries a leading scenario axis B (B = 1 for
+an ordinary run). Scenario ``b`` draws only from its own generator
+``rngs[b]``, so row ``b`` of a batched run equals a run of that scenario alone,
+bit for bit. A component that cannot batch (an FMU) sets ``can_batch = False``
+and is only accepted where B = 1.
+
+Time: ``t_h`` is hours since the start of the run (the communication point),
+``dt_h`` the step. The hour of the year of scenario ``b`` at ``t_h`` is
+``(start_h[b] + t_h) % HOURS_PER_YEAR``; scenarios of one batch may start at
+different hours (evaluation episodes do).
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass
+from typing import ClassVar, Mapping, Sequence
+
+import numpy as np
+
+from twin.errors import TwinError
+
+HOURS_PER_YEAR = 8760
+"""A simulated year: 365 days of 24 hours (no leap day)."""
+
+CAUSALITIES = ("parameter", "input", "output")
+
+
+class ComponentError(TwinError, RuntimeError):
+    """A component failed while stepping; names the component and the simulation time."""
+
+    def __init__(self, component: str, t_h: float, message: str) -> None:
+        self.component = component
+        self.t_h = t_h
+        super().__init__(f"component {component!r} failed at t = {t_h:g} h: {message}")
+
+
+@dataclass(frozen=True)
+class Port:
+    """One declared variable of a component (an FMI ScalarVariable, vector-valued).
+
+    ``shape`` names the per-scenario axes, e.g. ``("unit",)`` for one value per
+    unit: the array is then ``(B, n_unit)``; ``()`` is one value per scenario, ``(B,)``.
+    """
+
+    name: str
+    unit: str
+    causality: str
+    shape: tuple[str, ...] = ()
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        if self.causality not in CAUSALITIES:
+            raise ValueError(f"port {self.name!r}: causality {self.causality!r} is not one of "
+                             f"{', '.join(CAUSALITIES)}")
+
+
+class Component:
+    """Base class of the native components; see the module docstring for the protocol.
+
+    Subclasses declare ``ports`` (class attribute), implement :meth:`_setup`,
+    :meth:`_step`, and keep their outputs in ``self._out`` (a dict of arrays,
+    each with the leading scenario axis). A step puts new arrays into
+    ``self._out`` and never writes into the arrays it published before: the
+    scheduler hands last hour's outputs to feedback connections without copying. State is everything that
+    :meth:`do_step` changes, returned by :meth:`get_state` as a dict of numpy
+    arrays, numbers and generator states (JSON- and npz-friendly).
+    """
+
+    ports: ClassVar[tuple[Port, ...]] = ()
+    can_batch: ClassVar[bool] = True
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.n_scenarios = 0
+        self.start_h = np.zeros(0, dtype=np.int64)
+        self.rngs: list[np.random.Generator] = []
+        self._in: dict[str, np.ndarray] = {}
+        self._out: dict[str, np.ndarray] = {}
+
+    # -- protocol -------------------------------------------------------------------------
+    def setup(self, start_h: Sequence[int], seeds: Sequence[int]) -> None:
+        """Enter the experiment: scenario ``b`` starts at hour of year ``start_h[b]`` with seed ``seeds[b]``.
+
+        Outputs are valid after setup (the initial values, t = 0).
+        """
+        start = np.asarray(start_h, dtype=np.int64).reshape(-1)
+        if len(seeds) != start.size:
+            raise ValueError(f"component {self.name!r}: {len(seeds)} seeds for "
+                             f"{start.size} scenarios")
+        if start.size > 1 and not self.can_batch:
+            raise ValueError(f"component {self.name!r} cannot batch scenarios (B = "
+                             f"{start.size}); run it with B = 1")
+        self.n_scenarios = start.size
+        self.start_h = start % HOURS_PER_YEAR
+        self.rngs = [component_rng(int(s), self.name) for s in seeds]
+        self._in = {}
+        self._setup()
+
+    def set_inputs(self, values: Mapping[str, np.ndarray]) -> None:
+        """Set input ports for the next step (unknown names are refused)."""
+        known = self.input_names
+        for key, value in values.items():
+            if key not in known:
+                raise KeyError(f"component {self.name!r} has no input {key!r}; inputs: "
+                               f"{', '.join(sorted(known)) or '(none)'}")
+            self._in[key] = value
+
+    def do_step(self, t_h: float, dt_h: float) -> None:
+        """Advance from ``t_h`` to ``t_h + dt_h``; outputs then describe that step."""
+        try:
+            self._step(t_h, dt_h)
+        except ComponentError:
+            raise
+        except Exception as exc:  # a failing step names who and when
+            raise ComponentError(self.name, t_h, f"{type(exc).__name__}: {exc}") from exc
+
+    def outputs(self) -> dict[str, np.ndarray]:
+        """The output ports after the last step (arrays are not copied: read, don't write)."""
+        return self._out
+
+    def get_state(self) -> dict:
+        """Everything needed to continue later exactly (FMI fmi2GetFMUstate)."""
+        return {"rngs": [r.bit_generator.state for r in self.rngs], **self._get_state()}
+
+    def set_state(self, state: Mapping) -> None:
+        """Restore a state from :meth:`get_state` (after :meth:`setup` with the same scenarios)."""
+        for rng, s in zip(self.rngs, state["rngs"], strict=True):
+            rng.bit_generator.state = s
+        self._set_state({k: v for k, v in state.items() if k != "rngs"})
+
+    # -- helpers --------------------------------------------------------------------------
+    @property
+    def input_names(self) -> set[str]:
+        return {p.name for p in self.ports if p.causality == "input"}
+
+    @property
+    def output_names(self) -> set[str]:
+        return {p.name for p in self.ports if p.causality == "output"}
+
+    def hour_of_year(self, t_h: float) -> np.ndarray:
+        """Hour of the year (0..8759) of each scenario at run time ``t_h``, shape (B,)."""
+        return (self.start_h + int(t_h)) % HOURS_PER_YEAR
+
+    # -- to implement ---------------------------------------------------------------------
+    def _setup(self) -> None:
+        raise NotImplementedError
+
+    def _step(self, t_h: float, dt_h: float) -> None:
+        raise NotImplementedError
+
+    def _get_state(self) -> dict:
+        return {}
+
+    def _set_state(self, state: Mapping) -> None:
+        pass
+
+
+def component_rng(seed: int, name: str) -> np.random.Generator:
+    """The generator of component ``name`` in the scenario with ``seed``.
+
+    Streams are keyed by the component's name (not its position), so adding a
+    component to a scenario leaves the others' draws unchanged.
+    """
+    key = zlib.crc32(name.encode("utf-8"))
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(seed), key])))

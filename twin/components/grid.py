@@ -1,0 +1,120 @@
+"""The grid as a component: the batched AC power flow of the hour's operating point.
+
+Inputs are the hour's loads and the generators' enforced setpoints; outputs
+are the solved state and the constraint checks the reward needs (paper Eqs.
+cons_load_voltage, cons_gen_reactive_power_*, cons_branch_flow; a power flow
+that does not converge is the violation of Eqs. cons_active_power_balance and
+cons_reactive_power_balance). A diverging hour is a recorded result
+(``converged`` False, its last iterate), never an exception.
+
+Each scenario's power flow starts from its own last converged voltages (a warm
+start, part of the saved state), from a flat start after a failure.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping
+
+import numpy as np
+
+from twin.components.base import Component, Port
+from twin.grid import Network, solve_batch
+
+_G = ("gen",)
+_N = ("bus",)
+_L = ("branch",)
+
+
+class GridPowerFlow(Component):
+    """AC power flow of ``net`` each hour, all scenarios in one batched call."""
+
+    ports = (
+        Port("p_load_mw", "MW", "input", _N, "active load per bus"),
+        Port("q_load_mvar", "MVAr", "input", _N, "reactive load per bus"),
+        Port("gen_p_mw", "MW", "input", _G, "active setpoint of every unit (renewables)"),
+        Port("gen_vm_pu", "p.u.", "input", _G, "voltage setpoint of every unit"),
+        Port("thermal_p_mw", "MW", "input", ("thermal",), "enforced thermal output"),
+        Port("thermal_on", "1", "input", ("thermal",), "thermal commitment"),
+        Port("gen_available", "1", "input", _G, "False: unit failed (a fault)"),
+        Port("vm_pu", "p.u.", "output", _N), Port("va_rad", "rad", "output", _N),
+        Port("converged", "1", "output"), Port("n_iter", "1", "output"),
+        Port("p_loss_mw", "MW", "output"), Port("q_loss_mvar", "MVAr", "output"),
+        Port("slack_p_mw", "MW", "output"), Port("slack_q_mvar", "MVAr", "output"),
+        Port("balance_error_mw", "MW", "output", (), "slack + generation - load - losses"),
+        Port("gen_p_mw", "MW", "output", _G, "active output of every unit (0 when off)"),
+        Port("gen_q_mvar", "MVAr", "output", _G),
+        Port("gen_in_service", "1", "output", _G),
+        Port("gen_q_violation", "1", "output", _G, "unit beyond its reactive limits"),
+        Port("vm_violation", "1", "output", _N, "load bus outside its voltage limits"),
+        Port("branch_p_mw", "MW", "output", _L, "active flow at the from end"),
+        Port("branch_q_mvar", "MVAr", "output", _L, "reactive flow at the from end"),
+        Port("branch_loading_percent", "%", "output", _L),
+        Port("branch_overload", "1", "output", _L),
+    )
+
+    def __init__(self, name: str, net: Network, *, thermal_index: np.ndarray,
+                 method: str = "auto", tol_mva: float = 1e-8, max_iter: int = 20,
+                 enforce_q_limits: bool = False, warm_start: bool = True) -> None:
+        super().__init__(name)
+        self.net = net
+        self.thermal_index = np.asarray(thermal_index, dtype=np.int64)
+        self.options = dict(method=method, tol_mva=tol_mva, max_iter=max_iter,
+                            enforce_q_limits=enforce_q_limits)
+        self.warm_start = warm_start
+
+    def _setup(self) -> None:
+        b, net = self.n_scenarios, self.net
+        self._v = np.ones((b, net.n_bus), dtype=complex)
+        self._publish_flat()
+
+    def _publish_flat(self) -> None:
+        """Outputs before the first hour: flat voltages, no flows (what an observer sees at t = 0)."""
+        b, net = self.n_scenarios, self.net
+        zeros = np.zeros(b)
+        self._out = {
+            "vm_pu": np.abs(self._v), "va_rad": np.angle(self._v),
+            "converged": np.ones(b, dtype=bool), "n_iter": np.zeros(b, dtype=np.int64),
+            "p_loss_mw": zeros, "q_loss_mvar": zeros, "slack_p_mw": zeros,
+            "slack_q_mvar": zeros, "balance_error_mw": zeros,
+            "gen_p_mw": np.zeros((b, net.n_gen)), "gen_q_mvar": np.zeros((b, net.n_gen)),
+            "gen_in_service": np.ones((b, net.n_gen), dtype=bool),
+            "gen_q_violation": np.zeros((b, net.n_gen), dtype=bool),
+            "vm_violation": np.zeros((b, net.n_bus), dtype=bool),
+            "branch_p_mw": np.zeros((b, net.n_branch)),
+            "branch_q_mvar": np.zeros((b, net.n_branch)),
+            "branch_loading_percent": np.zeros((b, net.n_branch)),
+            "branch_overload": np.zeros((b, net.n_branch), dtype=bool),
+        }
+
+    def _step(self, t_h: float, dt_h: float) -> None:
+        inp, net = self._in, self.net
+        gen_p = np.array(inp["gen_p_mw"], dtype=float)
+        on = np.array(inp.get("gen_available", True), dtype=bool)
+        on = np.broadcast_to(on, gen_p.shape).copy()
+        th = self.thermal_index
+        if th.size:
+            gen_p[:, th] = inp["thermal_p_mw"]
+            on[:, th] &= np.asarray(inp["thermal_on"], dtype=bool)
+        res = solve_batch(net, p_load_mw=inp["p_load_mw"], q_load_mvar=inp["q_load_mvar"],
+                          gen_p_mw=gen_p, gen_vm_pu=inp["gen_vm_pu"], gen_in_service=on,
+                          v_init=self._v if self.warm_start else None, **self.options)
+        ok = res.converged
+        if self.warm_start:
+            self._v = np.where(ok[:, None], res.v, 1.0 + 0j)
+        self._out = {
+            "vm_pu": res.vm_pu, "va_rad": res.va_rad, "converged": ok, "n_iter": res.n_iter,
+            "p_loss_mw": res.p_loss_mw, "q_loss_mvar": res.q_loss_mvar,
+            "slack_p_mw": res.slack_p_mw, "slack_q_mvar": res.slack_q_mvar,
+            "balance_error_mw": res.balance_error_mw, "gen_p_mw": res.gen_p_mw,
+            "gen_q_mvar": res.gen_q_mvar, "gen_in_service": on,
+            "gen_q_violation": res.gen_q_violation, "vm_violation": res.vm_violation,
+            "branch_p_mw": res.p_from_mw, "branch_q_mvar": res.q_from_mvar,
+            "branch_loading_percent": res.loading_percent,
+            "branch_overload": res.branch_overload,
+        }
+
+    def _get_state(self) -> dict:
+        return {"v": self._v.copy()}
+
+    def _set_state(self, state: Mapping) -> None:
+        self._v = np.array(state["v"], dtype=complex)

@@ -1,0 +1,121 @@
+"""The hour's metrics as a component: reward, objective terms, violations, energy.
+
+It reads the solved grid, the renewables' availability and forecast
+distributions, and the thermal units' output, and computes with
+:func:`twin.metrics.hourly_metrics` (paper Eq. reward_func and its penalty
+paragraph). The four penalised constraint classes are ``load_voltage``
+(Eq. cons_load_voltage), ``gen_q`` (Eqs. cons_gen_reactive_power_*),
+``branch_rating`` (Eq. cons_branch_flow) and ``power_balance`` (a power flow
+that did not converge, Eqs. cons_active/reactive_power_balance).
+
+An hour whose power flow did not converge has no operating point: it scores
+the power-balance penalty, its renewable and cost terms (which do not depend
+on the power flow), no voltage term (r_vol = 0) and no other violation; its
+``j_vol`` is that of the last iterate and is recorded for diagnosis only.
+Load buses are all buses but the slack (the feeder's load nodes, N_L).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from twin import metrics
+from twin.components.base import Component, Port
+from twin.grid import Network
+
+OUTPUTS = ("reward", "r_vol", "r_rer", "r_gen", "penalty", "n_violated", "j_vol", "j_rer",
+           "j_gen", "objective", "load_voltage", "gen_q", "branch_rating", "power_balance",
+           "n_vm_violations", "n_gen_q_violations", "n_branch_overloads", "p_load_mw",
+           "p_renewable_avail_mw", "p_renewable_mw", "p_curtailed_mw", "p_thermal_mw",
+           "p_slack_mw", "p_loss_mw", "thermal_cost", "renewable_cost", "vm_min_pu",
+           "vm_max_pu")
+
+
+class HourlyMetrics(Component):
+    """Per-hour reward and diagnostics of every scenario (each output is (B,))."""
+
+    ports = (
+        Port("vm_pu", "p.u.", "input", ("bus",)), Port("converged", "1", "input"),
+        Port("vm_violation", "1", "input", ("bus",)),
+        Port("gen_q_violation", "1", "input", ("gen",)),
+        Port("branch_overload", "1", "input", ("branch",)),
+        Port("gen_p_mw", "MW", "input", ("gen",), "actual output of every unit"),
+        Port("p_avail_mw", "MW", "input", ("gen",), "available power of every unit"),
+        Port("wind_p_quantiles_mw", "MW", "input", ("wind", "quantile")),
+        Port("solar_p_quantiles_mw", "MW", "input", ("pv", "quantile")),
+        Port("thermal_on", "1", "input", ("thermal",)),
+        Port("p_load_mw", "MW", "input", ("bus",)), Port("p_loss_mw", "MW", "input"),
+        Port("slack_p_mw", "MW", "input"),
+    ) + tuple(Port(n, "", "output") for n in OUTPUTS)
+
+    def __init__(self, name: str, net: Network, *, w_vol: float = 1.0, w_rer: float = 1.0,
+                 w_gen: float = 0.01, penalty: float = -10.0, cost_a: float = 0.0175,
+                 cost_b: float = 1.75, cost_c: float = 0.0, c_reserve: float = 1.5,
+                 c_penalty: float = 3.0) -> None:
+        super().__init__(name)
+        self.net = net
+        kind = np.array(net.gens.kind)
+        self.thermal = np.flatnonzero(kind == "thermal")
+        self.wind = np.flatnonzero(kind == "wind")
+        self.pv = np.flatnonzero(kind == "pv")
+        self.renewable = np.concatenate([self.wind, self.pv])
+        self.load_bus = np.setdiff1d(np.arange(net.n_bus), [net.slack])
+        self.weights = dict(w_vol=w_vol, w_rer=w_rer, w_gen=w_gen, penalty=penalty)
+        self.cost = dict(a=cost_a, b=cost_b, c=cost_c)
+        self.c_mismatch = (c_reserve, c_penalty)
+
+    @property
+    def n_load(self) -> int:
+        return int(self.load_bus.size)
+
+    @property
+    def n_renewable(self) -> int:
+        return int(self.renewable.size)
+
+    def _setup(self) -> None:
+        b = self.n_scenarios
+        self._out = {k: np.zeros(b) for k in OUTPUTS}
+
+    def _step(self, t_h: float, dt_h: float) -> None:
+        inp = self._in
+        ok = np.asarray(inp["converged"], dtype=bool)
+        gen_p = inp["gen_p_mw"]
+        avail = inp["p_avail_mw"]
+        p_ren = gen_p[:, self.renewable]
+        a_ren = avail[:, self.renewable]
+        p_th = gen_p[:, self.thermal]
+        c_th = metrics.thermal_cost(p_th, **self.cost, on=inp["thermal_on"])
+        quant = np.concatenate([inp["wind_p_quantiles_mw"], inp["solar_p_quantiles_mw"]], axis=1)
+        reserve, pen = metrics.mismatch_costs(p_ren, quant, *self.c_mismatch)
+        vm_bad = np.asarray(inp["vm_violation"], bool)[:, self.load_bus]
+        q_bad = np.asarray(inp["gen_q_violation"], bool)
+        br_bad = np.asarray(inp["branch_overload"], bool)
+        violations = {"load_voltage": ok & vm_bad.any(axis=1), "gen_q": ok & q_bad.any(axis=1),
+                      "branch_rating": ok & br_bad.any(axis=1), "power_balance": ~ok}
+        vm_load = inp["vm_pu"][:, self.load_bus]
+        m = metrics.hourly_metrics(vm_load_pu=vm_load, p_act_ren_mw=np.minimum(p_ren, a_ren),
+                                   p_avail_ren_mw=a_ren, thermal_cost=c_th,
+                                   ren_cost=reserve + pen, violations=violations,
+                                   **self.weights)
+        m["reward"] = np.where(ok, m["reward"], m["reward"] - m["r_vol"])
+        m["r_vol"] = np.where(ok, m["r_vol"], 0.0)
+        load = inp["p_load_mw"]
+        self._out = {
+            "reward": m["reward"], "r_vol": m["r_vol"], "r_rer": m["r_rer"], "r_gen": m["r_gen"],
+            "penalty": m["penalty"], "n_violated": m["n_violated"], "j_vol": m["j_vol"],
+            "j_rer": m["j_rer"], "j_gen": m["j_gen"], "objective": m["objective"],
+            **violations,
+            "n_vm_violations": (vm_bad & ok[:, None]).sum(axis=1),
+            "n_gen_q_violations": (q_bad & ok[:, None]).sum(axis=1),
+            "n_branch_overloads": (br_bad & ok[:, None]).sum(axis=1),
+            "p_load_mw": np.ascontiguousarray(load).sum(axis=1),
+            "p_renewable_avail_mw": np.ascontiguousarray(a_ren).sum(axis=1),
+            "p_renewable_mw": np.ascontiguousarray(p_ren).sum(axis=1),
+            "p_curtailed_mw": np.ascontiguousarray(np.maximum(a_ren - p_ren, 0.0)).sum(axis=1),
+            "p_thermal_mw": np.ascontiguousarray(p_th).sum(axis=1),
+            "p_slack_mw": np.asarray(inp["slack_p_mw"], float),
+            "p_loss_mw": np.asarray(inp["p_loss_mw"], float),
+            "thermal_cost": np.ascontiguousarray(c_th).sum(axis=1),
+            "renewable_cost": np.ascontiguousarray(reserve + pen).sum(axis=1),
+            "vm_min_pu": vm_load.min(axis=1), "vm_max_pu": vm_load.max(axis=1),
+        }

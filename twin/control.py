@@ -1,0 +1,259 @@
+"""The controller protocol, the controller registry and the controller stage of the scheduler.
+
+A controller is what a scenario swaps: each hour it reads an
+:class:`Observation` and returns an :class:`Action`, every generator's
+``[p, v]`` (paper Eq. action) and, for thermal units, a commitment request.
+It is built with the network it controls and its own parameters, reset with
+one seed per scenario, and acts on all B scenarios at once::
+
+    class MyController(Controller):
+        def act(self, obs: Observation) -> Action:
+            return Action(p_mw=obs.p_hi_mw, vm_pu=np.ones_like(obs.p_hi_mw))
+
+Controllers are named by a short alias (``nominal``, and those that
+``controllers`` registers) or by ``"module:Class"``; :func:`resolve_controller`
+is the one place names are resolved.
+
+:class:`ControllerStage` is the component that wraps a controller for the
+scheduler: it assembles the observation from its inputs, asks the controller,
+and holds the returned action inside the hour's bounds (counting what it had
+to clip: a well-behaved controller never needs it).
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Mapping, Sequence
+
+import numpy as np
+
+from twin.components.base import Component, Port
+from twin.errors import TwinError
+from twin.grid import Network
+
+
+@dataclass(frozen=True, eq=False)
+class Observation:
+    """What a controller sees at the start of an hour; every array has a leading scenario axis B.
+
+    Bounds: ``p_lo_mw`` / ``p_hi_mw`` are this hour's reachable active output of
+    each unit: for a renewable unit [0, available power], for a committed
+    thermal unit its ramp window inside [p_min, p_max], for an off thermal
+    unit [0, 0]. Voltages and flows are those of the previous hour.
+    """
+
+    t_h: float
+    hour_of_year: np.ndarray
+    """(B,) hour of the year, 0 = 1 January 00:00."""
+    p_load_mw: np.ndarray
+    q_load_mvar: np.ndarray
+    p_avail_mw: np.ndarray
+    """(B, n_gen) available active power: renewables' weather, thermal units' p_max when up."""
+    p_lo_mw: np.ndarray
+    p_hi_mw: np.ndarray
+    p_quantiles_mw: np.ndarray
+    """(B, n_gen, Q) forecast distribution of available power (thermal: p_max)."""
+    thermal_on: np.ndarray
+    thermal_p_mw: np.ndarray
+    """(B, n_thermal) last hour's output."""
+    can_shut_down: np.ndarray
+    can_start_up: np.ndarray
+    vm_pu: np.ndarray
+    va_rad: np.ndarray
+    branch_p_mw: np.ndarray
+    branch_q_mvar: np.ndarray
+    gen_available: np.ndarray
+    """(B, n_gen) False for a failed unit."""
+
+
+@dataclass(frozen=True, eq=False)
+class Action:
+    """Every unit's active power and voltage setpoint (B, n_gen); ``commit``: thermal on/off (B, n_thermal)."""
+
+    p_mw: np.ndarray
+    vm_pu: np.ndarray
+    commit: np.ndarray | None = None
+    """None: every thermal unit stays as it is."""
+
+
+class Controller:
+    """Base class of controllers (see the module docstring). ``params`` are the scenario's."""
+
+    alias: ClassVar[str] = ""
+    can_batch: ClassVar[bool] = True
+
+    def __init__(self, net: Network, **params: Any) -> None:
+        if params:
+            raise TypeError(f"controller {self.alias or type(self).__name__!r} takes no "
+                            f"parameter {', '.join(sorted(params))}")
+        self.net = net
+        gens = net.gens
+        self.kind = np.array(gens.kind)
+        self.thermal = np.flatnonzero(self.kind == "thermal")
+
+    def reset(self, *, seeds: Sequence[int]) -> None:
+        """Start of a run: one seed per scenario (a stochastic controller draws from them only)."""
+        self.rngs = [np.random.default_rng(int(s)) for s in seeds]
+
+    def act(self, obs: Observation) -> Action:
+        raise NotImplementedError
+
+    def get_state(self) -> dict:
+        return {"rngs": [r.bit_generator.state for r in getattr(self, "rngs", [])]}
+
+    def set_state(self, state: Mapping) -> None:
+        for r, s in zip(self.rngs, state["rngs"], strict=True):
+            r.bit_generator.state = s
+
+
+# -- registry ------------------------------------------------------------------------------
+BUILTIN = {
+    "nominal": "controllers.nominal:NominalController",
+}
+"""Short aliases; the optimizing and learning controllers add theirs here as they land."""
+
+
+class ControllerNameError(TwinError, ValueError):
+    """An unknown controller name; the message lists the known ones and the nearest match."""
+
+
+def known_controllers() -> list[str]:
+    return sorted(BUILTIN)
+
+
+def resolve_controller(name: str) -> type[Controller]:
+    """The controller class for an alias or ``"module:Class"``."""
+    target = BUILTIN.get(name)
+    if target is None and ":" not in name:
+        near = difflib.get_close_matches(name, BUILTIN, n=1)
+        hint = f" (did you mean {near[0]!r}?)" if near else ""
+        raise ControllerNameError(f"unknown controller {name!r}{hint}; known: "
+                                  f"{', '.join(known_controllers())}, or 'module:Class'")
+    module, _, cls = (target or name).partition(":")
+    try:
+        obj = getattr(importlib.import_module(module), cls)
+    except (ImportError, AttributeError) as exc:
+        raise ControllerNameError(f"controller {name!r}: cannot import {module}:{cls} "
+                                  f"({exc})") from None
+    if not (isinstance(obj, type) and issubclass(obj, Controller)):
+        raise ControllerNameError(f"controller {name!r}: {module}:{cls} is not a "
+                                  "twin.control.Controller subclass")
+    return obj
+
+
+# -- the stage -----------------------------------------------------------------------------
+_G, _T = ("gen",), ("thermal",)
+
+
+class ControllerStage(Component):
+    """The controller inside the scheduler: observation in, bounded setpoints out."""
+
+    ports = (
+        Port("p_load_mw", "MW", "input", ("bus",)), Port("q_load_mvar", "MVAr", "input", ("bus",)),
+        Port("wind_p_avail_mw", "MW", "input", ("wind",)),
+        Port("solar_p_avail_mw", "MW", "input", ("pv",)),
+        Port("wind_p_quantiles_mw", "MW", "input", ("wind", "quantile")),
+        Port("solar_p_quantiles_mw", "MW", "input", ("pv", "quantile")),
+        Port("thermal_p_mw", "MW", "input", _T, "last hour"),
+        Port("thermal_on", "1", "input", _T), Port("thermal_p_lo_mw", "MW", "input", _T),
+        Port("thermal_p_hi_mw", "MW", "input", _T), Port("can_shut_down", "1", "input", _T),
+        Port("can_start_up", "1", "input", _T),
+        Port("gen_available", "1", "input", _G, "False: failed unit"),
+        Port("vm_pu", "p.u.", "input", ("bus",), "last hour"),
+        Port("va_rad", "rad", "input", ("bus",), "last hour"),
+        Port("branch_p_mw", "MW", "input", ("branch",), "last hour"),
+        Port("branch_q_mvar", "MVAr", "input", ("branch",), "last hour"),
+        Port("gen_p_mw", "MW", "output", _G, "active setpoints, inside the hour's bounds"),
+        Port("gen_vm_pu", "p.u.", "output", _G), Port("p_avail_mw", "MW", "output", _G),
+        Port("p_request_mw", "MW", "output", _T, "thermal setpoints"),
+        Port("commit_request", "1", "output", _T),
+        Port("n_clipped", "1", "output", (), "action entries the stage held inside bounds"),
+    )
+
+    def __init__(self, name: str, net: Network, controller: Controller) -> None:
+        super().__init__(name)
+        if not controller.can_batch:
+            self.can_batch = False
+        self.net = net
+        self.controller = controller
+        kind = np.array(net.gens.kind)
+        self.idx = {k: np.flatnonzero(kind == k) for k in ("thermal", "wind", "pv")}
+        self.last_observation: Observation | None = None
+
+    def _setup(self) -> None:
+        seeds = [int(r.integers(2 ** 63)) for r in self.rngs]
+        self.controller.reset(seeds=seeds)
+        b, g, t = self.n_scenarios, self.net.n_gen, self.idx["thermal"].size
+        self._out = {"gen_p_mw": np.zeros((b, g)), "gen_vm_pu": np.ones((b, g)),
+                     "p_avail_mw": np.zeros((b, g)), "p_request_mw": np.zeros((b, t)),
+                     "commit_request": np.ones((b, t), dtype=bool),
+                     "n_clipped": np.zeros(b, dtype=np.int64)}
+
+    def observe(self, t_h: float) -> Observation:
+        """The observation of the hour starting at ``t_h`` from the current inputs."""
+        inp, net, idx = self._in, self.net, self.idx
+        b, g = self.n_scenarios, net.n_gen
+        avail_gen = np.broadcast_to(np.asarray(inp["gen_available"], bool), (b, g))
+        p_avail = np.zeros((b, g))
+        lo, hi = np.zeros((b, g)), np.zeros((b, g))
+        q_w, q_s = inp["wind_p_quantiles_mw"], inp["solar_p_quantiles_mw"]
+        n_q = q_w.shape[-1] if idx["wind"].size else q_s.shape[-1]
+        quant = np.zeros((b, g, n_q))
+        th = idx["thermal"]
+        if th.size:
+            up = avail_gen[:, th]
+            p_avail[:, th] = np.where(up, net.gens.p_max_mw[th], 0.0)
+            lo[:, th] = inp["thermal_p_lo_mw"]
+            hi[:, th] = inp["thermal_p_hi_mw"]
+            quant[:, th] = p_avail[:, th, None]
+        for kind, key in (("wind", "wind"), ("pv", "solar")):
+            k = idx[kind]
+            if k.size:
+                p_avail[:, k] = inp[f"{key}_p_avail_mw"]
+                hi[:, k] = p_avail[:, k]
+                quant[:, k] = inp[f"{key}_p_quantiles_mw"]
+        return Observation(
+            t_h=t_h, hour_of_year=self.hour_of_year(t_h), p_load_mw=inp["p_load_mw"],
+            q_load_mvar=inp["q_load_mvar"], p_avail_mw=p_avail, p_lo_mw=lo, p_hi_mw=hi,
+            p_quantiles_mw=quant, thermal_on=inp["thermal_on"],
+            thermal_p_mw=inp["thermal_p_mw"], can_shut_down=inp["can_shut_down"],
+            can_start_up=inp["can_start_up"], vm_pu=inp["vm_pu"], va_rad=inp["va_rad"],
+            branch_p_mw=inp["branch_p_mw"], branch_q_mvar=inp["branch_q_mvar"],
+            gen_available=avail_gen)
+
+    def _step(self, t_h: float, dt_h: float) -> None:
+        obs = self.observe(t_h)
+        self.last_observation = obs
+        act = self.controller.act(obs)
+        b, g = obs.p_avail_mw.shape
+        p = np.asarray(act.p_mw, dtype=float)
+        v = np.asarray(act.vm_pu, dtype=float)
+        if p.shape != (b, g) or v.shape != (b, g):
+            raise ValueError(f"controller {type(self.controller).__name__} returned p {p.shape}"
+                             f" and v {v.shape}; expected ({b}, {g}) each")
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
+            raise ValueError(f"controller {type(self.controller).__name__} returned a "
+                             "non-finite setpoint")
+        gens = self.net.gens
+        p_c = np.minimum(np.maximum(p, obs.p_lo_mw), obs.p_hi_mw)
+        v_c = np.minimum(np.maximum(v, gens.vm_min_pu), gens.vm_max_pu)
+        tol = 1e-9
+        clipped = ((np.abs(p_c - p) > tol * (1 + np.abs(p))).sum(axis=1)
+                   + (np.abs(v_c - v) > tol).sum(axis=1))
+        th = self.idx["thermal"]
+        commit = (np.asarray(obs.thermal_on, bool) if act.commit is None
+                  else np.asarray(act.commit, bool))
+        # a thermal request is a setpoint for the unit: shutting down is asked by commit=False
+        request = np.where(commit, np.asarray(p, float)[:, th], 0.0) if th.size else p[:, th]
+        self._out = {"gen_p_mw": p_c, "gen_vm_pu": v_c, "p_avail_mw": obs.p_avail_mw,
+                     "p_request_mw": np.clip(request, 0.0, gens.p_max_mw[th]),
+                     "commit_request": np.broadcast_to(commit, (b, th.size)).copy(),
+                     "n_clipped": clipped.astype(np.int64)}
+
+    def _get_state(self) -> dict:
+        return {"controller": self.controller.get_state()}
+
+    def _set_state(self, state: Mapping) -> None:
+        self.controller.set_state(state["controller"])

@@ -1,0 +1,291 @@
+"""``python -m twin.run SCENARIO``: step a scenario hour by hour and write what happened.
+
+Writes into the results folder (``--out``, default ``results/<scenario name>``):
+
+- ``metrics``, ``buses``, ``generators``, ``renewables`` (and ``branches``)
+  hourly tables as Parquet (or CSV), one row per hour and scenario;
+- ``summary.json``: the scenario, seeds, package versions, the run's shares
+  of hours with violations, energy totals, SCORE / alpha_vol / alpha_RER of
+  the run and of the paper's evaluation protocol, and the wall times;
+- PNG plots (voltage heat map, daily renewables, generation mix, reward);
+- ``events.csv``: the faults that happened, and when.
+
+Every file is written to a temporary name and moved into place. A
+checkpoint is saved every ``outputs.checkpoint_every_h`` hours; ``--resume``
+continues an interrupted run from it, and the result equals an
+uninterrupted run. Exit status: 0 done, 1 the run failed (what was computed
+is kept), 2 the scenario is invalid (nothing is written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+from twin import metrics as twin_metrics
+from twin.build import Twin, build, episode_plan
+from twin.checkpoint import load_state, save_state
+from twin.components.base import ComponentError
+from twin.errors import TwinError
+from twin.recorder import Recorder
+from twin.scenario import Scenario, ScenarioError, load_scenario
+
+PACKAGES = ("twin", "numpy", "scipy", "numba", "simpy", "pandas", "pyyaml", "pyarrow",
+            "matplotlib")
+
+
+class RunError(TwinError, RuntimeError):
+    """A run stopped; what was computed up to then has been written."""
+
+
+def run_scenario(scenario: Scenario, out_dir: str | Path, *, resume: bool = False,
+                 progress: bool = True, evaluate: bool = True, plots: bool | None = None,
+                 log=print) -> dict:
+    """Run ``scenario`` and write its results folder; returns the summary."""
+    out = Path(out_dir)
+    twin = build(scenario)
+    ckpt_dir = out / "checkpoint"
+    twin.setup()
+    rec = Recorder(twin, scenario.outputs.tables if scenario.scenarios == 1
+                   else [t for t in scenario.outputs.tables if t == "metrics"] or ["metrics"],
+                   scenario.hours)
+    if resume:
+        _restore(twin, rec, scenario, ckpt_dir)
+        log(f"resuming {scenario.name or scenario.source} at hour {rec.filled} of "
+            f"{scenario.hours}")
+    out.mkdir(parents=True, exist_ok=True)
+    every = scenario.outputs.checkpoint_every_h or scenario.hours
+    bar = _progress(progress, scenario, rec.filled)
+    observers = [rec] + ([lambda t, o: bar.update(1)] if bar is not None else [])
+    t_start = time.perf_counter()
+    try:
+        while rec.filled < scenario.hours:
+            chunk = min(every - rec.filled % every, scenario.hours - rec.filled)
+            twin.run(chunk, observers)
+            if rec.filled < scenario.hours and scenario.outputs.checkpoint_every_h:
+                _checkpoint(twin, rec, scenario, ckpt_dir)
+    except ComponentError as exc:
+        _write_tables(rec, out, scenario)
+        raise RunError(f"{exc}; the {rec.filled} hours before it are in {out}, and "
+                       f"--resume continues from the last checkpoint") from exc
+    finally:
+        if bar is not None:
+            bar.close()
+    wall = time.perf_counter() - t_start
+    tables = _write_tables(rec, out, scenario)
+    summary = _summary(twin, rec, scenario, wall)
+    if evaluate:
+        summary["evaluation"] = evaluate_protocol(scenario, progress=progress)
+    _write_json(out / "summary.json", summary)
+    _write_events(out / "events.csv", twin)
+    if (scenario.outputs.plots if plots is None else plots):
+        from twin import plots as twin_plots
+        twin_plots.write_all(tables, out, title=scenario.name or Path(scenario.source).stem)
+    if ckpt_dir.exists():
+        import shutil
+        shutil.rmtree(ckpt_dir)
+    return summary
+
+
+def evaluate_protocol(scenario: Scenario, *, controller: str | None = None,
+                      progress: bool = False) -> dict:
+    """SCORE, alpha_vol and alpha_RER under the paper's protocol (Sec. IV-A-2).
+
+    N_eval episodes of T_end hours from random start hours (``evaluation`` of
+    the scenario), stepped together as one batch; every controller gets the
+    same episodes.
+    """
+    ev = scenario.evaluation
+    starts, seeds = episode_plan(scenario)
+    twin = build(scenario, seeds=seeds, start_hours=starts, controller=controller)
+    twin.setup()
+    rec = Recorder(twin, ["metrics"], ev.episode_hours)
+    t0 = time.perf_counter()
+    twin.run(ev.episode_hours, [rec])
+    wall = time.perf_counter() - t0
+    m = twin.components["metrics"]
+    a = {k: rec.arrays[("metrics", k)] for k in ("reward", "j_vol", "j_rer", "power_balance")}
+    res = twin_metrics.evaluation_summary(a["reward"], a["j_vol"], a["j_rer"], m.n_load,
+                                          m.n_renewable)
+    res.pop("episode_scores")
+    res.update(seed=ev.seed, controller=controller or scenario.controller.name,
+               non_converged_hours=int(a["power_balance"].sum()),
+               wall_s=wall, controller_s_per_step=twin.scheduler.times.per_component[
+                   "controller"] / ev.episode_hours)
+    return res
+
+
+# -- pieces ----------------------------------------------------------------------------------
+def _progress(enabled: bool, scenario: Scenario, done: int):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+    return tqdm(total=scenario.hours, initial=done, unit="h", mininterval=0.5,
+                desc=scenario.name or "run", file=sys.stderr, dynamic_ncols=True)
+
+
+def _meta(scenario: Scenario) -> dict:
+    d = scenario.to_dict()
+    d.pop("source", None)
+    d.pop("outputs", None)
+    return d
+
+
+def _checkpoint(twin: Twin, rec: Recorder, scenario: Scenario, directory: Path) -> None:
+    save_state(directory, {"meta": json.dumps(_meta(scenario), sort_keys=True, default=str),
+                           "scheduler": twin.scheduler.get_state(),
+                           "recorder": rec.get_state()})
+
+
+def _restore(twin: Twin, rec: Recorder, scenario: Scenario, directory: Path) -> None:
+    try:
+        state = load_state(directory)
+    except FileNotFoundError:
+        raise RunError(f"--resume: no checkpoint in {directory}; run without --resume") from None
+    if state["meta"] != json.dumps(_meta(scenario), sort_keys=True, default=str):
+        raise RunError(f"--resume: the checkpoint in {directory} belongs to a different "
+                       "scenario (or other options); run without --resume to start over")
+    twin.scheduler.set_state(state["scheduler"])
+    rec.set_state(state["recorder"])
+
+
+def _replace_file(path: Path, write) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def _write_tables(rec: Recorder, out: Path, scenario: Scenario) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    tables = {}
+    for name in rec.tables:
+        df = rec.table(name)
+        tables[name] = df
+        if scenario.outputs.format == "parquet":
+            _replace_file(out / f"{name}.parquet", lambda p, df=df: df.to_parquet(p, index=False))
+        else:
+            _replace_file(out / f"{name}.csv", lambda p, df=df: df.to_csv(p, index=False))
+    return tables
+
+
+def _write_json(path: Path, data: dict) -> None:
+    def default(x):
+        if isinstance(x, np.generic):
+            return x.item()
+        if isinstance(x, np.ndarray):
+            return x.tolist()
+        return str(x)
+    _replace_file(path, lambda p: p.write_text(json.dumps(data, indent=2, default=default) + "\n",
+                                               encoding="utf-8"))
+
+
+def _write_events(path: Path, twin: Twin) -> None:
+    rows = ["t_h,event"] + [f"{t:g},{label}" for t, label in twin.scheduler.event_log if label]
+    _replace_file(path, lambda p: p.write_text("\n".join(rows) + "\n", encoding="utf-8"))
+
+
+def _versions() -> dict:
+    out = {"python": sys.version.split()[0]}
+    for pkg in PACKAGES:
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def _summary(twin: Twin, rec: Recorder, scenario: Scenario, wall: float) -> dict:
+    a = {k[1]: v[:rec.filled] for k, v in rec.arrays.items() if k[0] == "metrics"}
+    m = twin.components["metrics"]
+    hours = rec.filled
+    ev = twin_metrics.evaluation_summary(a["reward"], a["j_vol"], a["j_rer"], m.n_load,
+                                         m.n_renewable)
+    share = {k: float(np.mean(a[k])) for k in ("load_voltage", "gen_q", "branch_rating",
+                                               "power_balance")}
+    share["any_violation"] = float(np.mean(a["n_violated"] > 0))
+    share["reverse_flow"] = float(np.mean(a["p_slack_mw"] < 0))
+    share["renewables_exceed_load"] = float(np.mean(a["p_renewable_avail_mw"] > a["p_load_mw"]))
+    share["curtailment"] = float(np.mean(a["p_curtailed_mw"] > 1e-9))
+    energy = {f"{k[2:] if k.startswith('p_') else k}_mwh": float(a[k].sum() / twin.n_scenarios)
+              for k in ("p_load_mw", "p_renewable_avail_mw", "p_renewable_mw", "p_curtailed_mw",
+                        "p_thermal_mw", "p_loss_mw")}
+    energy["grid_import_mwh"] = float(np.maximum(a["p_slack_mw"], 0).sum() / twin.n_scenarios)
+    energy["grid_export_mwh"] = float(np.maximum(-a["p_slack_mw"], 0).sum() / twin.n_scenarios)
+    times = twin.scheduler.times
+    return {
+        "scenario": scenario.to_dict(), "seeds": list(twin.seeds),
+        "start_hours": list(twin.start_hours), "hours": hours, "versions": _versions(),
+        "run": {"score": ev["score"], "score_per_hour": ev["score"] / max(hours, 1),
+                "alpha_vol_percent": ev["alpha_vol_percent"],
+                "alpha_rer_percent": ev["alpha_rer_percent"],
+                "vol_rms_percent": ev["vol_rms_percent"],
+                "n_load": m.n_load, "n_renewable": m.n_renewable},
+        "share_of_hours": share, "energy_per_scenario": energy,
+        "max_balance_error_mw": None,
+        "times_s": {"wall": wall, "scheduler_total": times.total,
+                    **{f"component_{k}": v for k, v in times.per_component.items()},
+                    "recording": times.observers, "scheduler_overhead": times.scheduler},
+        "events": [[t, label] for t, label in twin.scheduler.event_log if label],
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m twin.run", description=__doc__.split("\n")[0])
+    ap.add_argument("scenario", help="scenario YAML file")
+    ap.add_argument("--out", help="results folder (default results/<scenario name>)")
+    ap.add_argument("--hours", type=int, help="hours to simulate (overrides the scenario)")
+    ap.add_argument("--controller", help="controller alias or module:Class (overrides)")
+    ap.add_argument("--seed", type=int, help="seed of scenario 0 (overrides)")
+    ap.add_argument("--scenarios", type=int, help="B, scenarios stepped together (overrides)")
+    ap.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    ap.add_argument("--no-eval", action="store_true",
+                    help="skip the paper's evaluation protocol in the summary")
+    ap.add_argument("--no-plots", action="store_true", help="write no PNG plots")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = ap.parse_args(argv)
+    overrides = {"hours": args.hours, "seed": args.seed, "scenarios": args.scenarios}
+    if args.controller:
+        overrides["controller"] = {"name": args.controller}
+    try:
+        scenario = load_scenario(args.scenario, **overrides)
+        if args.controller:
+            pass
+        out = Path(args.out) if args.out else Path("results") / (scenario.name
+                                                                  or Path(args.scenario).stem)
+        build(scenario)  # every configuration problem, before anything is written
+    except ScenarioError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        summary = run_scenario(scenario, out, resume=args.resume, progress=not args.quiet,
+                               evaluate=not args.no_eval,
+                               plots=False if args.no_plots else None,
+                               log=lambda s: print(s, file=sys.stderr))
+    except RunError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    run = summary["run"]
+    share = summary["share_of_hours"]
+    print(f"{scenario.name or args.scenario}: {summary['hours']} h x "
+          f"{len(summary['seeds'])} scenario(s) in {summary['times_s']['wall']:.1f} s -> {out}")
+    print(f"  run        SCORE/h {run['score_per_hour']:.2f}  alpha_vol "
+          f"{run['alpha_vol_percent']:.3f} %  alpha_RER {run['alpha_rer_percent']:.1f} %")
+    print("  hours with violations: " + ", ".join(
+        f"{k} {100 * v:.1f} %" for k, v in share.items()))
+    if "evaluation" in summary:
+        e = summary["evaluation"]
+        print(f"  evaluation {e['n_episodes']} x {e['episode_hours']} h: SCORE {e['score']:.1f}"
+              f"  alpha_vol {e['alpha_vol_percent']:.3f} %  alpha_RER "
+              f"{e['alpha_rer_percent']:.1f} %")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,262 @@
+"""The co-simulation master: a SimPy environment that steps components hour by hour.
+
+The scheduler knows time, ordering and the component protocol
+(:mod:`twin.components.base`), and no physics. Components are SimPy
+processes; each hour they step in dependency order, the order of the
+connections between their ports:
+
+    weather and load -> controller -> thermal units -> power flow -> metrics
+
+then the observers (recorders) see the hour's outputs. A connection either
+reads the value its source produced in the same hour (``delayed=False``: the
+source must step first) or the value of the previous hour (``delayed=True``:
+feedback, e.g. the controller observing last hour's voltages); the order is
+the topological order of the undelayed connections, ties kept in the order
+the components were given.
+
+Within one SimPy time, events run in the order they were scheduled; each
+process schedules its next step right after stepping, so the order of the
+first hour is kept for the whole run. Scheduled input changes (a generator
+failure and its repair) are SimPy processes too and act at the start of their
+hour, before any component steps.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import simpy
+
+from twin.components.base import Component
+
+
+@dataclass(frozen=True)
+class Connection:
+    """Output ``src.src_port`` feeds input ``dst.dst_port`` (same hour, or the previous if ``delayed``)."""
+
+    src: str
+    src_port: str
+    dst: str
+    dst_port: str
+    delayed: bool = False
+
+
+@dataclass(frozen=True)
+class InputEvent:
+    """At ``t_h``, set ``component.port[:, index] = value`` (an external input, e.g. a failure).
+
+    The value stays until another event changes it; ``label`` is what the
+    results say happened.
+    """
+
+    t_h: float
+    component: str
+    port: str
+    index: int
+    value: Any
+    label: str | None = ""
+    """What the results' event log says; "" a generated description, None nothing."""
+
+
+@dataclass
+class StepTimes:
+    """Wall time spent per component (seconds, summed over the run) and in the scheduler itself."""
+
+    per_component: dict[str, float] = field(default_factory=lambda: defaultdict(float))
+    observers: float = 0.0
+    total: float = 0.0
+
+    @property
+    def scheduler(self) -> float:
+        """Time not spent inside components or observers: SimPy, input routing."""
+        return self.total - sum(self.per_component.values()) - self.observers
+
+
+class SchedulerError(ValueError):
+    """The wiring of a scenario is wrong: unknown component or port, a cycle, an input fed twice."""
+
+
+class Scheduler:
+    """Steps ``components`` over time with SimPy; see the module docstring.
+
+    ``external`` gives the initial value of inputs no connection feeds (e.g.
+    availability masks), by component and port; :class:`InputEvent` s change
+    them during the run.
+    """
+
+    def __init__(self, components: Sequence[Component], connections: Sequence[Connection], *,
+                 dt_h: float = 1.0, events: Sequence[InputEvent] = (),
+                 external: dict[str, dict[str, np.ndarray]] | None = None) -> None:
+        self.components = {c.name: c for c in components}
+        if len(self.components) != len(components):
+            raise SchedulerError("component names must be unique")
+        self.connections = tuple(connections)
+        self.dt_h = float(dt_h)
+        self.events = tuple(sorted(events, key=lambda e: e.t_h))
+        self.external = {name: {k: np.array(v) for k, v in ports.items()}
+                         for name, ports in (external or {}).items()}
+        self._check()
+        self.order = self._order([c.name for c in components])
+        self._feeds: dict[str, list[Connection]] = defaultdict(list)
+        for con in self.connections:
+            self._feeds[con.dst].append(con)
+        self.now_h = 0.0
+        self.times = StepTimes()
+        self.event_log: list[tuple[float, str]] = []
+        self.trace: list[tuple[float, str]] | None = None  # set to [] to record the step order
+        self._hour_start = -1.0
+        self._previous: dict[str, dict] = {}
+        self._outputs: dict[str, dict] = {}
+        self._ext: dict[str, dict[str, np.ndarray]] = {}
+
+    # -- building -------------------------------------------------------------------------
+    def _check(self) -> None:
+        problems = []
+        fed: dict[tuple[str, str], Connection] = {}
+        for con in self.connections:
+            for comp, port, kind in ((con.src, con.src_port, "output"),
+                                     (con.dst, con.dst_port, "input")):
+                if comp not in self.components:
+                    problems.append(f"connection {con.src}.{con.src_port} -> {con.dst}."
+                                    f"{con.dst_port}: no component {comp!r}")
+                    continue
+                names = getattr(self.components[comp], f"{kind}_names")
+                if port not in names:
+                    problems.append(f"connection {con.src}.{con.src_port} -> {con.dst}."
+                                    f"{con.dst_port}: {comp!r} has no {kind} {port!r} "
+                                    f"({kind}s: {', '.join(sorted(names)) or 'none'})")
+            key = (con.dst, con.dst_port)
+            if key in fed:
+                problems.append(f"input {con.dst}.{con.dst_port} is fed twice")
+            fed[key] = con
+        for ev in self.events:
+            comp = self.components.get(ev.component)
+            if comp is None or ev.port not in comp.input_names:
+                problems.append(f"event at t = {ev.t_h:g} h: no input {ev.component}.{ev.port}")
+            elif (ev.component, ev.port) in fed:
+                problems.append(f"event at t = {ev.t_h:g} h: input {ev.component}.{ev.port} "
+                                "is fed by a connection")
+        if problems:
+            raise SchedulerError("; ".join(problems))
+
+    def _order(self, given: list[str]) -> list[str]:
+        after: dict[str, set[str]] = {n: set() for n in given}
+        for con in self.connections:
+            if not con.delayed:
+                after[con.dst].add(con.src)
+        order: list[str] = []
+        while len(order) < len(given):
+            ready = [n for n in given if n not in order and after[n] <= set(order)]
+            if not ready:
+                stuck = [n for n in given if n not in order]
+                raise SchedulerError("same-hour connections form a cycle among "
+                                     f"{', '.join(stuck)}; mark a feedback connection delayed")
+            order.append(ready[0])
+        return order
+
+    # -- running --------------------------------------------------------------------------
+    def setup(self, start_h: Sequence[int], seeds: Sequence[int]) -> None:
+        """Set every component up for the scenarios (start hours, seeds); time restarts at 0."""
+        for name in self.order:
+            self.components[name].setup(start_h, seeds)
+        n = len(seeds)
+        self._ext = {name: {k: np.array(np.broadcast_to(v, (n,) + v.shape[-1:]))
+                            for k, v in ports.items()}
+                     for name, ports in self.external.items()}
+        self._outputs = {name: dict(self.components[name].outputs()) for name in self.order}
+        self.now_h = 0.0
+        self.times = StepTimes()
+        self.event_log = []
+
+    def run(self, hours: float, observers: Sequence[Callable[[float, dict], None]] = ()) -> None:
+        """Advance ``hours`` from the current time; ``observers(t_h, outputs)`` see each hour.
+
+        ``outputs`` maps component name to its output dict after that hour's step.
+        A component error stops the run at that hour (earlier hours are observed).
+        """
+        env = simpy.Environment(initial_time=self.now_h)
+        t0 = time.perf_counter()
+        for ev in self.events:
+            if ev.t_h >= self.now_h:
+                env.process(self._event_process(env, ev))
+        for name in self.order:
+            env.process(self._component_process(env, self.components[name]))
+        env.process(self._observer_process(env, observers))
+        end = self.now_h + hours
+        try:
+            env.run(until=end)
+        finally:
+            self.times.total += time.perf_counter() - t0
+        self.now_h = end
+
+    def _inputs(self, name: str, previous: dict[str, dict]) -> dict:
+        values = dict(self._ext.get(name, {}))
+        for con in self._feeds.get(name, ()):
+            source = previous if con.delayed else self._outputs
+            values[con.dst_port] = source[con.src][con.src_port]
+        return values
+
+    def _component_process(self, env: simpy.Environment, comp: Component):
+        name = comp.name
+        spent = self.times.per_component
+        while True:
+            t_h = env.now
+            if self._hour_start != t_h:
+                # first component of the hour: freeze last hour's outputs for delayed feeds
+                self._previous = {n: dict(o) for n, o in self._outputs.items()}
+                self._hour_start = t_h
+            t = time.perf_counter()
+            comp.set_inputs(self._inputs(name, self._previous))
+            comp.do_step(t_h, self.dt_h)
+            self._outputs[name] = dict(comp.outputs())
+            spent[name] += time.perf_counter() - t
+            if self.trace is not None:
+                self.trace.append((t_h, name))
+            yield env.timeout(self.dt_h)
+
+    def _observer_process(self, env: simpy.Environment, observers):
+        while True:
+            t = time.perf_counter()
+            for obs in observers:
+                obs(env.now, self._outputs)
+            self.times.observers += time.perf_counter() - t
+            yield env.timeout(self.dt_h)
+
+    def _event_process(self, env: simpy.Environment, ev: InputEvent):
+        if ev.t_h > env.now:
+            yield env.timeout(ev.t_h - env.now)
+        arr = self._ext.setdefault(ev.component, {}).get(ev.port)
+        if arr is None:
+            raise SchedulerError(f"event at t = {ev.t_h:g} h: input {ev.component}.{ev.port} "
+                                 "has no initial value")
+        arr = arr.copy()  # never change an array a component may still hold
+        arr[:, ev.index] = ev.value
+        self._ext[ev.component][ev.port] = arr
+        if ev.label is not None:
+            self.event_log.append((ev.t_h, ev.label or f"{ev.component}.{ev.port}[{ev.index}]"
+                                                       f" = {ev.value}"))
+
+    # -- state ----------------------------------------------------------------------------
+    def get_state(self) -> dict:
+        """The scheduler's and every component's state, to continue later exactly."""
+        return {"now_h": self.now_h,
+                "external": {n: {k: v.copy() for k, v in p.items()} for n, p in self._ext.items()},
+                "outputs": {n: {k: np.array(v) for k, v in o.items()}
+                            for n, o in self._outputs.items()},
+                "event_log": list(self.event_log),
+                "components": {n: self.components[n].get_state() for n in self.order}}
+
+    def set_state(self, state: dict) -> None:
+        """Restore :meth:`get_state` (after :meth:`setup` with the same scenarios)."""
+        self.now_h = float(state["now_h"])
+        self._ext = {n: {k: np.array(v) for k, v in p.items()}
+                     for n, p in state["external"].items()}
+        self._outputs = {n: dict(o) for n, o in state["outputs"].items()}
+        self.event_log = [tuple(e) for e in state["event_log"]]
+        for n in self.order:
+            self.components[n].set_state(state["components"][n])
+        self._hour_start = -1.0
