@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from twin.arrays import row_sum
 from twin.control import Action, Controller, Observation
 
 
@@ -45,7 +46,7 @@ class NominalController(Controller):
         th = self.thermal
         if not th.size:
             return Action(p_mw=p, vm_pu=vm)
-        residual = obs.p_load_mw.sum(axis=1) - obs.p_avail_mw[:, self.renewable].sum(axis=1)
+        residual = row_sum(obs.p_load_mw) - row_sum(obs.p_avail_mw[:, self.renewable])
         up = obs.gen_available[:, th]
         # commitment: the largest available units until their ratings cover the residual
         cap = np.where(up, self.p_max_th, 0.0)[:, self.rank]
@@ -57,7 +58,7 @@ class NominalController(Controller):
         # dispatch: the residual shared in proportion to the ratings of the committed units
         on = np.asarray(obs.thermal_on, bool) & commit
         share = np.where(on, self.p_max_th, 0.0)
-        total = share.sum(axis=1)
+        total = row_sum(share)
         with np.errstate(invalid="ignore", divide="ignore"):
             target = np.where(total[:, None] > 0,
                               share / total[:, None] * np.maximum(residual, 0.0)[:, None], 0.0)

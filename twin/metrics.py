@@ -59,6 +59,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from twin.arrays import row_sum as _sum
+
 __all__ = ["thermal_cost", "mismatch_costs", "hourly_metrics",
            "evaluation_summary", "reward_bounds"]
 
@@ -106,11 +108,6 @@ def mismatch_costs(p_sched_mw: np.ndarray, p_quantiles_mw: np.ndarray,
     reserve = c_reserve * np.mean(np.maximum(gap, 0.0), axis=-1)
     penalty = c_penalty * np.mean(np.maximum(-gap, 0.0), axis=-1)
     return reserve, penalty
-
-
-def _sum(x: np.ndarray) -> np.ndarray:
-    """Sum along the last axis of a C-contiguous copy: the same bits for a row alone or in a batch."""
-    return np.ascontiguousarray(x).sum(axis=-1)
 
 
 def hourly_metrics(*, vm_load_pu: np.ndarray, p_act_ren_mw: np.ndarray,

@@ -31,7 +31,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import simpy
 
-from twin.components.base import Component
+from twin.components.base import Component, ComponentError
 
 
 @dataclass(frozen=True)
@@ -109,6 +109,7 @@ class Scheduler:
         self.event_log: list[tuple[float, str]] = []
         self.trace: list[tuple[float, str]] | None = None  # set to [] to record the step order
         self._hour_start = -1.0
+        self._failure: ComponentError | None = None
         self._previous: dict[str, dict] = {}
         self._outputs: dict[str, dict] = {}
         self._ext: dict[str, dict[str, np.ndarray]] = {}
@@ -187,10 +188,14 @@ class Scheduler:
             env.process(self._component_process(env, self.components[name]))
         env.process(self._observer_process(env, observers))
         end = self.now_h + hours
+        self._failure = None
         try:
             env.run(until=end)
         finally:
             self.times.total += time.perf_counter() - t0
+        if self._failure is not None:
+            failure, self._failure = self._failure, None
+            raise failure
         self.now_h = end
 
     def _inputs(self, name: str, previous: dict[str, dict]) -> dict:
@@ -203,15 +208,20 @@ class Scheduler:
     def _component_process(self, env: simpy.Environment, comp: Component):
         name = comp.name
         spent = self.times.per_component
-        while True:
+        while self._failure is None:
             t_h = env.now
             if self._hour_start != t_h:
                 # first component of the hour: freeze last hour's outputs for delayed feeds
                 self._previous = {n: dict(o) for n, o in self._outputs.items()}
                 self._hour_start = t_h
             t = time.perf_counter()
-            comp.set_inputs(self._inputs(name, self._previous))
-            comp.do_step(t_h, self.dt_h)
+            try:
+                comp.set_inputs(self._inputs(name, self._previous))
+                comp.do_step(t_h, self.dt_h)
+            except ComponentError as exc:
+                # stop this hour here: nothing downstream may step on stale inputs
+                self._failure = exc
+                return
             self._outputs[name] = dict(comp.outputs())
             spent[name] += time.perf_counter() - t
             if self.trace is not None:
@@ -219,7 +229,7 @@ class Scheduler:
             yield env.timeout(self.dt_h)
 
     def _observer_process(self, env: simpy.Environment, observers):
-        while True:
+        while self._failure is None:
             t = time.perf_counter()
             for obs in observers:
                 obs(env.now, self._outputs)

@@ -47,9 +47,14 @@ class ComponentError(TwinError, RuntimeError):
     """A component failed while stepping; names the component and the simulation time."""
 
     def __init__(self, component: str, t_h: float, message: str) -> None:
+        # args are the constructor's: SimPy re-raises a process's error as type(e)(*e.args)
+        super().__init__(component, t_h, message)
         self.component = component
         self.t_h = t_h
-        super().__init__(f"component {component!r} failed at t = {t_h:g} h: {message}")
+        self.message = message
+
+    def __str__(self) -> str:
+        return f"component {self.component!r} failed at t = {self.t_h:g} h: {self.message}"
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ from functools import cached_property
 
 import numpy as np
 
+from twin.arrays import row_sum
 from twin.grid import _radial
 from twin.grid.network import Network
 
@@ -233,24 +234,24 @@ class PowerFlowResult:
     def p_loss_mw(self):
         """Active losses of all branches, MW (Eq. active_power_loss)."""
         sf, st = self._s_branch
-        return self._out((sf + st).real.sum(axis=1))
+        return self._out(row_sum((sf + st).real))
 
     @property
     def q_loss_mvar(self):
         """Reactive losses of all branches, MVAr (Eq. reactive_power_loss, charging included)."""
         sf, st = self._s_branch
-        return self._out((sf + st).imag.sum(axis=1))
+        return self._out(row_sum((sf + st).imag))
 
     @property
     def p_shunt_mw(self):
         vm2 = np.abs(self._v) ** 2
-        return self._out(vm2 @ self.net.gs_mw)
+        return self._out(row_sum(vm2 * self.net.gs_mw))
 
     @property
     def balance_error_mw(self):
         """slack + generation - load - losses - shunt consumption (Eq. cons_active_power_balance)."""
-        res = (np.atleast_1d(self.slack_p_mw) + self._gen_p.sum(axis=1)
-               - self._p_load.sum(axis=1) - np.atleast_1d(self.p_loss_mw)
+        res = (np.atleast_1d(self.slack_p_mw) + row_sum(self._gen_p)
+               - row_sum(self._p_load) - np.atleast_1d(self.p_loss_mw)
                - np.atleast_1d(self.p_shunt_mw))
         return self._out(res) if self.batched else res[0]
 

@@ -1,0 +1,240 @@
+"""The co-simulation core end to end: ordering, reproducibility, batching, balances, faults, rules."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from twin.build import build, episode_plan
+from twin.components.base import ComponentError
+from twin.components.thermal import check_schedule
+from twin.control import ControllerNameError, resolve_controller
+from twin.recorder import Recorder
+from twin.scenario import load_scenario, parse_scenario
+
+SCENARIOS = Path(__file__).parents[1] / "scenarios"
+TABLES = ("metrics", "buses", "generators", "renewables", "branches")
+
+
+def run(scenario, *, hours=None, seeds=None, tables=TABLES, observers=()):
+    tw = build(scenario, seeds=seeds)
+    tw.setup()
+    hours = hours or scenario.hours
+    rec = Recorder(tw, tables, hours)
+    tw.run(hours, [rec, *observers])
+    return tw, rec
+
+
+@pytest.fixture(scope="module")
+def short33():
+    return load_scenario(SCENARIOS / "short_33.yaml")
+
+
+def test_step_order_within_each_hour(short33):
+    tw = build(short33)
+    tw.setup()
+    tw.scheduler.trace = []
+    tw.run(3)
+    order = ["load", "wind", "solar", "controller", "thermal", "grid", "metrics"]
+    assert tw.scheduler.trace == [(float(t), n) for t in range(3) for n in order]
+
+
+def test_controller_sees_last_hours_grid_state(short33):
+    """Feedback is delayed one hour: the observation at t holds the voltages solved at t - 1."""
+    tw = build(short33)
+    tw.setup()
+    seen, solved = [], []
+
+    def probe(t, out):
+        seen.append(tw.components["controller"].last_observation.vm_pu.copy())
+        solved.append(out["grid"]["vm_pu"].copy())
+    tw.run(4, [probe])
+    assert np.all(seen[0] == 1.0)                       # flat before the first hour
+    for t in range(1, 4):
+        assert np.array_equal(seen[t], solved[t - 1])
+        assert not np.array_equal(seen[t], solved[t])
+
+
+def test_same_seed_same_year_other_seed_other_weather(short33):
+    sc = short33.replace(hours=120)
+    _, a = run(sc)
+    _, b = run(sc)
+    for key, arr in a.arrays.items():
+        assert np.array_equal(arr, b.arrays[key]), key
+    _, c = run(sc.replace(seed=sc.seed + 1))
+    wind_a = a.arrays[("renewables", "p_avail_mw")]
+    assert not np.array_equal(wind_a, c.arrays[("renewables", "p_avail_mw")])
+    # the load is the deterministic RTS-79 shape: the same under every seed
+    assert np.array_equal(a.arrays[("metrics", "p_load_mw")], c.arrays[("metrics", "p_load_mw")])
+
+
+def test_batched_run_equals_separate_runs_bit_for_bit(short33):
+    sc = short33.replace(hours=72)
+    seeds = [11, 12, 13]
+    _, batch = run(sc, seeds=seeds)
+    for b, s in enumerate(seeds):
+        _, single = run(sc, seeds=[s])
+        for key, arr in batch.arrays.items():
+            assert np.array_equal(arr[:, b], single.arrays[key][:, 0]), (key, s)
+
+
+def test_energy_balance_every_hour(short33):
+    """slack import + generation = load + losses, hour by hour (no shunts in case33bw)."""
+    balance = []
+    tw, rec = run(short33.replace(hours=96), observers=[
+        lambda t, o: balance.append(o["grid"]["balance_error_mw"].copy())])
+    m = rec.table("metrics")
+    assert m["converged"].all()
+    gap = m.p_slack_mw + m.p_thermal_mw + m.p_renewable_mw - m.p_load_mw - m.p_loss_mw
+    assert np.abs(gap).max() < 1e-6
+    assert np.abs(np.array(balance)).max() < 1e-6
+    assert m.p_loss_mw.min() > 0
+
+
+def test_fault_removes_the_unit_for_its_duration(short33):
+    tw, rec = run(short33.replace(hours=30))
+    g = rec.table("generators")
+    t1 = g["in_service_T1"].to_numpy().astype(bool)
+    assert t1[:10].all() and not t1[10:16].any() and t1[16]   # restarts once repaired
+    assert np.all(g["p_mw_T1"].to_numpy()[10:16] == 0.0)
+    w2 = rec.table("renewables")
+    assert np.all(w2["p_avail_mw_W2"].to_numpy()[20:23] == 0.0)
+    assert w2["p_avail_mw_W2"].to_numpy()[[19, 23]].max() > 0
+    assert [lbl for _, lbl in tw.scheduler.event_log] == ["T1 fails", "T1 is repaired",
+                                                          "W2 fails", "W2 is repaired"]
+
+
+def test_year_respects_thermal_rules_hour_by_hour():
+    """A whole year of the 33-bus system with faults: no ramp, min up or min down violation."""
+    sc = load_scenario(SCENARIOS / "year_33.yaml").replace(
+        faults=parse_scenario({"network": "ieee33", "faults": [
+            {"generator": "T1", "start_h": 3000, "duration_h": 30},
+            {"generator": "T2", "start_h": 6001, "duration_h": 2}]}).faults)
+    p, on, avail = [], [], []
+
+    def probe(t, out):
+        p.append(out["thermal"]["p_mw"].copy())
+        on.append(out["thermal"]["on"].copy())
+        avail.append(out["grid"]["gen_in_service"][:, tw.index["thermal"]]
+                     | out["thermal"]["on"])
+    tw = build(sc)
+    tw.setup()
+    tw.run(8760, [probe])
+    th = tw.components["thermal"]
+    p, on = np.array(p), np.array(on)
+    ext = np.ones_like(on)
+    ext[3000:3030, :, 0] = False
+    ext[6001:6003, :, 1] = False
+    problems = check_schedule(p, on, p_min_mw=th.p_min_mw, p_max_mw=th.p_max_mw,
+                              ramp_mw_per_h=th.ramp_mw_per_h, min_up_h=4, min_down_h=4,
+                              available=ext)
+    assert problems == []
+    changes = np.abs(np.diff(on.astype(int), axis=0)).sum()
+    assert changes >= 10          # the nominal controller does commit and decommit units
+    assert np.all(p[3000:3030, :, 0] == 0)
+
+
+def test_resume_after_interruption_equals_uninterrupted(short33, tmp_path):
+    from twin import run as twin_run
+
+    sc = short33.replace(hours=40)
+    full = twin_run.run_scenario(sc, tmp_path / "full", progress=False, evaluate=False,
+                                 plots=False)
+
+    class Stop(Exception):
+        pass
+
+    # interrupt after the second checkpoint (every 12 h): hour 30 raises inside the run
+    original = twin_run.Recorder.__call__
+
+    def boom(self, t_h, outputs):
+        if t_h >= 30:
+            raise KeyboardInterrupt
+        original(self, t_h, outputs)
+    twin_run.Recorder.__call__ = boom
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            twin_run.run_scenario(sc, tmp_path / "cut", progress=False, evaluate=False,
+                                  plots=False)
+    finally:
+        twin_run.Recorder.__call__ = original
+    assert (tmp_path / "cut" / "checkpoint").is_dir()
+    again = twin_run.run_scenario(sc, tmp_path / "cut", resume=True, progress=False,
+                                  evaluate=False, plots=False)
+    assert not (tmp_path / "cut" / "checkpoint").exists()
+    import pandas as pd
+    for name in ("metrics", "buses", "generators", "renewables"):
+        a = pd.read_csv(tmp_path / "full" / f"{name}.csv")
+        b = pd.read_csv(tmp_path / "cut" / f"{name}.csv")
+        pd.testing.assert_frame_equal(a, b, check_exact=True)
+    assert full["run"]["score"] == again["run"]["score"]
+
+
+def test_failing_component_names_itself_and_the_hour(short33, tmp_path):
+    from twin import run as twin_run
+    sc = short33.replace(hours=20, controller=short33.controller.__class__(
+        name="tests.test_twin:FailsAtHour5"))
+    with pytest.raises(twin_run.RunError) as err:
+        twin_run.run_scenario(sc, tmp_path, progress=False, evaluate=False, plots=False)
+    msg = str(err.value)
+    assert "'controller'" in msg and "t = 5 h" in msg and "no setpoint" in msg
+    assert isinstance(err.value.__cause__, ComponentError)
+    import pandas as pd
+    assert len(pd.read_csv(tmp_path / "metrics.csv")) == 5     # hours 0-4 are kept
+
+
+from controllers.nominal import NominalController  # noqa: E402
+
+
+class FailsAtHour5(NominalController):
+    def act(self, obs):
+        if obs.t_h == 5:
+            raise RuntimeError("no setpoint for this hour")
+        return super().act(obs)
+
+
+def test_controller_registry():
+    assert resolve_controller("nominal") is NominalController
+    assert resolve_controller("controllers.nominal:NominalController") is NominalController
+    with pytest.raises(ControllerNameError, match="did you mean 'nominal'.*known: nominal"):
+        resolve_controller("nominl")
+    with pytest.raises(ControllerNameError, match="cannot import"):
+        resolve_controller("no.such.module:Thing")
+
+
+def test_actions_inside_bounds_and_renewables_fully_used(short33):
+    tw, rec = run(short33.replace(hours=48))
+    m = rec.table("metrics")
+    assert (m.n_clipped == 0).all()
+    assert m.p_curtailed_mw.max() == 0.0              # nominal curtails nothing
+    g = rec.table("generators")
+    gens = tw.net.gens
+    for k, name in enumerate(gens.name):
+        v = g[f"vm_set_pu_{name}"]
+        assert v.between(gens.vm_min_pu[k], gens.vm_max_pu[k]).all()
+        assert g[f"p_mw_{name}"].between(0, gens.p_max_mw[k] + 1e-12).all()
+
+
+def test_evaluation_protocol_is_the_same_for_every_controller(short33):
+    from twin.run import evaluate_protocol
+    starts, seeds = episode_plan(short33)
+    assert (starts, seeds) == episode_plan(short33)
+    assert len(starts) == short33.evaluation.episodes
+    assert max(starts) <= 8760 - short33.evaluation.episode_hours
+    res = evaluate_protocol(short33)
+    assert res["n_episodes"] == 8 and res["episode_hours"] == 24
+    assert 0 < res["alpha_rer_percent"] <= 100
+    assert res == {**evaluate_protocol(short33), "wall_s": res["wall_s"],
+                   "controller_s_per_step": res["controller_s_per_step"]}
+
+
+def test_replay_scenario_runs_on_measured_data():
+    sc = load_scenario(SCENARIOS / "replay_118.yaml").replace(hours=48, start_hour=4920)
+    tw, rec = run(sc, tables=("metrics",))
+    m = rec.table("metrics")
+    assert m.converged.all()
+    peak = sc.start_hour + np.argmax(m.p_load_mw.to_numpy())
+    assert abs(m.p_load_mw.max() - tw.net.p_load_mw.sum()) < 1e-9   # area-1 peak hour 4934
+    assert peak == 4934
