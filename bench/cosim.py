@@ -322,14 +322,14 @@ def print_targets(year_118: RunTimes | None, batch_s: float, batch_label: str,
         pp_rep = PP_REPORTED_YEAR_S * years
         verdict = "met" if twin_s <= target else "MISSED"
         print(f"{what:<44} {seconds(twin_s):>8} {'≤ ' + seconds(target):>9} "
-              f"{ratio(twin_s, target):>7} {verdict:<3}  {seconds(pp_meas):>28} "
+              f"{ratio(twin_s, target):>7} {verdict:<6} {seconds(pp_meas):>25} "
               f"{ratio(pp_meas, twin_s):>6}  {seconds(pp_rep):>19} {ratio(pp_rep, twin_s):>6}")
         out.append(dict(figure=what, twin_s=twin_s, target_s=target, met=twin_s <= target,
                         pandapower_measured_extrapolated_s=pp_meas,
                         speedup_vs_measured=pp_meas / twin_s,
                         pandapower_reported_s=pp_rep, speedup_vs_reported=pp_rep / twin_s))
     print(f"  ({BATCH_FULL} years of pandapower = {BATCH_FULL} × its year: runpp solves one "
-              "point at a time)")
+          "point at a time)")
     return out
 
 

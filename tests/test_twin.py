@@ -238,3 +238,38 @@ def test_replay_scenario_runs_on_measured_data():
     peak = sc.start_hour + np.argmax(m.p_load_mw.to_numpy())
     assert abs(m.p_load_mw.max() - tw.net.p_load_mw.sum()) < 1e-9   # area-1 peak hour 4934
     assert peak == 4934
+
+
+def test_killed_year_run_resumes_to_the_same_results(tmp_path):
+    """SIGKILL a year run half way (after a checkpoint); --resume completes it identically."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import pandas as pd
+
+    scen = tmp_path / "year.yaml"
+    scen.write_text((SCENARIOS / "year_118.yaml").read_text().replace(
+        "checkpoint_every_h: 1000", "checkpoint_every_h: 1500"))
+    cmd = [sys.executable, "-m", "twin.run", str(scen), "--quiet", "--no-eval", "--no-plots"]
+    cut, full = tmp_path / "cut", tmp_path / "full"
+    proc = subprocess.Popen(cmd + ["--out", str(cut)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    deadline = time.time() + 120
+    while not (cut / "checkpoint" / "state.json").exists() and time.time() < deadline:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    assert not (cut / "summary.json").exists()          # killed before the end
+    res = subprocess.run(cmd + ["--out", str(cut), "--resume"], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert "resuming" in res.stderr
+    res = subprocess.run(cmd + ["--out", str(full)], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    for name in ("metrics", "buses", "generators", "renewables"):
+        a = pd.read_parquet(full / f"{name}.parquet")
+        b = pd.read_parquet(cut / f"{name}.parquet")
+        assert len(a) == 8760
+        pd.testing.assert_frame_equal(a, b, check_exact=True)
