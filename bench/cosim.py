@@ -40,8 +40,8 @@ is part of its cost); it is run once before each timed run.
 
 Run from the repository root::
 
-    python bench/cosim.py                       # everything, about 3 minutes
-    python bench/cosim.py --quick               # 118 only, 1 repeat, B = 10: under 1 minute
+    python bench/cosim.py                       # everything, about 2 minutes on 2 cores
+    python bench/cosim.py --quick               # 118 only, 1 repeat, B = 10: about 25 s
     python bench/cosim.py --systems 118 --repeats 5 --json results/cosim.json
 
 As ``bench/powerflow.py``, it reports how busy other processes kept the CPUs
@@ -330,6 +330,9 @@ def print_targets(year_118: RunTimes | None, batch_s: float, batch_label: str,
                         pandapower_reported_s=pp_rep, speedup_vs_reported=pp_rep / twin_s))
     print(f"  ({BATCH_FULL} years of pandapower = {BATCH_FULL} × its year: runpp solves one "
           "point at a time)")
+    if batch_label:
+        print(f"  (the batched figure is{batch_label}, an upper estimate: a full run measures "
+              f"B = {BATCH_FULL}, cheaper per scenario)")
     return out
 
 

@@ -273,3 +273,50 @@ def test_killed_year_run_resumes_to_the_same_results(tmp_path):
         b = pd.read_parquet(cut / f"{name}.parquet")
         assert len(a) == 8760
         pd.testing.assert_frame_equal(a, b, check_exact=True)
+
+
+def test_a_component_that_cannot_batch_runs_only_alone(short33):
+    from twin.scenario import ScenarioError
+
+    class Lonely(NominalController):
+        can_batch = False
+
+    import tests.test_twin as me
+    me.Lonely = Lonely
+    sc = short33.replace(controller=short33.controller.__class__(name="tests.test_twin:Lonely"))
+    tw = build(sc)                                  # B = 1 is fine
+    tw.setup()
+    tw.run(2)
+    with pytest.raises(ScenarioError, match="controller: cannot run 2 scenarios at once"):
+        build(sc, seeds=[1, 2])
+    with pytest.raises(ValueError, match="cannot batch"):
+        tw.components["controller"].setup([0, 0], [1, 2])
+
+
+def test_timing_is_recorded_per_hour_but_kept_out_of_the_results(short33):
+    tw, rec = run(short33.replace(hours=5), tables=("metrics",))
+    t = rec.timing_table()
+    assert list(t.columns) == ["t_h", "controller_s", "power_flow_s", "other_components_s"]
+    assert len(t) == 5 and (t.power_flow_s > 0).all() and (t.controller_s > 0).all()
+    assert "controller_s" not in rec.table("metrics")
+
+
+def test_control_matters_on_the_118_bus_system():
+    """Under nominal (every v = 1.0) units leave their q limits; at unity power factor voltages
+    leave theirs: the setpoints a controller picks decide the penalties (bench/control_matters.py)."""
+    from twin.grid import solve_batch
+    sc = load_scenario(SCENARIOS / "year_118.yaml").replace(hours=24 * 21, start_hour=24 * 14)
+    loads = []
+    tw, rec = run(sc, tables=("metrics", "generators"), observers=[
+        lambda t, o: loads.append((o["load"]["p_load_mw"][0].copy(),
+                                   o["load"]["q_load_mvar"][0].copy()))])
+    m = rec.table("metrics")
+    assert m.gen_q.mean() > 0.5
+    p = rec.arrays[("generators", "p_mw")][:, 0]
+    on = rec.arrays[("generators", "in_service")][:, 0].astype(bool)
+    res = solve_batch(tw.net, p_load_mw=np.array([x[0] for x in loads]),
+                      q_load_mvar=np.array([x[1] for x in loads]), gen_p_mw=p,
+                      gen_q_mvar=np.zeros_like(p), gen_in_service=on,
+                      voltage_control=np.zeros_like(on))
+    assert res.converged.all()
+    assert res.vm_violation.any(axis=1).mean() > 0.1

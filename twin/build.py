@@ -184,7 +184,7 @@ def _wiring() -> list[Connection]:
              C("thermal", "on", "metrics", "thermal_on"),
              C("controller", "p_avail_mw", "metrics", "p_avail_mw")]
     for port in ("vm_pu", "converged", "vm_violation", "gen_q_violation", "branch_overload",
-                 "gen_p_mw", "p_loss_mw", "slack_p_mw"):
+                 "gen_p_mw", "p_loss_mw", "slack_p_mw", "balance_error_mw"):
         cons.append(C("grid", port, "metrics", port))
     return cons
 

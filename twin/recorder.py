@@ -16,6 +16,10 @@ generators     ``p_set_mw_<unit>``, ``vm_set_pu_<unit>``, ``p_mw_<unit>``,
 renewables     ``p_avail_mw_<unit>``, ``p_mw_<unit>``, ``curtailed_mw_<unit>``
 branches       ``loading_percent_<from>_<to>``
 =============  ==============================================================
+
+Besides, :meth:`Recorder.timing_table` gives each hour's wall time of the
+controller, the power flow and the other components (not a simulation
+result: it differs between runs, so it is kept out of the tables above).
 """
 
 from __future__ import annotations
@@ -79,6 +83,9 @@ class Recorder:
             elif table == "branches":
                 self.columns[table] = [f"{int(net.bus_id[f])}_{int(net.bus_id[t])}"
                                        for f, t in zip(net.f_bus, net.t_bus)]
+        self.timing = np.zeros((self.hours, 3))
+        """Wall time per hour (controller, power flow, other components), seconds: not a
+        simulation result (it differs from run to run), so kept apart from the tables."""
         self.filled = 0
         """Hours recorded so far."""
 
@@ -92,20 +99,33 @@ class Recorder:
         for arr, comp, port, sel in self._probes:
             value = outputs[comp][port]
             arr[k] = value if sel is None else value[:, sel]
+        times = self.twin.scheduler.hour_times
+        ctrl, pf = times.get("controller", 0.0), times.get("grid", 0.0)
+        self.timing[k] = ctrl, pf, sum(times.values()) - ctrl - pf
         self.filled = k + 1
 
     # -- state (for checkpoints) ---------------------------------------------------------
     def get_state(self) -> dict:
         return {"filled": self.filled, "t0_h": self.t0_h,
+                "timing": self.timing[:self.filled],
                 "arrays": {f"{t}/{c}": a[:self.filled] for (t, c), a in self.arrays.items()}}
 
     def set_state(self, state: dict) -> None:
         n = int(state["filled"])
         for key, a in self.arrays.items():
             a[:n] = state["arrays"][f"{key[0]}/{key[1]}"]
+        self.timing[:n] = state["timing"]
         self.filled = n
 
     # -- tables ---------------------------------------------------------------------------
+    def timing_table(self) -> pd.DataFrame:
+        """Wall time of each hour's parts, seconds (all scenarios of the hour together)."""
+        n = self.filled
+        t = self.timing[:n]
+        return pd.DataFrame({"t_h": (self.t0_h + np.arange(n)).astype(np.int64),
+                             "controller_s": t[:, 0], "power_flow_s": t[:, 1],
+                             "other_components_s": t[:, 2]})
+
     def table(self, name: str) -> pd.DataFrame:
         """The long table of ``name`` over the hours recorded so far."""
         n, b = self.filled, self.twin.n_scenarios

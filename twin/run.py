@@ -8,7 +8,8 @@ Writes into the results folder (``--out``, default ``results/<scenario name>``):
   of hours with violations, energy totals, SCORE / alpha_vol / alpha_RER of
   the run and of the paper's evaluation protocol, and the wall times;
 - PNG plots (voltage heat map, daily renewables, generation mix, reward);
-- ``events.csv``: the faults that happened, and when.
+- ``events.csv``: the faults that happened, and when; ``timing.csv``: each
+  hour's wall time of the controller, the power flow and the other components.
 
 Every file is written to a temporary name and moved into place. A
 checkpoint is saved every ``outputs.checkpoint_every_h`` hours; ``--resume``
@@ -53,9 +54,12 @@ def run_scenario(scenario: Scenario, out_dir: str | Path, *, resume: bool = Fals
     twin = build(scenario)
     ckpt_dir = out / "checkpoint"
     twin.setup()
-    rec = Recorder(twin, scenario.outputs.tables if scenario.scenarios == 1
-                   else [t for t in scenario.outputs.tables if t == "metrics"] or ["metrics"],
-                   scenario.hours)
+    tables = scenario.outputs.tables
+    if scenario.scenarios > 1 and set(tables) - {"metrics"}:
+        log(f"{scenario.scenarios} scenarios: recording the metrics table only (per-bus and "
+            "per-unit tables of every scenario would not fit; run one scenario for those)")
+        tables = ("metrics",)
+    rec = Recorder(twin, tables, scenario.hours)
     if resume:
         _restore(twin, rec, scenario, ckpt_dir)
         log(f"resuming {scenario.name or scenario.source} at hour {rec.filled} of "
@@ -172,6 +176,8 @@ def _write_tables(rec: Recorder, out: Path, scenario: Scenario) -> dict:
             _replace_file(out / f"{name}.parquet", lambda p, df=df: df.to_parquet(p, index=False))
         else:
             _replace_file(out / f"{name}.csv", lambda p, df=df: df.to_csv(p, index=False))
+    timing = rec.timing_table()
+    _replace_file(out / "timing.csv", lambda p: timing.to_csv(p, index=False))
     return tables
 
 
@@ -226,9 +232,12 @@ def _summary(twin: Twin, rec: Recorder, scenario: Scenario, wall: float) -> dict
                 "alpha_vol_percent": ev["alpha_vol_percent"],
                 "alpha_rer_percent": ev["alpha_rer_percent"],
                 "vol_rms_percent": ev["vol_rms_percent"],
-                "n_load": m.n_load, "n_renewable": m.n_renewable},
+                "n_load": m.n_load, "n_renewable": m.n_renewable,
+                "score_per_scenario": [float(x) for x in ev["episode_scores"]]},
         "share_of_hours": share, "energy_per_scenario": energy,
-        "max_balance_error_mw": None,
+        "max_balance_error_mw": float(np.max(np.abs(np.where(a["power_balance"], 0.0,
+                                                              a["balance_error_mw"])),
+                                             initial=0.0)),
         "times_s": {"wall": wall, "scheduler_total": times.total,
                     **{f"component_{k}": v for k, v in times.per_component.items()},
                     "recording": times.observers, "scheduler_overhead": times.scheduler},

@@ -109,6 +109,8 @@ class Scheduler:
         self.event_log: list[tuple[float, str]] = []
         self.trace: list[tuple[float, str]] | None = None  # set to [] to record the step order
         self._hour_start = -1.0
+        self.hour_times: dict[str, float] = {}
+        """Wall time of each component in the hour being stepped (seconds)."""
         self._failure: ComponentError | None = None
         self._previous: dict[str, dict] = {}
         self._outputs: dict[str, dict] = {}
@@ -214,6 +216,7 @@ class Scheduler:
                 # first component of the hour: freeze last hour's outputs for delayed feeds
                 self._previous = {n: dict(o) for n, o in self._outputs.items()}
                 self._hour_start = t_h
+                self.hour_times = {}
             t = time.perf_counter()
             try:
                 comp.set_inputs(self._inputs(name, self._previous))
@@ -223,7 +226,9 @@ class Scheduler:
                 self._failure = exc
                 return
             self._outputs[name] = dict(comp.outputs())
-            spent[name] += time.perf_counter() - t
+            dt = time.perf_counter() - t
+            spent[name] += dt
+            self.hour_times[name] = dt
             if self.trace is not None:
                 self.trace.append((t_h, name))
             yield env.timeout(self.dt_h)

@@ -27,8 +27,8 @@ OUTPUTS = ("reward", "r_vol", "r_rer", "r_gen", "penalty", "n_violated", "j_vol"
            "j_gen", "objective", "load_voltage", "gen_q", "branch_rating", "power_balance",
            "n_vm_violations", "n_gen_q_violations", "n_branch_overloads", "p_load_mw",
            "p_renewable_avail_mw", "p_renewable_mw", "p_curtailed_mw", "p_thermal_mw",
-           "p_slack_mw", "p_loss_mw", "thermal_cost", "renewable_cost", "vm_min_pu",
-           "vm_max_pu")
+           "p_slack_mw", "p_loss_mw", "balance_error_mw", "thermal_cost", "renewable_cost",
+           "vm_min_pu", "vm_max_pu")
 
 
 class HourlyMetrics(Component):
@@ -45,7 +45,7 @@ class HourlyMetrics(Component):
         Port("solar_p_quantiles_mw", "MW", "input", ("pv", "quantile")),
         Port("thermal_on", "1", "input", ("thermal",)),
         Port("p_load_mw", "MW", "input", ("bus",)), Port("p_loss_mw", "MW", "input"),
-        Port("slack_p_mw", "MW", "input"),
+        Port("slack_p_mw", "MW", "input"), Port("balance_error_mw", "MW", "input"),
     ) + tuple(Port(n, "", "output") for n in OUTPUTS)
 
     def __init__(self, name: str, net: Network, *, w_vol: float = 1.0, w_rer: float = 1.0,
@@ -115,6 +115,7 @@ class HourlyMetrics(Component):
             "p_thermal_mw": np.ascontiguousarray(p_th).sum(axis=1),
             "p_slack_mw": np.asarray(inp["slack_p_mw"], float),
             "p_loss_mw": np.asarray(inp["p_loss_mw"], float),
+            "balance_error_mw": np.asarray(inp["balance_error_mw"], float),
             "thermal_cost": np.ascontiguousarray(c_th).sum(axis=1),
             "renewable_cost": np.ascontiguousarray(reserve + pen).sum(axis=1),
             "vm_min_pu": vm_load.min(axis=1), "vm_max_pu": vm_load.max(axis=1),
