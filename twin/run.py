@@ -264,8 +264,6 @@ def main(argv: list[str] | None = None) -> int:
         overrides["controller"] = {"name": args.controller}
     try:
         scenario = load_scenario(args.scenario, **overrides)
-        if args.controller:
-            pass
         out = Path(args.out) if args.out else Path("results") / (scenario.name
                                                                   or Path(args.scenario).stem)
         build(scenario)  # every configuration problem, before anything is written
@@ -280,6 +278,12 @@ def main(argv: list[str] | None = None) -> int:
     except RunError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        ckpt = out / "checkpoint"
+        where = (f"--resume continues from the checkpoint in {ckpt}" if ckpt.exists()
+                 else "no checkpoint was saved yet")
+        print(f"\ninterrupted; {where}", file=sys.stderr)
+        return 130
     run = summary["run"]
     share = summary["share_of_hours"]
     print(f"{scenario.name or args.scenario}: {summary['hours']} h x "

@@ -245,9 +245,9 @@ def _model_spec(section: str, raw: Any, problems: list[str]) -> ModelSpec | None
         problems.append(f"{section}.model: unknown model {model!r}; known: {', '.join(models)}")
         return None
     sig = inspect.signature(model_class(section, model).__init__)
+    kinds = (inspect.Parameter.KEYWORD_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
     allowed = {n: p for n, p in sig.parameters.items()
-               if n not in _BUILDER_ARGS and n != "self" and p.kind == p.KEYWORD_ONLY
-               or (n not in _BUILDER_ARGS and n != "self" and p.default is not p.empty)}
+               if n != "self" and n not in _BUILDER_ARGS and p.kind in kinds}
     for key, value in raw.items():
         if key not in allowed:
             problems.append(_unknown(f"{section}.{key}", key, allowed))

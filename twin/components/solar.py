@@ -29,7 +29,8 @@ from scipy.optimize import brentq
 from scipy.special import ndtr, ndtri
 
 from twin.components.base import HOURS_PER_YEAR, Component, Port
-from twin.components.wind import availability, check, hours_to_advance, per_unit, raise_problems
+from twin.components.wind import (availability, check, hours_to_advance, per_unit,
+                                   raise_problems, unit_arrays)
 
 DEFAULT_MEAN_CLEARNESS = 0.7
 """Mean clearness (after clipping) that the default ``clearness_mu`` gives."""
@@ -99,16 +100,11 @@ class SolarPV(Component):
                  clearness_max=1.1, stc_irradiance_w_m2=1000.0, n_quantiles: int = 32) -> None:
         super().__init__(name)
         problems: list[str] = []
-        rated = np.asarray(p_rated_mw, dtype=float)
-        if rated.ndim != 1 or rated.size == 0:
-            problems.append(f"p_rated_mw: must be a 1-D array with one entry per unit, "
-                            f"got shape {rated.shape}")
-        n = rated.size
-        unit = {key: per_unit(problems, key, val, n) for key, val in {
-            "p_rated_mw": p_rated_mw, "latitude_deg": latitude_deg,
+        n, unit = unit_arrays(problems, p_rated_mw, {
+            "latitude_deg": latitude_deg,
             "clearness_sigma": clearness_sigma, "daily_autocorr": daily_autocorr,
             "hourly_sigma": hourly_sigma, "clearness_max": clearness_max,
-            "stc_irradiance_w_m2": stc_irradiance_w_m2}.items()}
+            "stc_irradiance_w_m2": stc_irradiance_w_m2})
         for key in ("p_rated_mw", "clearness_sigma", "clearness_max", "stc_irradiance_w_m2"):
             check(problems, key, unit[key] > 0, "> 0", unit[key])
         check(problems, "latitude_deg", np.abs(unit["latitude_deg"]) <= 90, "in [-90, 90]",

@@ -49,6 +49,17 @@ _GH_WEIGHTS = _GH_WEIGHTS / _GH_WEIGHTS.sum()
 
 
 # -- helpers shared with twin.components.solar ----------------------------------------------
+def unit_arrays(problems: list[str], p_rated_mw, params: dict) -> tuple[int, dict]:
+    """The number of units (from ``p_rated_mw``) and every parameter as one float per unit."""
+    rated = np.asarray(p_rated_mw, dtype=float)
+    if rated.ndim != 1 or rated.size == 0:
+        problems.append(f"p_rated_mw: must be a 1-D array with one entry per unit, "
+                        f"got shape {rated.shape}")
+    n = rated.size
+    values = {"p_rated_mw": p_rated_mw, **params}
+    return n, {key: per_unit(problems, key, val, n) for key, val in values.items()}
+
+
 def per_unit(problems: list[str], name: str, value, n: int) -> np.ndarray:
     """``value`` broadcast to one float per unit, shape (n,); a bad shape is noted in ``problems``."""
     arr = np.asarray(value, dtype=float)
@@ -174,17 +185,12 @@ class WindFarm(Component):
                  rated_m_s=12.0, cut_out_m_s=25.0, n_quantiles: int = 32) -> None:
         super().__init__(name)
         problems: list[str] = []
-        rated = np.asarray(p_rated_mw, dtype=float)
-        if rated.ndim != 1 or rated.size == 0:
-            problems.append(f"p_rated_mw: must be a 1-D array with one entry per unit, "
-                            f"got shape {rated.shape}")
-        n = rated.size
-        unit = {key: per_unit(problems, key, val, n) for key, val in {
-            "p_rated_mw": p_rated_mw, "weibull_k": weibull_k, "weibull_c_m_s": weibull_c_m_s,
+        n, unit = unit_arrays(problems, p_rated_mw, {
+            "weibull_k": weibull_k, "weibull_c_m_s": weibull_c_m_s,
             "lag1_autocorr": lag1_autocorr, "diurnal_amplitude": diurnal_amplitude,
             "diurnal_peak_hour": diurnal_peak_hour, "seasonal_amplitude": seasonal_amplitude,
             "seasonal_peak_day": seasonal_peak_day, "cut_in_m_s": cut_in_m_s,
-            "rated_m_s": rated_m_s, "cut_out_m_s": cut_out_m_s}.items()}
+            "rated_m_s": rated_m_s, "cut_out_m_s": cut_out_m_s})
         for key in ("p_rated_mw", "weibull_k", "weibull_c_m_s", "cut_in_m_s"):
             check(problems, key, unit[key] > 0, "> 0", unit[key])
         check(problems, "rated_m_s", unit["rated_m_s"] > unit["cut_in_m_s"], "> cut_in_m_s",
