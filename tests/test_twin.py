@@ -226,8 +226,20 @@ def test_evaluation_protocol_is_the_same_for_every_controller(short33):
     res = evaluate_protocol(short33)
     assert res["n_episodes"] == 8 and res["episode_hours"] == 24
     assert 0 < res["alpha_rer_percent"] <= 100
-    assert res == {**evaluate_protocol(short33), "wall_s": res["wall_s"],
-                   "controller_s_per_step": res["controller_s_per_step"]}
+    timing = ("wall_s", "controller_s_per_step", "controller_s_per_episode_step")
+    again = evaluate_protocol(short33)
+    assert {k: v for k, v in res.items() if k not in timing} == \
+        {k: v for k, v in again.items() if k not in timing}
+    # a controller that cannot batch is evaluated episode by episode, with the same result
+    import tests.test_twin as me
+
+    class Alone(NominalController):
+        can_batch = False
+    me.Alone = Alone
+    alone = evaluate_protocol(short33, controller="tests.test_twin:Alone")
+    assert not alone["batched"] and res["batched"]
+    for k in ("score", "alpha_vol_percent", "alpha_rer_percent"):
+        assert alone[k] == pytest.approx(res[k], rel=1e-12)
 
 
 def test_replay_scenario_runs_on_measured_data():

@@ -33,6 +33,7 @@ import numpy as np
 from twin import metrics as twin_metrics
 from twin.build import Twin, build, episode_plan
 from twin.checkpoint import load_state, save_state
+from twin.control import resolve_controller
 from twin.components.base import ComponentError
 from twin.errors import TwinError
 from twin.recorder import Recorder
@@ -108,21 +109,34 @@ def evaluate_protocol(scenario: Scenario, *, controller: str | None = None,
     """
     ev = scenario.evaluation
     starts, seeds = episode_plan(scenario)
-    twin = build(scenario, seeds=seeds, start_hours=starts, controller=controller)
-    twin.setup()
-    rec = Recorder(twin, ["metrics"], ev.episode_hours)
-    t0 = time.perf_counter()
-    twin.run(ev.episode_hours, [rec])
-    wall = time.perf_counter() - t0
+    name = controller or scenario.controller.name
+    # one batch of all episodes; episode by episode for a controller that cannot batch
+    groups = ([list(range(len(seeds)))] if resolve_controller(name).can_batch
+              else [[i] for i in range(len(seeds))])
+    arrays = {k: [] for k in ("reward", "j_vol", "j_rer", "power_balance")}
+    wall = ctrl_s = 0.0
+    for rows in groups:
+        twin = build(scenario, seeds=[seeds[i] for i in rows],
+                     start_hours=[starts[i] for i in rows], controller=controller)
+        twin.setup()
+        rec = Recorder(twin, ["metrics"], ev.episode_hours)
+        t0 = time.perf_counter()
+        twin.run(ev.episode_hours, [rec])
+        wall += time.perf_counter() - t0
+        ctrl_s += twin.scheduler.times.per_component["controller"]
+        for k in arrays:
+            arrays[k].append(rec.arrays[("metrics", k)])
+    a = {k: np.concatenate(v, axis=1) for k, v in arrays.items()}
     m = twin.components["metrics"]
-    a = {k: rec.arrays[("metrics", k)] for k in ("reward", "j_vol", "j_rer", "power_balance")}
     res = twin_metrics.evaluation_summary(a["reward"], a["j_vol"], a["j_rer"], m.n_load,
                                           m.n_renewable)
     res.pop("episode_scores")
-    res.update(seed=ev.seed, controller=controller or scenario.controller.name,
-               non_converged_hours=int(a["power_balance"].sum()),
-               wall_s=wall, controller_s_per_step=twin.scheduler.times.per_component[
-                   "controller"] / ev.episode_hours)
+    res.update(seed=ev.seed, controller=name,
+               non_converged_hours=int(a["power_balance"].sum()), wall_s=wall,
+               # a batched step decides for every episode at once; per episode it is amortised
+               controller_s_per_step=ctrl_s / (ev.episode_hours * len(groups)),
+               controller_s_per_episode_step=ctrl_s / (ev.episode_hours * len(seeds)),
+               batched=len(groups) == 1)
     return res
 
 
