@@ -166,3 +166,14 @@ def test_batched_rows_equal_single_rows_bit_for_bit(b):
         s_i = evaluation_summary(rew[:, i:i + 1], out_t["j_vol"][:, i:i + 1],
                                  out_t["j_rer"][:, i:i + 1], 6, 4)
         assert np.array_equal(s_i["episode_scores"], s_all["episode_scores"][i:i + 1])
+
+
+def test_alpha_vol_leaves_out_hours_without_an_operating_point():
+    from twin.metrics import evaluation_summary
+    r = np.array([[1.0, 2.0], [-10.0, 3.0]])
+    jv = np.array([[0.2, 0.4], [np.nan, 0.6]])
+    jr = np.full((2, 2), 4.0)
+    s = evaluation_summary(r, jv, jr, n_load=2, n_ren=5)
+    assert s["alpha_vol_percent"] == pytest.approx(0.4 / 2 * 100)
+    assert s["score"] == pytest.approx(((1 - 10) + (2 + 3)) / 2)
+    assert s["alpha_rer_percent"] == pytest.approx(80.0)

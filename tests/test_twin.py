@@ -332,3 +332,20 @@ def test_control_matters_on_the_118_bus_system():
                       voltage_control=np.zeros_like(on))
     assert res.converged.all()
     assert res.vm_violation.any(axis=1).mean() > 0.1
+
+
+def test_diverging_hours_are_recorded_and_penalised_and_the_run_goes_on():
+    """Loads far beyond the feeder's capability: those hours do not converge; nothing raises."""
+    sc = parse_scenario({"network": "ieee118", "hours": 24, "start_hour": 4900,
+                         "load": {"model": "rts79", "peak_scale": 4.0}})
+    tw, rec = run(sc, tables=("metrics", "buses"))
+    m = rec.table("metrics")
+    bad = ~m.converged
+    assert 0 < bad.sum() < len(m)                      # the heavy hours fail, the light ones not
+    assert (m.power_balance == bad).all()
+    assert (m.r_vol[bad] == 0).all() and (m.penalty[bad] == -10).all()
+    assert m.j_vol[bad].isna().all() and m.j_vol[~bad].notna().all()
+    assert not m.load_voltage[bad].any() and not m.gen_q[bad].any()
+    assert np.isfinite(rec.arrays[("buses", "vm_pu")]).all()
+    ok = m.converged.to_numpy()
+    assert ok[np.flatnonzero(~ok)[-1] + 1:].all()      # a flat restart after the failures

@@ -192,7 +192,9 @@ def evaluation_summary(reward: np.ndarray, j_vol: np.ndarray, j_rer: np.ndarray,
     in Eq. optimization_obj, not as Eq. SCORE prints it; see the module
     docstring), ``vol_rms_percent`` = mean J_vol / sqrt(N_L) x 100 (the RMS
     load-voltage deviation), ``alpha_rer_percent`` = mean J_RER / (N_W+N_S)
-    x 100, ``n_episodes`` and ``episode_hours``.
+    x 100, ``n_episodes`` and ``episode_hours``. Hours whose ``j_vol`` is NaN (no
+    operating point: the power flow did not converge) are left out of the alpha_vol
+    means; their reward (the power-balance penalty) still counts in SCORE.
     """
     r = np.asarray(reward, dtype=float)
     jv = np.asarray(j_vol, dtype=float)
@@ -205,10 +207,17 @@ def evaluation_summary(reward: np.ndarray, j_vol: np.ndarray, j_rer: np.ndarray,
     episode = _sum(r.T)
     return {"score": float(np.mean(episode)), "score_std": float(np.std(episode)),
             "episode_scores": episode,
-            "alpha_vol_percent": float(np.mean(jv)) / n_load * 100.0,
-            "vol_rms_percent": float(np.mean(jv)) / math.sqrt(n_load) * 100.0,
+            "alpha_vol_percent": _mean_defined(jv) / n_load * 100.0,
+            "vol_rms_percent": _mean_defined(jv) / math.sqrt(n_load) * 100.0,
             "alpha_rer_percent": float(np.mean(jr)) / n_ren * 100.0,
             "n_episodes": r.shape[1], "episode_hours": r.shape[0]}
+
+
+def _mean_defined(x: np.ndarray) -> float:
+    """Mean over the hours that have a value: an hour without an operating point (a power
+    flow that did not converge) has no voltage deviation, NaN, and is left out."""
+    ok = np.isfinite(x)
+    return float(np.mean(x[ok])) if ok.any() else math.nan
 
 
 def reward_bounds(n_load: int, n_wind: int, n_solar: int, n_thermal: int, *,

@@ -92,7 +92,8 @@ def run_scenario(scenario: Scenario, out_dir: str | Path, *, resume: bool = Fals
     _write_events(out / "events.csv", twin)
     if (scenario.outputs.plots if plots is None else plots):
         from twin import plots as twin_plots
-        twin_plots.write_all(tables, out, title=scenario.name or Path(scenario.source).stem)
+        twin_plots.write_all(_mask_diverged(tables), out,
+                             title=scenario.name or Path(scenario.source).stem)
     if ckpt_dir.exists():
         import shutil
         shutil.rmtree(ckpt_dir)
@@ -193,6 +194,23 @@ def _write_tables(rec: Recorder, out: Path, scenario: Scenario) -> dict:
     timing = rec.timing_table()
     _replace_file(out / "timing.csv", lambda p: timing.to_csv(p, index=False))
     return tables
+
+
+def _mask_diverged(tables: dict) -> dict:
+    """For the plots: bus voltages of hours whose power flow did not converge are blank.
+
+    The tables keep those hours' last iterates (for diagnosis); drawn, one of them would
+    stretch the heat map's colour range over the ordinary hours.
+    """
+    if "buses" not in tables or "metrics" not in tables:
+        return tables
+    bad = ~tables["metrics"]["converged"].to_numpy(bool)
+    if not bad.any():
+        return tables
+    buses = tables["buses"].copy()
+    cols = [c for c in buses.columns if c.startswith("vm_pu_")]
+    buses.loc[bad, cols] = np.nan
+    return {**tables, "buses": buses}
 
 
 def _write_json(path: Path, data: dict) -> None:
@@ -301,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
     run = summary["run"]
     share = summary["share_of_hours"]
     print(f"{scenario.name or args.scenario}: {summary['hours']} h x "
-          f"{len(summary['seeds'])} scenario(s) in {summary['times_s']['wall']:.1f} s -> {out}")
+          f"{len(summary['seeds'])} scenario(s) in {summary['times_s']['wall']:.2f} s -> {out}")
     print(f"  run        SCORE/h {run['score_per_hour']:.2f}  alpha_vol "
           f"{run['alpha_vol_percent']:.3f} %  alpha_RER {run['alpha_rer_percent']:.1f} %")
     print("  hours with violations: " + ", ".join(

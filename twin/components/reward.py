@@ -11,7 +11,8 @@ that did not converge, Eqs. cons_active/reactive_power_balance).
 An hour whose power flow did not converge has no operating point: it scores
 the power-balance penalty, its renewable and cost terms (which do not depend
 on the power flow), no voltage term (r_vol = 0) and no other violation; its
-``j_vol`` is that of the last iterate and is recorded for diagnosis only.
+``j_vol``, ``vm_min_pu`` and ``vm_max_pu`` are NaN (the buses table keeps the
+last iterate, for diagnosis), and alpha_vol leaves the hour out.
 Load buses are all buses but the slack (the feeder's load nodes, N_L).
 """
 
@@ -102,7 +103,8 @@ class HourlyMetrics(Component):
         load = inp["p_load_mw"]
         self._out = {
             "reward": m["reward"], "r_vol": m["r_vol"], "r_rer": m["r_rer"], "r_gen": m["r_gen"],
-            "penalty": m["penalty"], "n_violated": m["n_violated"], "j_vol": m["j_vol"],
+            "penalty": m["penalty"], "n_violated": m["n_violated"],
+            "j_vol": np.where(ok, m["j_vol"], np.nan),
             "j_rer": m["j_rer"], "j_gen": m["j_gen"], "objective": m["objective"],
             **violations,
             "n_vm_violations": (vm_bad & ok[:, None]).sum(axis=1),
@@ -118,5 +120,6 @@ class HourlyMetrics(Component):
             "balance_error_mw": np.asarray(inp["balance_error_mw"], float),
             "thermal_cost": np.ascontiguousarray(c_th).sum(axis=1),
             "renewable_cost": np.ascontiguousarray(reserve + pen).sum(axis=1),
-            "vm_min_pu": vm_load.min(axis=1), "vm_max_pu": vm_load.max(axis=1),
+            "vm_min_pu": np.where(ok, vm_load.min(axis=1), np.nan),
+            "vm_max_pu": np.where(ok, vm_load.max(axis=1), np.nan),
         }
