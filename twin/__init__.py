@@ -1,7 +1,13 @@
 """twin: a co-simulation digital twin of a radial power distribution network.
 
-The grid core lives in :mod:`twin.grid`: MATPOWER case reading, the modified
-IEEE 33/69/118-bus test systems, and a fast AC power flow (single and batched).
+- :mod:`twin.grid`: MATPOWER case reading, the modified IEEE 33/69/118-bus test
+  systems, and a fast AC power flow (single and batched).
+- :mod:`twin.components`, :mod:`twin.scheduler`, :mod:`twin.control`: the
+  FMU-shaped components, the SimPy scheduler that steps them hour by hour, and
+  the controller protocol and registry.
+- :mod:`twin.scenario`, :mod:`twin.build`, :mod:`twin.run`: scenario files, the
+  twin they build, and ``python -m twin.run SCENARIO``.
+- :mod:`twin.metrics`: the paper's costs, reward and evaluation metrics.
 """
 
 __version__ = "0.1.0"
