@@ -48,7 +48,8 @@ MAX_BYTES = 4 * 2 ** 30
 class Recorder:
     """Records ``tables`` of a run of ``hours`` hours starting at run time ``t0_h``."""
 
-    def __init__(self, twin, tables, hours: int, t0_h: float = 0.0) -> None:
+    def __init__(self, twin, tables, hours: int, t0_h: float = 0.0,
+                 max_bytes: int = MAX_BYTES) -> None:
         self.twin = twin
         self.tables = tuple(tables)
         self.hours = int(hours)
@@ -67,10 +68,10 @@ class Recorder:
                 width = self._width(table, net, sel)
                 shape = (self.hours, b) if width is None else (self.hours, b, width)
                 size += int(np.prod(shape)) * 8
-                if size > MAX_BYTES:
+                if size > max_bytes:
                     raise ValueError(f"recording table {table!r} for {b} scenarios x "
-                                     f"{self.hours} h needs more than {MAX_BYTES >> 30} GiB; "
-                                     "record fewer tables (outputs.tables: [metrics])")
+                                     f"{self.hours} h needs more than {max_bytes / 2 ** 30:g} "
+                                     "GiB; record fewer tables (outputs.tables: [metrics])")
                 arr = np.zeros(shape)
                 self.arrays[(table, col)] = arr
                 self._probes.append((arr, comp, port, sel))

@@ -55,12 +55,14 @@ def run_scenario(scenario: Scenario, out_dir: str | Path, *, resume: bool = Fals
     twin = build(scenario)
     ckpt_dir = out / "checkpoint"
     twin.setup()
-    tables = scenario.outputs.tables
-    if scenario.scenarios > 1 and set(tables) - {"metrics"}:
-        log(f"{scenario.scenarios} scenarios: recording the metrics table only (per-bus and "
-            "per-unit tables of every scenario would not fit; run one scenario for those)")
-        tables = ("metrics",)
-    rec = Recorder(twin, tables, scenario.hours)
+    try:
+        rec = Recorder(twin, scenario.outputs.tables, scenario.hours, max_bytes=2 ** 30)
+    except ValueError:
+        if scenario.scenarios == 1:
+            raise
+        log(f"{scenario.scenarios} scenarios: recording the metrics table only (the per-bus and "
+            "per-unit tables of every scenario would take more than 1 GiB)")
+        rec = Recorder(twin, ("metrics",), scenario.hours)
     if resume:
         _restore(twin, rec, scenario, ckpt_dir)
         log(f"resuming {scenario.name or scenario.source} at hour {rec.filled} of "
