@@ -130,8 +130,7 @@ def build(scenario: Scenario, *, seeds: Sequence[int] | None = None,
         max_iter=pf.max_iter, enforce_q_limits=pf.enforce_q_limits))
     rw, co = scenario.reward, scenario.costs
     comps["metrics"] = HourlyMetrics("metrics", net, w_vol=rw.w_vol, w_rer=rw.w_rer,
-                                     w_gen=rw.w_gen, penalty=rw.penalty, cost_a=th.cost_a,
-                                     cost_b=th.cost_b, cost_c=th.cost_c, c_reserve=co.reserve,
+                                     w_gen=rw.w_gen, penalty=rw.penalty, c_reserve=co.reserve,
                                      c_penalty=co.penalty)
     if problems:
         raise ScenarioError(problems, scenario.source or None)
@@ -181,7 +180,7 @@ def _wiring() -> list[Connection]:
              C("controller", "gen_vm_pu", "grid", "gen_vm_pu"),
              C("thermal", "p_mw", "grid", "thermal_p_mw"),
              C("thermal", "on", "grid", "thermal_on"),
-             C("thermal", "on", "metrics", "thermal_on"),
+             C("thermal", "cost_per_h", "metrics", "thermal_cost_per_h"),
              C("controller", "p_avail_mw", "metrics", "p_avail_mw")]
     for port in ("vm_pu", "converged", "vm_violation", "gen_q_violation", "branch_overload",
                  "gen_p_mw", "p_loss_mw", "slack_p_mw", "balance_error_mw"):

@@ -300,15 +300,14 @@ def main(argv: list[str] | None = None) -> int:
         scenario = load_scenario(args.scenario, **overrides)
         out = Path(args.out) if args.out else Path("results") / (scenario.name
                                                                   or Path(args.scenario).stem)
-        build(scenario)  # every configuration problem, before anything is written
-    except ScenarioError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    try:
+        # run_scenario builds the twin (every configuration problem) before writing anything
         summary = run_scenario(scenario, out, resume=args.resume, progress=not args.quiet,
                                evaluate=not args.no_eval,
                                plots=False if args.no_plots else None,
                                log=lambda s: print(s, file=sys.stderr))
+    except ScenarioError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     except RunError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

@@ -44,14 +44,13 @@ class HourlyMetrics(Component):
         Port("p_avail_mw", "MW", "input", ("gen",), "available power of every unit"),
         Port("wind_p_quantiles_mw", "MW", "input", ("wind", "quantile")),
         Port("solar_p_quantiles_mw", "MW", "input", ("pv", "quantile")),
-        Port("thermal_on", "1", "input", ("thermal",)),
+        Port("thermal_cost_per_h", "$/h", "input", ("thermal",), "Eq. thermal_gen_cost"),
         Port("p_load_mw", "MW", "input", ("bus",)), Port("p_loss_mw", "MW", "input"),
         Port("slack_p_mw", "MW", "input"), Port("balance_error_mw", "MW", "input"),
     ) + tuple(Port(n, "", "output") for n in OUTPUTS)
 
     def __init__(self, name: str, net: Network, *, w_vol: float = 1.0, w_rer: float = 1.0,
-                 w_gen: float = 0.01, penalty: float = -10.0, cost_a: float = 0.0175,
-                 cost_b: float = 1.75, cost_c: float = 0.0, c_reserve: float = 1.5,
+                 w_gen: float = 0.01, penalty: float = -10.0, c_reserve: float = 1.5,
                  c_penalty: float = 3.0) -> None:
         super().__init__(name)
         self.net = net
@@ -62,7 +61,6 @@ class HourlyMetrics(Component):
         self.renewable = np.concatenate([self.wind, self.pv])
         self.load_bus = np.setdiff1d(np.arange(net.n_bus), [net.slack])
         self.weights = dict(w_vol=w_vol, w_rer=w_rer, w_gen=w_gen, penalty=penalty)
-        self.cost = dict(a=cost_a, b=cost_b, c=cost_c)
         self.c_mismatch = (c_reserve, c_penalty)
 
     @property
@@ -85,7 +83,7 @@ class HourlyMetrics(Component):
         p_ren = gen_p[:, self.renewable]
         a_ren = avail[:, self.renewable]
         p_th = gen_p[:, self.thermal]
-        c_th = metrics.thermal_cost(p_th, **self.cost, on=inp["thermal_on"])
+        c_th = inp["thermal_cost_per_h"]
         quant = np.concatenate([inp["wind_p_quantiles_mw"], inp["solar_p_quantiles_mw"]], axis=1)
         reserve, pen = metrics.mismatch_costs(p_ren, quant, *self.c_mismatch)
         vm_bad = np.asarray(inp["vm_violation"], bool)[:, self.load_bus]

@@ -18,6 +18,7 @@ from typing import Mapping
 import numpy as np
 
 from twin.components.base import Component, Port
+from twin.metrics import thermal_cost
 
 AT_MIN_TOL_MW = 1e-9
 """A unit within this of p_min counts as being at its lower limit (may shut down)."""
@@ -181,12 +182,12 @@ class ThermalUnits(Component):
     def _publish(self) -> None:
         p, on, h = self._p, self._on, self._hours_in_state
         lo, hi = self._window(p)
-        cost = self.cost_a * p**2 + self.cost_b * p + self.cost_c  # Eq. (thermal_gen_cost)
+        cost = thermal_cost(p, self.cost_a, self.cost_b, self.cost_c, on=on)
         self._out = {
             "p_mw": p,
             "on": on,
             "hours_in_state": h,
-            "cost_per_h": np.where(on, cost, 0.0),
+            "cost_per_h": cost,
             "p_lo_mw": np.where(on, lo, 0.0),
             "p_hi_mw": np.where(on, hi, 0.0),
             "can_shut_down": self._may_shut_down(p, on, h),
