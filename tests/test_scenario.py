@@ -45,7 +45,10 @@ outputs: {tables: [metrics, voltages]}
                      "solar.model: unknown model 'sunny'",
                      "thermal.min_up_h: expected an integer, got 2.5"):
         assert fragment in msg, fragment
-    assert len(err.value.problems) == 6
+    # the references are checked too, though other values have the wrong type
+    assert "controller.name: unknown controller 'nominl' (did you mean 'nominal'?)" in msg
+    assert "faults[0].generator: no generator 'T9' in ieee33" in msg
+    assert len(err.value.problems) == 8
     # once the types are right, the cross-checks against the network and registry run
     bad.write_text("""
 network: ieee33

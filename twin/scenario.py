@@ -227,6 +227,10 @@ def parse_scenario(data: Mapping, *, base_dir: Path | None = None, source: str =
     if not problems:
         scenario = Scenario(**values, source=source)
         _check_values(scenario, problems)
+    else:
+        # the references are checked even where some value has the wrong type, so that
+        # one message lists every problem
+        _check_references(values, problems)
     if problems:
         raise ScenarioError(problems, source or None)
     return scenario
@@ -384,23 +388,36 @@ def _check_values(s: Scenario, problems: list[str]) -> None:
     need(s.outputs.format in ("parquet", "csv"),
          f"outputs.format: must be parquet or csv, got {s.outputs.format!r}")
     need(s.outputs.checkpoint_every_h >= 0, "outputs.checkpoint_every_h: must be >= 0")
+    for i, f in enumerate(s.faults):
+        need(0 <= f.start_h, f"faults[{i}].start_h: must be >= 0, got {f.start_h}")
+        need(f.duration_h >= 1, f"faults[{i}].duration_h: must be >= 1, got {f.duration_h}")
+    _check_references({"network": s.network, "controller": s.controller, "faults": s.faults},
+                      problems)
+
+
+def _check_references(values: Mapping, problems: list[str]) -> None:
+    """The controller's name, the network file, and the units the faults name."""
     from twin.control import ControllerNameError, resolve_controller
-    try:
-        resolve_controller(s.controller.name)
-    except ControllerNameError as exc:
-        problems.append(f"controller.name: {exc}")
+    ctrl = values.get("controller")
+    if isinstance(ctrl, ControllerSpec) and isinstance(ctrl.name, str):
+        try:
+            resolve_controller(ctrl.name)
+        except ControllerNameError as exc:
+            problems.append(f"controller.name: {exc}")
+    network = values.get("network")
+    if not isinstance(network, str) or any(p.startswith("network:") for p in problems):
+        return
     try:
         from twin.grid import load_case
-        net = load_case(s.network)
+        net = load_case(network)
     except (TwinError, OSError, ValueError) as exc:
         problems.append(f"network: {exc}")
         return
     names = list(net.gens.name)
-    for i, f in enumerate(s.faults):
-        if f.generator not in names:
+    for i, f in enumerate(values.get("faults") or ()):
+        if isinstance(f, FaultSpec) and isinstance(f.generator, str) \
+                and f.generator not in names:
             near = difflib.get_close_matches(f.generator, names, n=1)
             hint = f" (did you mean {near[0]!r}?)" if near else ""
             problems.append(f"faults[{i}].generator: no generator {f.generator!r} in "
-                            f"{s.network}{hint}; generators: {', '.join(names)}")
-        need(0 <= f.start_h, f"faults[{i}].start_h: must be >= 0, got {f.start_h}")
-        need(f.duration_h >= 1, f"faults[{i}].duration_h: must be >= 1, got {f.duration_h}")
+                            f"{network}{hint}; generators: {', '.join(names)}")
