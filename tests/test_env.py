@@ -127,3 +127,67 @@ def test_the_reward_is_the_twins_and_a_diverged_hour_ends_the_episode():
             break
         assert not trunc or _ == 47
     assert ended, "six times the peak load should collapse the feeder's voltage"
+
+
+# -- the vectorized form -------------------------------------------------------------------------
+def test_vector_env_rows_are_the_single_envs_episodes():
+    from twin.env import TwinVectorEnv
+
+    vec = TwinVectorEnv(SCENARIOS / "year_33.yaml", 3, episode_hours=5)
+    single = TwinEnv(SCENARIOS / "year_33.yaml", episode_hours=5)
+    obs, info = vec.reset(seed=11)
+    assert vec.observation_space.contains(obs)
+    acts = np.random.default_rng(3).uniform(-1, 1, (5, 3, single.action_space.shape[0]))
+    for i in range(3):                       # row i is TwinEnv.reset(seed=11 + i), bit for bit
+        o, first = single.reset(seed=11 + i)
+        assert first["start_hour"] == info["start_hour"][i]
+        np.testing.assert_array_equal(o["weekly"], obs["weekly"][i])
+    vec_steps = [vec.step(a) for a in acts]
+    for i in range(3):
+        single.reset(seed=11 + i)
+        for k in range(5):
+            o, r, term, trunc, inf = single.step(acts[k, i])
+            vo, vr, vterm, vtrunc, vinf = vec_steps[k]
+            assert r == vr[i] and term == vterm[i] and trunc == vtrunc[i]
+            assert inf["j_vol"] == vinf["j_vol"][i]
+            np.testing.assert_array_equal(o["recent"], vo["recent"][i])
+    assert vec_steps[-1][3].all()            # every row truncated at its fifth hour
+    # next-step autoreset: the following step starts new episodes, reward 0, not ended
+    o, r, term, trunc, inf = vec.step(acts[0])
+    assert (r == 0).all() and not term.any() and not trunc.any()
+    assert (inf["start_hour"] != info["start_hour"]).all()
+    np.testing.assert_array_equal(vec.history(0)[-1], o["recent"][0][..., -1])
+
+
+def test_vector_env_restarts_a_diverged_row_while_the_others_go_on():
+    from twin.env import TwinVectorEnv
+
+    sc = load_scenario(SCENARIOS / "year_33.yaml").replace(load=ModelSpec("rts79",
+                                                                          {"peak_scale": 6.0}))
+    vec = TwinVectorEnv(sc, 2, episode_hours=48)
+    vec.reset(seed=0)
+    g = vec.single_action_space.shape[0]
+    acts = np.ones((2, g))
+    acts[0, g // 2:], acts[1, :] = -1.0, 0.0       # two different ways to run the feeder
+    acts[1, g // 2:] = 1.0
+    alone = None
+    for k in range(47):
+        o, r, term, trunc, inf = vec.step(acts)
+        if alone is not None:                        # the row that ended restarted, the other went on
+            assert r[alone] == 0 and not term[alone] and vec._t[alone] == 0
+            assert vec._t[1 - alone] == k + 1
+            assert vec._where[0][0] is not vec._where[1][0]
+            np.testing.assert_array_equal(o["recent"][alone][..., -1], vec.history(alone)[-1])
+            break
+        if term.sum() == 1:
+            alone = int(np.flatnonzero(term)[0])
+            assert inf["power_balance"][alone] == 1.0
+        assert not term.all(), "both rows ended in the same hour; pick other actions"
+    assert alone is not None, "six times the peak load should collapse the feeder's voltage"
+
+
+def test_make_vec_builds_the_twins_vector_env():
+    vec = gym.make_vec(ENV_ID, num_envs=2, vectorization_mode="vector_entry_point",
+                       episode_hours=3)
+    obs, _ = vec.reset(seed=1)
+    assert obs["recent"].shape[0] == 2 and vec.metadata["autoreset_mode"].name == "NEXT_STEP"

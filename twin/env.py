@@ -29,6 +29,13 @@ per :meth:`TwinEnv.step`:
   weather and load (the weather seed is drawn with the start hour). A power
   flow that does not converge ends the episode (``terminated``); the end of
   the hours truncates it. The same seed gives the same episode bit for bit.
+
+``TwinVectorEnv(scenario, num_envs)`` (Gymnasium's vector API; also
+``gymnasium.make_vec("twin/Grid-v0", num_envs, vectorization_mode="vector_entry_point")``)
+steps ``num_envs`` such episodes through one batched twin: episodes that start
+together share its warm-up and each hour's batched power flow. Its row i is,
+bit for bit, ``TwinEnv.reset(seed=s + i)``'s episode; rows autoreset on the
+step after they end.
 """
 
 from __future__ import annotations
@@ -47,7 +54,7 @@ from twin.control import Action, Controller, Observation
 from twin.features import node_feature_size, node_features
 from twin.scenario import Scenario, load_scenario
 
-__all__ = ["TwinEnv", "ExternalController", "history_lookback", "window_offsets"]
+__all__ = ["TwinEnv", "TwinVectorEnv", "ExternalController", "history_lookback", "window_offsets"]
 
 ENV_ID = "twin/Grid-v0"
 
@@ -78,10 +85,24 @@ class ExternalController(Controller):
         super().__init__(net)
         self.nominal = NominalController(net, reserve_margin=reserve_margin)
         self.pending: np.ndarray | None = None
+        self.nominal_log: list[np.ndarray] = []
+        """The normalised actions (B, 2 n_gen) ``nominal`` took in the hours without one pending."""
+
+    def normalise(self, obs: Observation, action: Action) -> np.ndarray:
+        """The inverse map: ``action``'s p and v as entries in [-1, 1] (NaN where a window is a
+        point, as a renewable unit's with nothing available: any action gives that output)."""
+        gens = self.net.gens
+        width_p = obs.p_hi_mw - obs.p_lo_mw
+        width_v = np.broadcast_to(gens.vm_max_pu - gens.vm_min_pu, width_p.shape)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            a_p = np.where(width_p > 1e-9, 2.0 * (action.p_mw - obs.p_lo_mw) / width_p - 1.0, np.nan)
+            a_v = np.where(width_v > 1e-9, 2.0 * (action.vm_pu - gens.vm_min_pu) / width_v - 1.0, np.nan)
+        return np.clip(np.concatenate([a_p, a_v], axis=-1), -1.0, 1.0)
 
     def act(self, obs: Observation) -> Action:
         base = self.nominal.act(obs)
         if self.pending is None:
+            self.nominal_log.append(self.normalise(obs, base))
             return base
         a = np.clip(np.asarray(self.pending, dtype=float), -1.0, 1.0)
         g = self.net.n_gen
@@ -90,6 +111,54 @@ class ExternalController(Controller):
         p = obs.p_lo_mw + u_p * (obs.p_hi_mw - obs.p_lo_mw)
         v = gens.vm_min_pu + u_v * (gens.vm_max_pu - gens.vm_min_pu)
         return Action(p_mw=p, vm_pu=v, commit=base.commit)
+
+
+class _Cohort:
+    """Episodes that start together: one batched twin of B rows, its warm-up run under
+    ``nominal``, then an hour per :meth:`step`. ``hist`` (B, hours, N, F') holds every row's
+    node features, the history then the episode."""
+
+    def __init__(self, env: "TwinEnv", starts, weathers) -> None:
+        warmup = env.lookback + 1
+        self.twin = build(env.scenario, seeds=[int(w) for w in weathers],
+                          start_hours=[int(s) - warmup for s in starts],
+                          controller="twin.env:ExternalController", controller_params={},
+                          net=env.net)
+        self.twin.setup()
+        self.controller: ExternalController = self.twin.controller
+        self.controller.pending = None
+        self.net, self.offsets = env.net, env.offsets
+        b, n, f = len(starts), env.net.n_bus, env.n_features
+        self.hist = np.zeros((b, warmup + env.episode_hours, n, f), dtype=np.float32)
+        self.filled = 0
+        self.last: dict[str, np.ndarray] = {}
+        self.twin.run(warmup, [lambda t, out: self._push(out)])
+        self.nominal_actions = np.concatenate(self.controller.nominal_log, axis=0).reshape(
+            warmup, b, -1).transpose(1, 0, 2)
+        """(B, warm-up hours, 2 n_gen): ``nominal``'s normalised actions in the warm-up."""
+
+    def step(self, actions: np.ndarray) -> dict[str, np.ndarray]:
+        """One hour with ``actions`` (B, 2 n_gen); the metrics of that hour, (B,) each."""
+        self.controller.pending = actions
+        self.twin.run(1, [lambda t, out: self._push(out)])
+        return self.last
+
+    def _push(self, out: dict) -> None:
+        grid = out["grid"]
+        self.hist[:, self.filled] = node_features(
+            self.net, vm_pu=grid["vm_pu"], va_rad=grid["va_rad"],
+            p_load_mw=out["load"]["p_load_mw"], q_load_mvar=out["load"]["q_load_mvar"],
+            branch_p_mw=grid["branch_p_mw"], branch_q_mvar=grid["branch_q_mvar"])
+        self.filled += 1
+        self.last = {**out["metrics"], "converged": grid["converged"]}
+
+    def observation(self, row: int) -> dict[str, np.ndarray]:
+        now = self.filled - 1
+        return {name: np.ascontiguousarray(self.hist[row, now - o].transpose(1, 2, 0))
+                for name, o in zip(GRAINS, self.offsets)}
+
+
+GRAINS = ("recent", "daily", "weekly")
 
 
 class TwinEnv(gym.Env):
@@ -107,6 +176,7 @@ class TwinEnv(gym.Env):
         self.grains = tuple(int(g) for g in grains)
         if len(self.grains) != 3 or min(self.grains) < 1:
             raise ValueError(f"grains must be three lengths >= 1 (T_r, T_d, T_w), got {grains}")
+        self.n_d = int(n_d)
         self.offsets = window_offsets(self.grains, n_d)
         self.lookback = history_lookback(self.grains, n_d)
         if self.lookback + 1 + self.episode_hours > HOURS_PER_YEAR:
@@ -120,74 +190,173 @@ class TwinEnv(gym.Env):
         self.action_space = spaces.Box(-1.0, 1.0, (2 * g,), dtype=np.float32)
         self.observation_space = spaces.Dict({
             name: spaces.Box(-np.inf, np.inf, (n, f, len(o)), dtype=np.float32)
-            for name, o in zip(("recent", "daily", "weekly"), self.offsets)})
-        self.twin: Twin | None = None
-        self._hist = np.zeros((0, n, f), dtype=np.float32)
+            for name, o in zip(GRAINS, self.offsets)})
+        self._cohort: _Cohort | None = None
+
+    def draw_episode(self, rng: np.random.Generator) -> tuple[int, int]:
+        """An episode's start hour (room for the weekly history before it) and weather seed."""
+        start = int(rng.integers(self.lookback + 1, HOURS_PER_YEAR - self.episode_hours + 1))
+        return start, int(rng.integers(0, 2 ** 31))
 
     # -- gymnasium API --------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        rng = self.np_random
-        warmup = self.lookback + 1
-        start = int(rng.integers(warmup, HOURS_PER_YEAR - self.episode_hours + 1))
-        weather = int(rng.integers(0, 2 ** 31))
+        start, weather = self.draw_episode(self.np_random)
         self.start_hour, self.weather_seed = start, weather
-        self.twin = build(self.scenario, seeds=[weather],
-                          start_hours=[start - warmup],
-                          controller="twin.env:ExternalController", controller_params={})
-        self.twin.setup()
-        self.controller: ExternalController = self.twin.controller
-        self.controller.pending = None
-        n, f = self.net.n_bus, self.n_features
-        self._hist = np.zeros((self.lookback + 1 + self.episode_hours, n, f), dtype=np.float32)
-        self._filled = 0
-        self._last: dict[str, np.ndarray] = {}
-        self.twin.run(warmup, [lambda t, out: self._push(out)])
+        self._cohort = _Cohort(self, [start], [weather])
         self.t = 0
-        return self._observation(), {"start_hour": start, "weather_seed": weather}
+        return self._cohort.observation(0), {"start_hour": start, "weather_seed": weather}
 
     def step(self, action):
-        if self.twin is None:
+        if self._cohort is None:
             raise RuntimeError("call reset() before step()")
         a = np.asarray(action, dtype=float).reshape(1, -1)
         if a.shape[1] != self.action_space.shape[0]:
             raise ValueError(f"action has {a.shape[1]} entries; expected "
                              f"{self.action_space.shape[0]} (p and v of each unit)")
-        self.controller.pending = a
-        self.twin.run(1, [lambda t, out: self._push(out)])
+        m = self._cohort.step(a)
         self.t += 1
-        m = self._last
         reward = float(m["reward"][0])
         terminated = not bool(m["converged"][0])
         truncated = self.t >= self.episode_hours and not terminated
         info = {k: float(v[0]) for k, v in m.items() if k != "converged"}
-        return self._observation(), reward, terminated, truncated, info
+        return self._cohort.observation(0), reward, terminated, truncated, info
 
     # -- pieces ---------------------------------------------------------------------------
-    def _push(self, out: dict) -> None:
-        grid = out["grid"]
-        x = node_features(self.net, vm_pu=grid["vm_pu"], va_rad=grid["va_rad"],
-                          p_load_mw=out["load"]["p_load_mw"],
-                          q_load_mvar=out["load"]["q_load_mvar"],
-                          branch_p_mw=grid["branch_p_mw"], branch_q_mvar=grid["branch_q_mvar"])
-        self._hist[self._filled] = x[0]
-        self._filled += 1
-        self._last = {**out["metrics"], "converged": grid["converged"]}
+    @property
+    def twin(self) -> Twin | None:
+        """The twin of the current episode (None before the first reset)."""
+        return self._cohort.twin if self._cohort is not None else None
 
-    def _observation(self) -> dict[str, np.ndarray]:
-        now = self._filled - 1
-        return {name: np.ascontiguousarray(self._hist[now - o].transpose(1, 2, 0))
-                for name, o in zip(("recent", "daily", "weekly"), self.offsets)}
+    @property
+    def controller(self) -> ExternalController | None:
+        return self._cohort.controller if self._cohort is not None else None
+
+    @property
+    def nominal_actions(self) -> np.ndarray:
+        """The normalised actions ``nominal`` took in this episode's warm-up hours, (hours, 2 n_gen);
+        NaN where the hour's window was a point (:meth:`ExternalController.normalise`)."""
+        if self._cohort is None:
+            return np.zeros((0, self.action_space.shape[0]))
+        return self._cohort.nominal_actions[0]
 
     @property
     def history(self) -> np.ndarray:
         """The node features of every hour so far, (hours, N, F'): the history, then the episode."""
-        return self._hist[:self._filled]
+        if self._cohort is None:
+            return np.zeros((0, self.net.n_bus, self.n_features), dtype=np.float32)
+        return self._cohort.hist[0, :self._cohort.filled]
+
+
+class TwinVectorEnv(gym.vector.VectorEnv):
+    """``num_envs`` episodes of :class:`TwinEnv` stepped through the twin's batched run at once.
+
+    Episodes that start at the same step share one batched twin (a *cohort*:
+    one warm-up, one batched power flow per hour for all its rows), so a batch
+    whose episodes all run their ``episode_hours`` costs one twin of
+    ``num_envs`` rows. Sub-environments autoreset on the step after they end
+    (Gymnasium's next-step mode: that step ignores their action and returns
+    the new episode's first observation with reward 0); those that end
+    together restart together in a new cohort, and a cohort whose rows have
+    all ended is dropped. ``reset(seed=s)`` seeds sub-environment i with
+    ``s + i``, so its episodes are those of ``TwinEnv.reset(seed=s + i)`` and
+    the ones that follow from that generator. ``info`` holds each hour's
+    metrics, ``start_hour`` and ``weather_seed`` as (num_envs,) arrays.
+    """
+
+    metadata = {"render_modes": [], "autoreset_mode": gym.vector.AutoresetMode.NEXT_STEP}
+
+    def __init__(self, scenario: str | Path | Scenario = "scenarios/year_33.yaml",
+                 num_envs: int = 8, *, episode_hours: int = 128,
+                 grains: tuple[int, int, int] = (32, 16, 4), n_d: int = 24) -> None:
+        if int(num_envs) < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.single = TwinEnv(scenario, episode_hours=episode_hours, grains=grains, n_d=n_d)
+        self.num_envs = int(num_envs)
+        self.single_observation_space = self.single.observation_space
+        self.single_action_space = self.single.action_space
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space,
+                                                              self.num_envs)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
+        self.net, self.episode_hours = self.single.net, self.single.episode_hours
+        self._rngs: list[np.random.Generator] = []
+        self._where: list[tuple[_Cohort, int]] = []
+        self._t = np.zeros(self.num_envs, dtype=np.int64)
+        self._ended = np.zeros(self.num_envs, dtype=bool)
+        self._start = np.zeros(self.num_envs, dtype=np.int64)
+        self._weather = np.zeros(self.num_envs, dtype=np.int64)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is None:
+            seeds = [int(x) for x in self.np_random.integers(0, 2 ** 31, self.num_envs)]
+        else:
+            seeds = [int(seed) + i for i in range(self.num_envs)]
+        self._rngs = [gym.utils.seeding.np_random(s)[0] for s in seeds]
+        self._where = [None] * self.num_envs            # type: ignore[list-item]
+        self._start_episodes(np.arange(self.num_envs))
+        return self._observations(), self._info({})
+
+    def step(self, actions):
+        if not self._rngs:
+            raise RuntimeError("call reset() before step()")
+        a = np.asarray(actions, dtype=float).reshape(self.num_envs, -1)
+        if a.shape[1] != self.single_action_space.shape[0]:
+            raise ValueError(f"actions have {a.shape[1]} entries per environment; expected "
+                             f"{self.single_action_space.shape[0]} (p and v of each unit)")
+        restart = np.flatnonzero(self._ended)
+        live = np.flatnonzero(~self._ended)
+        rewards = np.zeros(self.num_envs)
+        terminated = np.zeros(self.num_envs, dtype=bool)
+        metrics: dict[str, np.ndarray] = {}
+        for cohort in {id(c): c for c, _ in (self._where[i] for i in live)}.values():
+            rows = [i for i in live if self._where[i][0] is cohort]
+            pending = np.zeros((cohort.hist.shape[0], a.shape[1]))
+            for i in rows:
+                pending[self._where[i][1]] = a[i]          # rows that ended take a = 0, unread
+            m = cohort.step(pending)
+            for i in rows:
+                r = self._where[i][1]
+                rewards[i] = m["reward"][r]
+                terminated[i] = not bool(m["converged"][r])
+                for k, v in m.items():
+                    if k != "converged":
+                        metrics.setdefault(k, np.full(self.num_envs, np.nan))[i] = v[r]
+        self._t[live] += 1
+        truncated = np.zeros(self.num_envs, dtype=bool)
+        truncated[live] = (self._t[live] >= self.episode_hours) & ~terminated[live]
+        if restart.size:
+            self._start_episodes(restart)
+        self._ended[:] = terminated | truncated
+        return (self._observations(), rewards, terminated, truncated, self._info(metrics))
+
+    # -- pieces ---------------------------------------------------------------------------
+    def _start_episodes(self, rows: np.ndarray) -> None:
+        draws = [self.single.draw_episode(self._rngs[i]) for i in rows]
+        cohort = _Cohort(self.single, [d[0] for d in draws], [d[1] for d in draws])
+        for j, (i, (start, weather)) in enumerate(zip(rows, draws)):
+            self._where[i] = (cohort, j)
+            self._start[i], self._weather[i] = start, weather
+        self._t[rows] = 0
+        self._ended[rows] = False
+
+    def _observations(self) -> dict[str, np.ndarray]:
+        obs = [c.observation(j) for c, j in self._where]
+        return {name: np.stack([o[name] for o in obs]) for name in GRAINS}
+
+    def _info(self, metrics: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return {**metrics, "start_hour": self._start.copy(), "weather_seed": self._weather.copy()}
+
+    def history(self, i: int) -> np.ndarray:
+        """Sub-environment ``i``'s node features so far, (hours, N, F'): its history, then its episode."""
+        cohort, j = self._where[i]
+        return cohort.hist[j, :cohort.filled]
 
 
 def _register() -> None:
     if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point="twin.env:TwinEnv")
+        gym.register(id=ENV_ID, entry_point="twin.env:TwinEnv",
+                     vector_entry_point="twin.env:TwinVectorEnv")
 
 
 _register()
