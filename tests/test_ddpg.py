@@ -215,6 +215,61 @@ def test_exploration_noise_and_seeds(env):
     assert torch.equal(state, torch.random.get_rng_state())  # the global generator untouched
 
 
+def test_action_prior_starts_the_actor_at_nominals_mean_action(env):
+    agent = _agent(env, actor_l2=10.0)
+    env.reset(seed=2)
+    nominal = env.nominal_actions
+    g = env.net.n_gen
+    assert nominal.shape == (env.lookback + 1, 2 * g)
+    # nominal takes every available renewable MW; a point window (no sun) is NaN, not a choice
+    kind = np.asarray(env.net.gens.kind)
+    ren = np.flatnonzero(kind != "thermal")
+    finite = np.isfinite(nominal[:, ren])
+    assert finite.any() and np.all(nominal[:, ren][finite] == 1.0)
+    assert np.isnan(nominal[:, np.flatnonzero(kind == "pv")]).any()
+    np.testing.assert_allclose(nominal[:, g:], 0.0, atol=1e-12)     # v = 1.0 in [0.95, 1.05]
+    prior = np.nan_to_num(np.nanmean(nominal, axis=0))
+    agent.set_action_prior(prior)
+    obs = env.reset(seed=5)[0]
+    np.testing.assert_allclose(agent.act(obs), np.clip(prior, -0.999, 0.999), atol=0.02)
+    # actor_l2 pulls towards the prior: an update leaves a prior-valued actor near it
+    for seed in (1, 2):
+        _play(env, agent, seed, explore=True)
+    for _ in range(5):
+        agent.update()
+    assert np.abs(agent.act(obs) - np.clip(prior, -0.999, 0.999)).max() < 0.1
+    with pytest.raises(ValueError, match="entries"):
+        agent.set_action_prior(np.zeros(3))
+
+
+def test_voltage_noise_and_the_twin_critic_options(env):
+    agent = _agent(env, noise_std=0.1, noise_std_v=0.01, twin_critic=True, target_noise=0.2,
+                   policy_delay=2)
+    g = env.net.n_gen
+    obs = env.reset(seed=4)[0]
+    det = agent.act(obs)
+    draws = np.array([agent.act(obs, explore=True) - det for _ in range(200)])
+    assert 0.07 < draws[:, :g].std() < 0.13 and 0.007 < draws[:, g:].std() < 0.013
+    for seed in (1, 2):
+        _play(env, agent, seed)
+    actor0 = [p.detach().clone() for p in agent.actor.parameters()]
+    critic2 = [p.detach().clone() for p in agent.critic2.parameters()]
+    out = agent.update()                   # update 0: critics and actor
+    assert np.isfinite(out["actor_loss"])
+    actor1 = [p.detach().clone() for p in agent.actor.parameters()]
+    out = agent.update()                   # update 1: critics only (policy_delay = 2)
+    assert np.isnan(out["actor_loss"]) and np.isfinite(out["critic_loss"])
+    assert any(not torch.equal(a, b) for a, b in zip(actor0, actor1))
+    assert all(torch.equal(a, b) for a, b in zip(actor1, agent.actor.parameters()))
+    assert any(not torch.equal(a, b) for a, b in zip(critic2, agent.critic2.parameters()))
+    state = agent.state_dict()
+    assert {"critic2", "critic2_target"} <= set(state["modules"])
+    with pytest.raises(ValueError, match="policy_delay"):
+        DDPGConfig(policy_delay=0)
+    with pytest.raises(ValueError, match="action_prior"):
+        DDPGConfig(action_prior="zero")
+
+
 # -- checkpoints -------------------------------------------------------------------------------
 def test_checkpoint_round_trip_gives_identical_actions(env, trained):
     agent, path = trained
@@ -316,7 +371,7 @@ def _cli(tmp, *extra):
             "--batch-size", "8", "--encoder-batch", "4", "--encoder-every", "2",
             "--encoder", "n_blocks=1,cheb_filters=4,time_filters=4,node_dim=4,out_dim=16",
             "--ddpg", "warmup=8,hidden=[32,32,32],buffer_capacity=1000",
-            "--checkpoint-every", "1", "--quiet", "--threads", "1", "--out", str(tmp), *extra]
+            "--checkpoint-every", "1", "--eval-every", "1", "--eval-episodes", "2", "--quiet", "--threads", "1", "--out", str(tmp), *extra]
     return main(args)
 
 
@@ -353,47 +408,71 @@ def test_resume_continues_bit_for_bit(tmp_path):
     for name in ("train_log.csv", "train_reward.png"):
         assert (tmp_path / "split" / name).is_file()
     lines = (tmp_path / "split" / "train_log.csv").read_text().splitlines()
-    assert lines[0] == "episode,reward,steps,wall_s,critic_loss,actor_loss" and len(lines) == 3
+    assert lines[0] == ("episode,reward,steps,wall_s,critic_loss,actor_loss,eval_reward")
+    assert len(lines) == 3
+    # the evaluations resume too, and the best policy is the one of the best evaluation
+    evals = [r["eval_reward"] for r in a["log"]]
+    assert evals == [r["eval_reward"] for r in b["log"]] and all(np.isfinite(evals))
+    best = load_checkpoint(tmp_path / "split" / "best_policy.safetensors").meta
+    assert best["eval_reward"] == max(evals) and best["episodes"] == 1 + int(np.argmax(evals))
 
 
-@pytest.mark.slow
 def test_short_training_beats_a_random_policy(tmp_path):
-    """Six 24-hour episodes on ieee33: the critic's TD error falls and the policy scores above
-    uniformly random actions on fixed episodes.
+    """Six 24-hour episodes on ieee33: the critic's TD error falls, and on fixed episodes the
+    policy scores above uniformly random actions and within 5 % of ``nominal``.
 
-    What it guards against is the failure plain DDPG shows on such a short run (the actor
-    saturating at +-1 below random: module docstring of controllers.ddpg.agent), so it trains
-    with the strong actor regularisation (actor_l2 = 1) that keeps a short run sound.
+    It trains with the default recipe (nominal prior, small voltage noise, TD3's fixes; module
+    docstring of controllers.ddpg.agent) but a p anchor of 1 instead of 30, so that the
+    actor does move in six episodes. The prior alone beats random actions; what can fail is
+    training that wrecks it, as plain DDPG did (voltage collapse within four episodes).
     """
     import csv
 
-    from twin.train import TrainOptions, train
+    from twin.env import TwinVectorEnv
+    from twin.train import TrainOptions, eval_seed, nominal_reference, train
 
-    hours, seeds = 24, (1000, 1001)
+    hours = 24
     options = TrainOptions(episodes=6, seed=0, episode_hours=hours, updates_per_step=2,
-                           checkpoint_every=6, encoder=TINY,
+                           checkpoint_every=6, eval_every=3, eval_episodes=2, encoder=TINY,
                            ddpg=dict(batch_size=64, warmup=64, encoder_batch=16, actor_l2=1.0))
-    train(SCENARIOS / "year_33.yaml", out=tmp_path, options=options, progress=False,
-          log=lambda *a: None)
+    summary = train(SCENARIOS / "year_33.yaml", out=tmp_path, options=options, progress=False,
+                    log=lambda *a: None)
     with open(tmp_path / "train_log.csv", newline="") as fh:
         losses = [float(r["critic_loss"]) for r in csv.DictReader(fh) if r["critic_loss"] != "nan"]
     assert len(losses) >= 3 and losses[-1] < losses[0] / 3, losses
     policy = load_checkpoint(tmp_path / "policy.safetensors")
-    env = TwinEnv(SCENARIOS / "year_33.yaml", episode_hours=hours)
+    vec = TwinVectorEnv(SCENARIOS / "year_33.yaml", 3, episode_hours=hours)
 
     def total(act) -> float:
-        out = 0.0
-        for s in seeds:
-            obs = env.reset(seed=s)[0]
-            while True:
-                obs, r, terminated, truncated, _ = env.step(act(obs))
-                out += r
-                if terminated or truncated:
-                    break
-        return out / len(seeds)
+        obs, _ = vec.reset(seed=eval_seed(1000))        # the episodes nominal_reference plays
+        out, live = np.zeros(vec.num_envs), np.ones(vec.num_envs, dtype=bool)
+        for _ in range(hours):
+            obs, r, terminated, truncated, _ = vec.step(act(obs))
+            out += np.where(live, r, 0.0)
+            live &= ~(terminated | truncated)
+        return float(out.mean())
 
     rng = np.random.default_rng(0)
-    random_policy = total(lambda obs: rng.uniform(-1, 1, env.action_space.shape))
+    random_policy = total(lambda obs: rng.uniform(-1, 1, vec.action_space.shape))
     with torch.no_grad():
-        learned = total(lambda obs: policy(*_as_windows(obs))[0].numpy())
+        learned = total(lambda obs: policy(*_as_windows(obs)).numpy())
+    nominal = nominal_reference(vec, 1000)
     assert learned > random_policy + 50, (learned, random_policy)
+    assert learned > 0.95 * nominal, (learned, nominal)
+    assert np.isfinite(summary["best_eval_reward"]) and np.isfinite(summary["nominal_eval_reward"])
+
+
+def test_traced_policy_decides_exactly_as_the_eager_one(trained):
+    _, path = trained
+    scenario = load_scenario(SCENARIOS / "short_33.yaml")
+    actions = {}
+    for trace in (True, False):
+        tw = build(scenario, seeds=[1, 2], controller=CONTROLLER,
+                   controller_params={"checkpoint": str(path), "trace": trace})
+        tw.setup()
+        seen = []
+        tw.run(6, [lambda t, out, seen=seen: seen.append(np.array(tw.controller.last_action))])
+        actions[trace] = np.stack(seen)
+        assert (tw.controller._traced.get(2) is not None) == trace   # traced, not fallen back
+    np.testing.assert_array_equal(actions[True], actions[False])
+    assert tw.controller._traced == {} and torch.get_num_threads() == 1

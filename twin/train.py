@@ -7,10 +7,16 @@ into ``--out`` (default ``results/<scenario name>/train``):
 - ``policy.safetensors``: the policy that ships (actor, encoder, normaliser
   and the metadata that checks it fits; :func:`controllers.ddpg.agent.load_checkpoint`),
   for the ``ddpg`` controller's ``checkpoint`` parameter;
+- ``best_policy.safetensors``: the policy as it was at the evaluation with
+  the highest reward so far (every ``--eval-every`` episodes the policy acts
+  without exploration noise on ``--eval-episodes`` fixed episodes, drawn from
+  the seed and stepped together through the twin's vector environment), as
+  Stable-Baselines3's evaluation callback keeps its best model;
 - ``state/``: the whole training state (weights, target networks, optimiser
   states, generators, counters, the replay buffer), for ``--resume``;
 - ``train_log.csv``: one row per episode: episode, reward (sum over the
-  episode), steps, wall time, mean critic and actor loss of its updates;
+  episode), steps, wall time, mean critic and actor loss of its updates, and
+  the evaluation reward (mean over the evaluation episodes; empty between);
 - ``train_reward.png``: the average episode reward over windows of 100
   episodes (paper Fig. att_train_res), min(100, n) while fewer have run.
 
@@ -36,6 +42,7 @@ import os
 import sys
 import tempfile
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -46,8 +53,9 @@ from twin.checkpoint import load_state, save_state
 from twin.errors import TwinError
 from twin.scenario import Scenario, ScenarioError, load_scenario
 
-LOG_COLUMNS = ("episode", "reward", "steps", "wall_s", "critic_loss", "actor_loss")
+LOG_COLUMNS = ("episode", "reward", "steps", "wall_s", "critic_loss", "actor_loss", "eval_reward")
 POLICY_FILE = "policy.safetensors"
+BEST_FILE = "best_policy.safetensors"
 STATE_DIR = "state"
 LOG_FILE = "train_log.csv"
 PLOT_FILE = "train_reward.png"
@@ -62,6 +70,10 @@ class TrainOptions:
     episode_hours: int = 128
     updates_per_step: int = 1
     checkpoint_every: int = 10
+    eval_every: int = 5
+    """Evaluate the policy (no exploration noise) every that many episodes; 0: never."""
+    eval_episodes: int = 4
+    """Fixed evaluation episodes (drawn from the seed), stepped together through the twin."""
     encoder: dict[str, Any] = field(default_factory=dict)
     """:class:`controllers.ddpg.astgcn.EncoderConfig` fields other than N and F'."""
     ddpg: dict[str, Any] = field(default_factory=dict)
@@ -74,6 +86,49 @@ def episode_seed(seed: int, episode: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(episode), 0x7EA1]).generate_state(1)[0])
 
 
+def eval_seed(seed: int) -> int:
+    """The vector environment seed of the evaluation episodes: from the training seed alone."""
+    return int(np.random.SeedSequence([int(seed), 0xE7A1]).generate_state(1)[0] >> 1)
+
+
+def evaluate_policy(agent, vec, seed: int) -> float:
+    """Mean episode reward of ``agent``'s deterministic policy on ``vec``'s episodes from
+    :func:`eval_seed` of the training ``seed`` (each sub-environment one episode; hours after
+    its end count 0)."""
+    obs, _ = vec.reset(seed=eval_seed(seed))
+    total = np.zeros(vec.num_envs)
+    live = np.ones(vec.num_envs, dtype=bool)
+    for _ in range(vec.episode_hours):
+        obs, r, term, trunc, _ = vec.step(agent.act(obs))
+        total += np.where(live, r, 0.0)
+        live &= ~(term | trunc)
+        if not live.any():
+            break
+    return float(total.mean())
+
+
+def nominal_reference(vec, seed: int) -> float:
+    """Mean episode reward of ``nominal`` on the evaluation episodes of :func:`evaluate_policy`
+    (the same start hours, weather and warm-up), for comparison."""
+    from twin.build import build
+
+    _, info = vec.reset(seed=eval_seed(seed))
+    warmup = vec.single.lookback + 1
+    tw = build(vec.single.scenario, seeds=[int(w) for w in info["weather_seed"]],
+               start_hours=[int(h) - warmup for h in info["start_hour"]], controller="nominal",
+               net=vec.net)
+    tw.setup()
+    rewards, live = [], np.ones(vec.num_envs, dtype=bool)
+
+    def keep(t, out):
+        rewards.append(np.where(live, out["metrics"]["reward"], 0.0))
+        if len(rewards) > warmup:
+            live[:] &= out["grid"]["converged"]
+
+    tw.run(warmup + vec.episode_hours, [keep])
+    return float(np.sum(rewards[warmup:], axis=0).mean())
+
+
 def default_out(scenario: Scenario) -> Path:
     return Path("results") / (scenario.name or Path(scenario.source).stem or "scenario") / "train"
 
@@ -82,6 +137,7 @@ def _run_config(scenario: Scenario, opts: TrainOptions, enc_cfg, ddpg_cfg) -> di
     return json.loads(json.dumps({
         "scenario": scenario.replace(source="").to_dict(), "seed": opts.seed,
         "episode_hours": opts.episode_hours, "updates_per_step": opts.updates_per_step,
+        "eval_every": opts.eval_every, "eval_episodes": opts.eval_episodes,
         "encoder": enc_cfg.to_dict(), "ddpg": ddpg_cfg.to_dict()}))
 
 
@@ -97,16 +153,24 @@ def train(scenario: Scenario | str | os.PathLike, *, out: str | os.PathLike | No
                                         default_reward_scale, save_checkpoint)
     from controllers.ddpg.astgcn import EncoderConfig
     from controllers.ddpg.buffer import feature_mask
-    from twin.env import TwinEnv
+    from twin.env import TwinEnv, TwinVectorEnv
 
     opts = options or TrainOptions()
     if not isinstance(scenario, Scenario):
         scenario = load_scenario(scenario)
-    if opts.episodes < 1 or opts.checkpoint_every < 1 or opts.updates_per_step < 0:
-        raise ValueError("episodes and checkpoint_every must be >= 1, updates_per_step >= 0")
+    if (opts.episodes < 1 or opts.checkpoint_every < 1 or opts.updates_per_step < 0
+            or opts.eval_every < 0 or opts.eval_episodes < 1):
+        raise ValueError("episodes, checkpoint_every and eval_episodes must be >= 1, "
+                         "updates_per_step and eval_every >= 0")
     out = Path(out) if out is not None else default_out(scenario)
     state_dir = out / STATE_DIR
     env = TwinEnv(scenario, episode_hours=opts.episode_hours)
+    eval_env = reference = None
+    if opts.eval_every:
+        eval_env = TwinVectorEnv(scenario, opts.eval_episodes, episode_hours=opts.episode_hours)
+        reference = nominal_reference(eval_env, opts.seed)
+        log(f"evaluation every {opts.eval_every} episodes on {opts.eval_episodes} fixed "
+            f"episodes; nominal scores {reference:.1f} on them")
     net = env.net
     enc_cfg = EncoderConfig(n_nodes=net.n_bus, n_features=env.n_features, grains=env.grains,
                             **opts.encoder)
@@ -149,9 +213,17 @@ def train(scenario: Scenario | str | os.PathLike, *, out: str | os.PathLike | No
         normaliser = Normaliser.from_history(env.history, feature_mask(net))
         agent = DDPGAgent(net, enc_cfg, normaliser, config=ddpg_cfg, seed=opts.seed,
                           grains=env.grains, n_d=24)
+        if ddpg_cfg.action_prior == "nominal":
+            with np.errstate(invalid="ignore"), warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)     # a unit never free to move
+                prior = np.nanmean(env.nominal_actions, axis=0)
+            agent.set_action_prior(np.nan_to_num(prior, nan=0.0))
     out.mkdir(parents=True, exist_ok=True)
     meta = {"scenario": scenario.name or str(scenario.source), "seed": opts.seed,
             "command": command or "", "episode_hours": opts.episode_hours}
+
+    evals = [r["eval_reward"] for r in rows if np.isfinite(r.get("eval_reward", math.nan))]
+    best = max(evals) if evals else -math.inf
 
     def checkpoint(n_done: int) -> None:
         save_checkpoint(out / POLICY_FILE, agent, {**meta, "episodes": n_done})
@@ -166,20 +238,32 @@ def train(scenario: Scenario | str | os.PathLike, *, out: str | os.PathLike | No
             if e == 0 and first_obs is not None:
                 row["wall_s"] += t_reset                   # its reset ran before the agent existed
             first_obs = None
+            row["eval_reward"] = math.nan
+            if eval_env is not None and (e + 1) % opts.eval_every == 0:
+                row["eval_reward"] = evaluate_policy(agent, eval_env, opts.seed)
+                if row["eval_reward"] > best:
+                    best = row["eval_reward"]
+                    save_checkpoint(out / BEST_FILE, agent,
+                                    {**meta, "episodes": e + 1, "eval_reward": best,
+                                     "eval_episodes": opts.eval_episodes,
+                                     "eval_nominal_reward": reference})
             rows.append(row)
             _write_log(out / LOG_FILE, rows)
             if outer is not None:
-                outer.set_postfix(reward=f"{row['reward']:.1f}", steps=row["steps"])
+                outer.set_postfix(reward=f"{row['reward']:.1f}", steps=row["steps"],
+                                  best_eval=f"{best:.1f}")
                 outer.update(1)
             if (e + 1) % opts.checkpoint_every == 0 or e + 1 == opts.episodes:
                 checkpoint(e + 1)
-                reward_plot(rows, out / PLOT_FILE, title=scenario.name or "")
+                reward_plot(rows, out / PLOT_FILE, title=scenario.name or "", reference=reference)
     finally:
         if outer is not None:
             outer.close()
     rewards = [r["reward"] for r in rows]
     w = min(100, len(rewards))
     return {"episodes": len(rows), "out": str(out), "policy": str(out / POLICY_FILE),
+            "best_policy": str(out / BEST_FILE) if np.isfinite(best) else None,
+            "best_eval_reward": best, "nominal_eval_reward": reference,
             "wall_s": time.perf_counter() - t_all, "n_updates": agent.n_updates,
             "last_reward": rewards[-1] if rewards else math.nan,
             "mean_reward_last": float(np.mean(rewards[-w:])) if rewards else math.nan,
@@ -216,7 +300,8 @@ def _episode(env, agent, e: int, opts: TrainOptions, obs, progress: bool) -> dic
             bar.close()
     return {"episode": e + 1, "reward": total, "steps": steps,
             "wall_s": time.perf_counter() - t0,
-            **{k: float(np.mean(v)) if v else math.nan for k, v in losses.items()}}
+            **{k: float(np.nanmean(v)) if np.isfinite(v).any() else math.nan
+               for k, v in losses.items()}}
 
 
 def _plain(x):
@@ -247,7 +332,7 @@ def _write_log(path: Path, rows: list[Mapping[str, Any]]) -> None:
     w = csv.DictWriter(buf, fieldnames=LOG_COLUMNS, lineterminator="\n")
     w.writeheader()
     for r in rows:
-        w.writerow({k: r[k] for k in LOG_COLUMNS})
+        w.writerow({k: r.get(k, math.nan) for k in LOG_COLUMNS})
     _replace_text(path, buf.getvalue())
 
 
@@ -260,7 +345,8 @@ def moving_average(values, window: int) -> np.ndarray:
     return (c[i] - c[lo]) / (i - lo)
 
 
-def reward_plot(rows: list[Mapping[str, Any]], path: str | os.PathLike, *, title: str = "") -> Path:
+def reward_plot(rows: list[Mapping[str, Any]], path: str | os.PathLike, *, title: str = "",
+                reference: float | None = None) -> Path:
     """Episode rewards and their average over 100 episodes (min(100, n)); paper Fig. att_train_res."""
     from matplotlib.figure import Figure
 
@@ -272,6 +358,14 @@ def reward_plot(rows: list[Mapping[str, Any]], path: str | os.PathLike, *, title
     ax.plot(ep, rew, color="#9ecae1", linewidth=0.8, label="episode reward")
     ax.plot(ep, moving_average(rew, w), color="#1f4e79", linewidth=1.8,
             label=f"average over {w} episodes")
+    ev = np.array([r.get("eval_reward", math.nan) for r in rows], dtype=float)
+    if np.isfinite(ev).any():
+        ok = np.isfinite(ev)
+        ax.plot(ep[ok], ev[ok], "o-", color="#d95f02", markersize=3, linewidth=1.0,
+                label="evaluation (no exploration noise)")
+    if reference is not None and np.isfinite(reference):
+        ax.axhline(reference, color="#555555", linestyle="--", linewidth=1.0,
+                   label="nominal on the evaluation episodes")
     ax.set(xlabel="episode", ylabel="reward per episode",
            title=f"DDPG training{' — ' + title if title else ''}")
     ax.grid(alpha=0.3)
@@ -326,6 +420,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--updates-per-step", type=int, default=1, metavar="U",
                         help="DDPG updates per environment step (default 1)")
     parser.add_argument("--episode-hours", type=int, default=128, help="hours per episode (128)")
+    parser.add_argument("--eval-every", type=int, default=5, metavar="K",
+                        help="evaluate the noise-free policy every K episodes, keep the best "
+                             "(default 5; 0: never)")
+    parser.add_argument("--eval-episodes", type=int, default=4, metavar="N",
+                        help="fixed evaluation episodes (default 4)")
     parser.add_argument("--batch-size", type=int, default=None, help="DDPG batch (default 256)")
     parser.add_argument("--encoder-batch", type=int, default=None, metavar="M",
                         help="rows of a batch encoded afresh, the rest from the embedding cache "
@@ -354,6 +453,7 @@ def main(argv: list[str] | None = None) -> int:
                             episode_hours=args.episode_hours,
                             updates_per_step=args.updates_per_step,
                             checkpoint_every=args.checkpoint_every,
+                            eval_every=args.eval_every, eval_episodes=args.eval_episodes,
                             encoder=_key_values(args.encoder), ddpg=ddpg)
         scenario = load_scenario(args.scenario)
         command = " ".join(["python -m twin.train", *(argv if argv is not None else sys.argv[1:])])
@@ -367,6 +467,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{summary['episodes']} episodes, {summary['n_updates']} updates, "
               f"mean reward of the last {min(100, summary['episodes'])}: "
               f"{summary['mean_reward_last']:.2f}; policy in {summary['policy']}")
+        if summary["best_policy"]:
+            print(f"best evaluation reward {summary['best_eval_reward']:.2f}: "
+                  f"{summary['best_policy']}")
     return 0
 
 

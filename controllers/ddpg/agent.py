@@ -45,21 +45,46 @@ computed by an older encoder (at a full buffer of 1e5 transitions an hour
 is re-encoded about every 6000 updates), so the critic learns on a mixture
 of encoder versions, and only the fresh rows teach the encoder.
 
-Actor regularisation (``actor_l2``, not in the paper): the actor's loss is
--Q(s, tanh(u)) + actor_l2 mean(u^2), u the actor's pre-tanh output. Adam
-moves the actor by about its learning rate per step whatever the size of the
-critic's gradient, so while the critic is still uninformative the actor
-drifts in random directions into tanh's saturation, where tanh' ~ 0 and no
-later critic gradient brings it back. On ieee33 (tiny encoder, batches of
-64, fixed evaluation episodes of 24 h; uniformly random actions score 142
-per episode, the mid-range action 370), plain DDPG ended saturated at +-1
-after 10 episodes (-48) and after 20 episodes with four updates per step
-(70). The penalty restores a pull towards the middle of the bounds where the
-critic's gradient is weak. 0.01, the default, barely biases a policy the
-critic supports and gave the best 40-episode run of the values tried (251,
-its training rewards rising; 1.0 gave 129); 1.0 keeps a short run near the
-mid-range action (262-295 after 6 episodes, three seeds; the tests use it)
-but holds actions back from their bounds.
+What plain Algorithm algo:ddpg does on these grids, and what twin adds
+(``DDPGConfig()`` is the recipe below; ``DDPGConfig.paper()`` is the plain
+algorithm; every deviation is a field). Measured on ieee33, seed 0, 128-hour
+episodes, against ``nominal`` on the same episodes (about 2800-2950 per
+episode; 22 per hour, 98 % of hours with a unit outside its q limits):
+
+- Plain DDPG fell from 990 to 40 per episode in 150 episodes, the critic's
+  values growing while the episodes ended earlier and earlier in voltage
+  collapse. Its first actions (mid-range: half of every renewable curtailed)
+  score half of what ``nominal`` does.
+- *Where the actor starts* (``action_prior = "nominal"``): the last layer's bias
+  is set so that the first action is ``nominal``'s mean normalised action
+  over the first warm-up (renewables at their available power, v = 1.0, the
+  thermal units at their mean output). The first episodes then score 2710-2790.
+- *Voltage exploration* (``noise_std_v = 0.01``, not 0.1): one unit's q depends
+  on the voltage setpoints of its neighbours within about 1e-3 p.u., and the
+  v window [0.95, 1.05] maps 0.1 of action onto 0.005 p.u. With N(0, 0.1) on
+  the v entries every exploratory hour broke a q limit and 97 % a branch
+  rating (12.3 per hour against 21 with none), so the buffer held no example
+  of a feasible hour to learn from. The p entries keep N(0, 0.1).
+- *TD3's three fixes* (Fujimoto et al. 2018: ``twin_critic``, ``target_noise``
+  0.2 clipped at 0.5, ``policy_delay`` 2): with the two changes above but one
+  critic, no smoothing and no delay, episodes 3 and 4 ended in voltage
+  collapse after 36 and 3 hours (472 and 42); with them no episode ended
+  early, but the reward still fell to about 1600 (the drift below).
+- *An anchor* (``actor_l2``, ``actor_l2_v``): the actor's loss is
+  -Q(s, tanh(u)) + mean(w (u - u_0)^2), u_0 the prior's pre-tanh action, w 30
+  for p and 300 for v entries. Adam moves the actor by about its learning
+  rate per step whatever the size of the critic's gradient, so while the
+  critic's action gradient is mostly noise (its values are still rising
+  towards r / (1 - gamma)) the actor drifted: v offsets of 0.1-0.2 (0.005-0.01
+  p.u.) after 20 episodes, with a branch rating broken every hour (1608 per
+  episode). Weights 1, 3, 10 still drifted (after 3-20 episodes); a tenth of
+  the actor's learning rate drifted too, only later. With 30 the policy
+  scored above ``nominal`` on its evaluation episodes from episode 5 on;
+  the v weight of 300 took alpha_vol from 0.029-0.033 % (weight 30) to 0.015 %
+  (``nominal``: 0.012 %) at about the same SCORE.
+- gamma = 0.9 instead of 0.99 did not help (2056 against 2304 after 15
+  episodes on 10 evaluation episodes of 100 h; ``nominal`` 2204); the
+  paper's 0.99 is kept.
 
 Input normalisation: fixed at the start of training, stored in the policy
 checkpoint. Voltage magnitudes by their physics, (|V| - 1) / 0.05, the
@@ -108,13 +133,15 @@ from torch import nn
 
 from controllers.ddpg.astgcn import GRAIN_NAMES, MGASTGCN, EncoderConfig, config_dict
 from controllers.ddpg.buffer import Batch, ReplayBuffer, feature_mask
+import twin
 from twin.control import Action, Controller, Observation
 from twin.env import ExternalController, history_lookback, window_offsets
 from twin.errors import TwinError
 from twin.features import node_feature_size, node_features
 
 __all__ = ["DDPGConfig", "DDPGAgent", "Normaliser", "Policy", "CheckpointError",
-           "save_checkpoint", "load_checkpoint", "DDPGController", "default_reward_scale",
+           "save_checkpoint", "load_checkpoint", "DDPGController", "shipped_policies",
+           "resolve_policy", "default_reward_scale",
            "chebyshev_of"]
 
 FORMAT = "twin-ddpg-policy"
@@ -155,6 +182,9 @@ class DDPGConfig:
     batch_size: int = 256
     noise_std: float = 0.1
     """Exploration noise N(0, noise_std) on the tanh action (Algorithm algo:ddpg)."""
+    noise_std_v: float | None = 0.01
+    """The noise on the voltage entries, if other than ``noise_std`` (None: the same; see the
+    module docstring for why 0.01)."""
     buffer_capacity: int = 100_000
     """Transitions the replay buffer holds."""
     warmup: int = 256
@@ -166,18 +196,33 @@ class DDPGConfig:
     Algorithm algo:ddpg as written (about 18 times slower on ieee118; module docstring)."""
     reward_scale: float = 1.0
     """Rewards are multiplied by it before they enter the TD targets."""
-    actor_l2: float = 0.01
+    actor_l2: float = 30.0
     """Weight of a penalty on the actor's pre-tanh output u (mean u^2) in its loss (see the
     module docstring); 0 is the plain DDPG actor loss."""
+    actor_l2_v: float | None = 300.0
+    """The ``actor_l2`` weight of the voltage entries, if other than ``actor_l2``."""
+    twin_critic: bool = True
+    """Two critics, the TD target from the smaller of their target values (Fujimoto et al.
+    2018, TD3); False is DDPG."""
+    target_noise: float = 0.2
+    """Std of the clipped Gaussian noise on the target action (TD3's target smoothing); 0 off."""
+    target_noise_clip: float = 0.5
+    policy_delay: int = 2
+    """Actor and target updates every that many critic updates (TD3 uses 2); 1 is DDPG."""
+    action_prior: str = "nominal"
+    """Where the actor starts: "middle" of the bounds (a = 0), or "nominal", the mean
+    normalised action of ``nominal`` over the first warm-up (:meth:`DDPGAgent.set_action_prior`)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
         problems = []
-        for name in ("batch_size", "buffer_capacity", "encoder_every"):
+        for name in ("batch_size", "buffer_capacity", "encoder_every", "policy_delay"):
             if int(getattr(self, name)) < 1:
                 problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.encoder_batch is not None and int(self.encoder_batch) < 1:
             problems.append(f"encoder_batch must be >= 1 or None, got {self.encoder_batch}")
+        if self.action_prior not in ("middle", "nominal"):
+            problems.append(f"action_prior must be 'middle' or 'nominal', got {self.action_prior!r}")
         if not 0.0 < self.rho <= 1.0:
             problems.append(f"rho must be in (0, 1], got {self.rho}")
         if not 0.0 <= self.gamma <= 1.0:
@@ -186,6 +231,14 @@ class DDPGConfig:
             problems.append(f"hidden must be layer sizes >= 1, got {self.hidden}")
         if problems:
             raise ValueError("DDPGConfig: " + "; ".join(problems))
+
+    @classmethod
+    def paper(cls, **changes: Any) -> "DDPGConfig":
+        """Algorithm algo:ddpg as the paper writes it: one critic, no target smoothing, the actor
+        every update, N(0, 0.1) on every entry, no actor penalty, the actor starting mid-range."""
+        plain = dict(noise_std_v=None, actor_l2=0.0, actor_l2_v=None, twin_critic=False,
+                     target_noise=0.0, policy_delay=1, action_prior="middle")
+        return cls(**{**plain, **changes})
 
     @property
     def warmup_transitions(self) -> int:
@@ -294,6 +347,8 @@ class Actor(nn.Module):
     def __init__(self, n_state: int, hidden: Sequence[int], n_action: int) -> None:
         super().__init__()
         self.net = _mlp(n_state, hidden, n_action)
+        self.register_buffer("prior", torch.zeros(n_action))
+        """Pre-tanh action the ``actor_l2`` penalty pulls towards (0: the middle of the bounds)."""
 
     def preactivation(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """The last layer's output u, a = tanh(u)."""
@@ -399,14 +454,21 @@ class DDPGAgent:
             encoder = MGASTGCN(encoder_config, chebyshev_of(net, encoder_config.k))
             actor = Actor(n_x + n_y, config.hidden, self.action_dim)
             self.critic = Critic(n_x + n_y, config.hidden, self.action_dim)
+            self.critic2 = (Critic(n_x + n_y, config.hidden, self.action_dim)
+                            if config.twin_critic else None)
         self.policy = Policy(encoder, actor, normaliser, self.keep)
         self.encoder_target = copy.deepcopy(encoder)
         self.actor_target = copy.deepcopy(actor)
         self.critic_target = copy.deepcopy(self.critic)
-        for m in (self.encoder_target, self.actor_target, self.critic_target):
-            m.requires_grad_(False)
+        self.critic2_target = copy.deepcopy(self.critic2)
+        for m in (self.encoder_target, self.actor_target, self.critic_target, self.critic2_target):
+            if m is not None:
+                m.requires_grad_(False)
         self.actor_opt = torch.optim.Adam(actor.parameters(), lr=config.lr_actor)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.lr_critic)
+        critic_params = list(self.critic.parameters())
+        if self.critic2 is not None:
+            critic_params += list(self.critic2.parameters())
+        self.critic_opt = torch.optim.Adam(critic_params, lr=config.lr_critic)
         self.encoder_opt = torch.optim.Adam(encoder.parameters(), lr=config.lr_encoder)
         cache = n_y if config.encoder_batch is not None else 0
         self.buffer = ReplayBuffer(config.buffer_capacity, self.keep, self.action_dim,
@@ -429,6 +491,22 @@ class DDPGAgent:
         return self.policy.normaliser
 
     @property
+    def noise_scale(self) -> np.ndarray:
+        """Exploration noise std per action entry: p entries, then v entries."""
+        g = self.action_dim // 2
+        cfg = self.config
+        v = cfg.noise_std if cfg.noise_std_v is None else cfg.noise_std_v
+        return np.concatenate([np.full(g, cfg.noise_std), np.full(g, v)])
+
+    @property
+    def anchor_weight(self) -> torch.Tensor:
+        """``actor_l2`` per action entry: p entries, then v entries."""
+        g = self.action_dim // 2
+        cfg = self.config
+        v = cfg.actor_l2 if cfg.actor_l2_v is None else cfg.actor_l2_v
+        return torch.cat([torch.full((g,), float(cfg.actor_l2)), torch.full((g,), float(v))])
+
+    @property
     def cached(self) -> bool:
         """Historical embeddings on (``encoder_batch`` set)."""
         return self.config.encoder_batch is not None
@@ -445,7 +523,7 @@ class DDPGAgent:
         if record and self.cached:
             self.buffer.store_current(y[0].numpy(), None)
         if explore:
-            a = np.clip(a + self.noise_rng.normal(0.0, self.config.noise_std, a.shape), -1.0, 1.0)
+            a = np.clip(a + self.noise_rng.normal(0.0, 1.0, a.shape) * self.noise_scale, -1.0, 1.0)
         a = a.astype(np.float32)
         return a[0] if np.asarray(obs["recent"]).ndim == 3 else a
 
@@ -519,9 +597,19 @@ class DDPGAgent:
                                "act(record=True) and record()")
 
         with torch.no_grad():                                            # q_t of Eq. critic_net_update
-            q_next = self.critic_target(xn, yn, self.actor_target(xn, yn))
+            a_next = self.actor_target(xn, yn)
+            if cfg.target_noise > 0:
+                eps = torch.from_numpy(self.noise_rng.normal(0.0, cfg.target_noise, tuple(a_next.shape))
+                                       .astype(np.float32))
+                eps = eps.clamp(-cfg.target_noise_clip, cfg.target_noise_clip)
+                a_next = (a_next + eps).clamp(-1.0, 1.0)
+            q_next = self.critic_target(xn, yn, a_next)
+            if self.critic2 is not None:
+                q_next = torch.minimum(q_next, self.critic2_target(xn, yn, a_next))
             q_t = r + cfg.gamma * torch.where(done, torch.zeros_like(q_next), q_next)
         critic_loss = torch.mean((self.critic(x, y, a) - q_t) ** 2)
+        if self.critic2 is not None:
+            critic_loss = critic_loss + torch.mean((self.critic2(x, y, a) - q_t) ** 2)
         self.critic_opt.zero_grad(set_to_none=True)
         self.encoder_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
@@ -530,17 +618,21 @@ class DDPGAgent:
             self.encoder_opt.step()
 
         y_d = y.detach()                                                 # the actor reads y detached
-        u = self.actor.preactivation(x, y_d)
-        actor_loss = -self.critic(x, y_d, torch.tanh(u)).mean()
-        if cfg.actor_l2:
-            actor_loss = actor_loss + cfg.actor_l2 * torch.mean(u ** 2)
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        self.actor_opt.step()
+        actor_loss = torch.tensor(math.nan)
+        if self.n_updates % cfg.policy_delay == 0:
+            u = self.actor.preactivation(x, y_d)
+            actor_loss = -self.critic(x, y_d, torch.tanh(u)).mean()
+            if cfg.actor_l2 or cfg.actor_l2_v:
+                actor_loss = actor_loss + torch.mean(self.anchor_weight * (u - self.actor.prior) ** 2)
+            self.actor_opt.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            self.actor_opt.step()
 
-        _soft_update(self.critic_target, self.critic, cfg.rho)
-        _soft_update(self.actor_target, self.actor, cfg.rho)
-        _soft_update(self.encoder_target, self.encoder, cfg.rho)
+            _soft_update(self.critic_target, self.critic, cfg.rho)
+            if self.critic2 is not None:
+                _soft_update(self.critic2_target, self.critic2, cfg.rho)
+            _soft_update(self.actor_target, self.actor, cfg.rho)
+            _soft_update(self.encoder_target, self.encoder, cfg.rho)
         if self.cached and fresh:
             self.buffer.store_embeddings(sl[:fresh], ts[:fresh], y_d[:fresh].numpy(), target=False)
             self.buffer.store_embeddings(sl[:fresh], tn[:fresh], yn[:fresh].numpy(), target=True)
@@ -549,9 +641,25 @@ class DDPGAgent:
 
     # -- state ----------------------------------------------------------------------------------
     def _modules(self) -> dict[str, nn.Module]:
-        return {"encoder": self.encoder, "actor": self.actor, "critic": self.critic,
+        mods = {"encoder": self.encoder, "actor": self.actor, "critic": self.critic,
                 "normaliser": self.normaliser, "encoder_target": self.encoder_target,
                 "actor_target": self.actor_target, "critic_target": self.critic_target}
+        if self.critic2 is not None:
+            mods.update(critic2=self.critic2, critic2_target=self.critic2_target)
+        return mods
+
+    def set_action_prior(self, action: np.ndarray, limit: float = 0.999) -> None:
+        """Start the actor at ``action`` (2 n_gen entries in [-1, 1]): its last layer's bias
+        becomes atanh(clip(action, -limit, limit)), in the target actor too, and ``actor_l2``
+        pulls towards it instead of towards the middle of the bounds."""
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(-1), -limit, limit)
+        if a.size != self.action_dim:
+            raise ValueError(f"action prior has {a.size} entries; expected {self.action_dim}")
+        u0 = torch.as_tensor(np.arctanh(a), dtype=torch.float32)
+        with torch.no_grad():
+            for actor in (self.actor, self.actor_target):
+                actor.net[-1].bias.copy_(u0)
+                actor.prior.copy_(u0)
 
     def _optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"actor": self.actor_opt, "critic": self.critic_opt, "encoder": self.encoder_opt}
@@ -650,6 +758,27 @@ def save_checkpoint(path: str | os.PathLike, agent: DDPGAgent, meta: Mapping[str
     return path
 
 
+POLICY_DIR = Path(twin.__file__).resolve().parent / "data" / "policies"
+"""The policies that ship, one ``<network>.safetensors`` per system (its training record beside it)."""
+
+
+def shipped_policies() -> list[str]:
+    """Names of the shipped policies (their networks), e.g. ``["ieee118", "ieee33", "ieee69"]``."""
+    return sorted(p.stem for p in POLICY_DIR.glob("*.safetensors"))
+
+
+def resolve_policy(checkpoint: str | os.PathLike) -> Path:
+    """A checkpoint path, or the name of a shipped policy (``ieee33``) as its file."""
+    path = Path(checkpoint)
+    if path.suffix or path.exists() or os.sep in str(checkpoint) or "/" in str(checkpoint):
+        return path
+    shipped = POLICY_DIR / f"{checkpoint}.safetensors"
+    if not shipped.is_file():
+        raise CheckpointError(path, f"neither a file nor a shipped policy (shipped: "
+                                    f"{', '.join(shipped_policies()) or 'none'})")
+    return shipped
+
+
 def read_checkpoint_meta(path: str | os.PathLike) -> dict[str, Any]:
     """The metadata of a policy checkpoint; :class:`CheckpointError` if missing or unreadable."""
     from safetensors import safe_open
@@ -746,7 +875,8 @@ def load_checkpoint(path: str | os.PathLike, *, net=None,
 
 # -- the controller ----------------------------------------------------------------------------
 class DDPGController(Controller):
-    """The ``ddpg`` controller: a trained policy (``checkpoint``, a :func:`save_checkpoint` file).
+    """The ``ddpg`` controller: a trained policy (``checkpoint``, a :func:`save_checkpoint` file,
+    or the name of a shipped one; by default the one shipped for the network, if any).
 
     Each hour it rebuilds the node features of the hour just solved, X =
     node features of this observation's voltages, angles and branch flows
@@ -763,14 +893,24 @@ class DDPGController(Controller):
     alias = "ddpg"
 
     def __init__(self, net, *, checkpoint: str | os.PathLike | None = None,
-                 reserve_margin: float = 0.1) -> None:
+                 reserve_margin: float = 0.1, threads: int | None = 1, trace: bool = True) -> None:
         super().__init__(net)
+        if threads is not None:
+            # one scenario's decision is a few ms of small tensor operations: a second thread
+            # only adds synchronisation (on a busy 2-core machine, 8x slower)
+            torch.set_num_threads(int(threads))
+        self.trace = bool(trace)
+        self._traced: dict[int, Any] = {}
         if checkpoint is None:
-            raise ValueError("ddpg: needs the policy file it acts with: controller: {name: "
-                             "ddpg, params: {checkpoint: PATH}} (python -m twin.train writes "
-                             "one, policy.safetensors)")
-        self.checkpoint = str(checkpoint)
-        self.policy = load_checkpoint(checkpoint, net=net)
+            if net.name not in shipped_policies():
+                raise ValueError(
+                    f"ddpg: no policy ships for network {net.name!r} (shipped: "
+                    f"{', '.join(shipped_policies()) or 'none'}); give the policy file it acts "
+                    "with: controller: {name: ddpg, params: {checkpoint: PATH}} (python -m "
+                    "twin.train writes one, policy.safetensors)")
+            checkpoint = net.name
+        self.checkpoint = str(resolve_policy(checkpoint))
+        self.policy = load_checkpoint(self.checkpoint, net=net)
         grains = tuple(self.policy.meta.get("grains", self.policy.encoder.config.grains))
         n_d = int(self.policy.meta.get("n_d", 24))
         self.offsets = window_offsets(grains, n_d)
@@ -811,11 +951,32 @@ class DDPGController(Controller):
         self._hist[:, self._filled % self.span] = x.reshape(b, -1)[:, self.flat_keep]
         self._filled += 1
         self._load = (np.array(obs.p_load_mw, float), np.array(obs.q_load_mvar, float))
-        with torch.inference_mode():
-            a = self.policy(*self._windows()).numpy().astype(np.float64)
+        a = self._forward(self._windows()).numpy().astype(np.float64)
         self.last_action = a
         self.mapping.pending = a
         return self.mapping.act(obs)
+
+    def _forward(self, windows: list[torch.Tensor]) -> torch.Tensor:
+        """The policy on the windows; traced and frozen per batch size (``trace``: about 30 %
+        less time per decision, the Python overhead of the encoder's many small modules), used
+        only where it gives exactly the eager result on the first batch, else eager."""
+        b = int(windows[0].shape[0])
+        fast = self._traced.get(b) if self.trace else None
+        if fast is None and self.trace and b not in self._traced:
+            import warnings
+
+            with torch.no_grad(), warnings.catch_warnings():
+                warnings.simplefilter("ignore")                      # tracer warnings
+                try:
+                    fast = torch.jit.freeze(torch.jit.trace(self.policy, tuple(windows),
+                                                            check_trace=False).eval())
+                    if not torch.equal(fast(*windows), self.policy(*windows)):
+                        fast = None
+                except Exception:                                    # noqa: BLE001 (eager still works)
+                    fast = None
+            self._traced[b] = fast
+        with torch.inference_mode():
+            return (fast or self.policy)(*windows)
 
     def get_state(self) -> dict:
         state = super().get_state()
