@@ -476,3 +476,36 @@ def test_traced_policy_decides_exactly_as_the_eager_one(trained):
         assert (tw.controller._traced.get(2) is not None) == trace   # traced, not fallen back
     np.testing.assert_array_equal(actions[True], actions[False])
     assert tw.controller._traced == {} and torch.get_num_threads() == 1
+
+
+def test_a_resumed_run_keeps_the_controllers_history(trained, tmp_path):
+    """The controller's feature history round-trips through the twin's checkpoint: a run
+    resumed after 5 hours decides as the uninterrupted one (its windows reach back into
+    hours the resumed process never saw)."""
+    from twin.checkpoint import save_state
+
+    _, path = trained
+    scenario = load_scenario(SCENARIOS / "short_33.yaml")
+    params = {"checkpoint": str(path)}
+
+    def decisions(tw, hours):
+        seen = []
+        tw.run(hours, [lambda t, out: seen.append(np.array(tw.controller.last_action))])
+        return np.stack(seen)
+
+    full = build(scenario, controller=CONTROLLER, controller_params=params)
+    full.setup()
+    straight = decisions(full, 9)
+    part = build(scenario, controller=CONTROLLER, controller_params=params)
+    part.setup()
+    part.run(5)
+    save_state(tmp_path / "ckpt", part.scheduler.get_state())
+    resumed = build(scenario, controller=CONTROLLER, controller_params=params)
+    resumed.setup()
+    resumed.scheduler.set_state(load_state(tmp_path / "ckpt"))
+    np.testing.assert_array_equal(decisions(resumed, 4), straight[5:])
+    cold = build(scenario, controller=CONTROLLER, controller_params=params)
+    cold.setup()
+    cold.scheduler.set_state({**load_state(tmp_path / "ckpt")})
+    cold.controller._filled, cold.controller._hist = 0, None     # a lost history shows
+    assert not np.array_equal(decisions(cold, 4), straight[5:])

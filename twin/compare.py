@@ -60,11 +60,15 @@ def compare(scenario: Scenario, controllers: list[ControllerSpec], out_dir: str 
     meta = {"scenario": _meta(scenario)}
     meta["scenario"].pop("comparison", None)
     meta["scenario"].pop("controller", None)
+    meta["scenario"].pop("description", None)          # words, not what is evaluated
     done: dict[str, dict] = {}
     path = out / "comparison.json"
     if resume and path.exists():
         old = json.loads(path.read_text(encoding="utf-8"))
-        if old.get("meta") == json.loads(json.dumps(meta, default=str)):
+        old_meta = old.get("meta") or {}
+        if isinstance(old_meta.get("scenario"), dict):
+            old_meta["scenario"].pop("description", None)
+        if old_meta == json.loads(json.dumps(meta, default=str)):
             done = {r["key"]: r for r in old.get("results", [])}
         else:
             log(f"{path}: another scenario or other episodes; starting afresh")

@@ -464,7 +464,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if not args.quiet:
-        print(f"{summary['episodes']} episodes, {summary['n_updates']} updates, "
+        print(f"{summary['episodes']} episodes, {summary['n_updates']} updates in "
+              f"{summary['wall_s']:.0f} s, "
               f"mean reward of the last {min(100, summary['episodes'])}: "
               f"{summary['mean_reward_last']:.2f}; policy in {summary['policy']}")
         if summary["best_policy"]:
