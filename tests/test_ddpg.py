@@ -367,12 +367,16 @@ def test_controller_in_the_evaluation_protocol(trained):
 def _cli(tmp, *extra):
     from twin.train import main
 
-    args = [str(SCENARIOS / "year_33.yaml"), "--episode-hours", "8", "--seed", "4",
+    return main(_cli_args(tmp, *extra))
+
+
+def _cli_args(tmp, *extra):
+    return [str(SCENARIOS / "year_33.yaml"), "--episode-hours", "8", "--seed", "4",
             "--batch-size", "8", "--encoder-batch", "4", "--encoder-every", "2",
             "--encoder", "n_blocks=1,cheb_filters=4,time_filters=4,node_dim=4,out_dim=16",
             "--ddpg", "warmup=8,hidden=[32,32,32],buffer_capacity=1000",
-            "--checkpoint-every", "1", "--eval-every", "1", "--eval-episodes", "2", "--quiet", "--threads", "1", "--out", str(tmp), *extra]
-    return main(args)
+            "--checkpoint-every", "1", "--eval-every", "1", "--eval-episodes", "2", "--quiet",
+            "--threads", "1", "--out", str(tmp), *extra]
 
 
 def _assert_same(a, b, where=""):
@@ -391,7 +395,11 @@ def _assert_same(a, b, where=""):
 
 
 def test_resume_continues_bit_for_bit(tmp_path):
+    import shutil
+
     from safetensors.numpy import load_file
+
+    from twin.train import main
 
     assert _cli(tmp_path / "straight", "--episodes", "2") == 0
     assert _cli(tmp_path / "split", "--episodes", "1") == 0
@@ -407,6 +415,14 @@ def test_resume_continues_bit_for_bit(tmp_path):
     _assert_same(pa, pb, "policy")
     for name in ("train_log.csv", "train_reward.png"):
         assert (tmp_path / "split" / name).is_file()
+    # sections training does not read (description, comparison, ...) may change
+    edited = tmp_path / "edited.yaml"
+    edited.write_text((SCENARIOS / "year_33.yaml").read_text().replace(
+        "comparison: {controllers: [", "comparison: {controllers: [ip, ").replace(
+        "description: ", "description: edited, "))
+    shutil.copytree(tmp_path / "split", tmp_path / "resumed")
+    argv = [str(edited), *_cli_args(tmp_path / "resumed", "--episodes", "3", "--resume")[1:]]
+    assert main(argv) == 0
     lines = (tmp_path / "split" / "train_log.csv").read_text().splitlines()
     assert lines[0] == ("episode,reward,steps,wall_s,critic_loss,actor_loss,eval_reward")
     assert len(lines) == 3
@@ -509,3 +525,24 @@ def test_a_resumed_run_keeps_the_controllers_history(trained, tmp_path):
     cold.scheduler.set_state({**load_state(tmp_path / "ckpt")})
     cold.controller._filled, cold.controller._hist = 0, None     # a lost history shows
     assert not np.array_equal(decisions(cold, 4), straight[5:])
+
+
+def test_ddpg_without_torch_says_how_to_install_it(monkeypatch):
+    import builtins
+    import sys
+
+    from twin.control import ControllerUnavailable, resolve_controller
+
+    real = builtins.__import__
+
+    def no_torch(name, *args, **kwargs):
+        if name == "torch" or name.startswith("torch."):
+            raise ModuleNotFoundError("No module named 'torch'", name="torch")
+        return real(name, *args, **kwargs)
+
+    for mod in [m for m in sys.modules if m.startswith("controllers.ddpg")]:
+        monkeypatch.delitem(sys.modules, mod)
+    monkeypatch.setattr(builtins, "__import__", no_torch)
+    with pytest.raises(ControllerUnavailable, match=r"needs the package 'torch'.*pip install "
+                                                    r"torch==2.13.0"):
+        resolve_controller("ddpg")

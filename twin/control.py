@@ -134,7 +134,12 @@ BUILTIN = {
     "gwo": "controllers.swarm:GreyWolfController",
     "ddpg": "controllers.ddpg.agent:DDPGController",
 }
-"""Short aliases; ``ddpg`` needs ``params: {checkpoint: PATH}`` (a policy ``twin.train`` wrote)."""
+"""Short aliases; ``ddpg`` acts with the policy shipped for the network, or ``params:
+{checkpoint: PATH}`` (a policy ``twin.train`` wrote)."""
+OPTIONAL = {"ddpg": ({"torch", "safetensors"},
+                     "pip install torch==2.13.0 && pip install -e '.[learn]' (torch's CPU build "
+                     "first)")}
+"""Aliases that need optional packages: the packages and how to install them."""
 
 
 class ControllerUnavailable(TwinError, ValueError):
@@ -161,6 +166,10 @@ def resolve_controller(name: str) -> type[Controller]:
     try:
         obj = getattr(importlib.import_module(module), cls)
     except (ImportError, AttributeError) as exc:
+        missing = getattr(exc, "name", None)
+        if name in OPTIONAL and missing in OPTIONAL[name][0]:
+            raise ControllerUnavailable(f"controller {name!r} needs the package {missing!r}, "
+                                        f"which is not installed: {OPTIONAL[name][1]}") from None
         raise ControllerNameError(f"controller {name!r}: cannot import {module}:{cls} "
                                   f"({exc})") from None
     if not (isinstance(obj, type) and issubclass(obj, Controller)):

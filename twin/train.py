@@ -133,9 +133,17 @@ def default_out(scenario: Scenario) -> Path:
     return Path("results") / (scenario.name or Path(scenario.source).stem or "scenario") / "train"
 
 
+UNUSED_SECTIONS = ("description", "controller", "comparison", "evaluation", "outputs")
+"""Scenario keys training does not read; a resumed run may differ in them."""
+
+
+def _trained_on(scenario_dict: Mapping[str, Any]) -> dict:
+    return {k: v for k, v in scenario_dict.items() if k not in UNUSED_SECTIONS}
+
+
 def _run_config(scenario: Scenario, opts: TrainOptions, enc_cfg, ddpg_cfg) -> dict:
     return json.loads(json.dumps({
-        "scenario": scenario.replace(source="").to_dict(), "seed": opts.seed,
+        "scenario": _trained_on(scenario.replace(source="").to_dict()), "seed": opts.seed,
         "episode_hours": opts.episode_hours, "updates_per_step": opts.updates_per_step,
         "eval_every": opts.eval_every, "eval_episodes": opts.eval_episodes,
         "encoder": enc_cfg.to_dict(), "ddpg": ddpg_cfg.to_dict()}))
@@ -188,6 +196,8 @@ def train(scenario: Scenario | str | os.PathLike, *, out: str | os.PathLike | No
         diff = []
         for k, mine in run_cfg.items():
             theirs = _plain(saved["run"].get(k))
+            if k == "scenario" and isinstance(theirs, dict):
+                theirs = _trained_on(theirs)
             if theirs != mine and isinstance(mine, dict) and isinstance(theirs, dict):
                 diff += [f"{k}.{j} ({theirs.get(j)!r} saved, {mine.get(j)!r} now)"
                          for j in sorted(set(mine) | set(theirs)) if theirs.get(j) != mine.get(j)]
