@@ -19,8 +19,8 @@ What it measures, in one process (``time.perf_counter``, medians), on the
   suite checks against a filled buffer), target 2 GB, beside the 29 GB that
   storing each transition's windows would take;
 - **vector environment**: hours per second of ``TwinVectorEnv`` with 1 and
-  ``--num-envs`` sub-environments (random actions), the speed-up of data
-  collection through the twin's batched run;
+  ``--num-envs`` sub-environments (random p, voltages near 1.0; the reset is
+  not timed), the speed-up of data collection through the twin's batched run;
 - **main job** (``--main-job``): ``python -m twin.run scenarios/year_118.yaml``
   in a subprocess, wall time, target 60 s.
 
@@ -158,9 +158,15 @@ def vector_rate(system: str, num_envs: int, hours: int) -> float:
                         episode_hours=hours + 1)
     vec.reset(seed=0)
     rng = np.random.default_rng(0)
+    g = vec.net.n_gen
     t0 = time.perf_counter()
     for _ in range(hours):
-        vec.step(rng.uniform(-1, 1, vec.action_space.shape))
+        # renewables and thermal units anywhere in their windows, v within 0.001 p.u. of 1.0:
+        # uniformly random voltages collapse the 69- and 118-bus feeders, and the restarts
+        # (505 warm-up hours each) would be what is timed
+        a = np.concatenate([rng.uniform(-1, 1, (vec.num_envs, g)),
+                            rng.uniform(-0.02, 0.02, (vec.num_envs, g))], axis=1)
+        vec.step(a)
     return num_envs * hours / (time.perf_counter() - t0)
 
 
@@ -204,9 +210,10 @@ def main(argv=None) -> int:
               f"({r['policy']} policy)", flush=True)
     r = replay_bytes()
     print(f"\nreplay memory, 1e5 transitions on 118 buses: {r['gb']:.2f} GB "
-          f"(target {TARGET_REPLAY_118_GB:g} GB; storing every transition's windows: "
-          f"{r['windows_gb']:.0f} GB)")
-    print(f"\nvector environment, random actions, hours per second ({args.num_envs} envs vs 1)")
+          f"(target {TARGET_REPLAY_118_GB:g} GB; storing every transition's windows of s and "
+          f"s': {r['windows_gb']:.0f} GB)")
+    print(f"\nvector environment, random p, v near 1.0, hours per second "
+          f"({args.num_envs} envs vs 1)")
     for s in systems:
         one = vector_rate(s, 1, 24)
         many = vector_rate(s, args.num_envs, 24)

@@ -594,14 +594,14 @@ class CpuWatch:
 
     def __init__(self):
         self.stat = _proc_stat()
-        self.own = sum(os.times()[:2])
+        self.own = sum(os.times()[:4])        # this process and the children it waited for
         self.wall = time.perf_counter()
 
     def others(self) -> float | None:
         now = _proc_stat()
         if self.stat is None or now is None:
             return None
-        busy = (now[0] - self.stat[0]) - (sum(os.times()[:2]) - self.own)
+        busy = (now[0] - self.stat[0]) - (sum(os.times()[:4]) - self.own)
         total = now[1] - self.stat[1]
         return max(0.0, busy / total) if total > 0 else None
 

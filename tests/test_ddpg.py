@@ -335,9 +335,10 @@ def test_controller_rebuilds_the_node_features_the_environment_records(env, trai
     assert ctrl._filled == 30 and ctrl.last_action.shape == (2, 2 * net.n_gen)
     assert np.all(np.abs(ctrl.last_action) <= 1)
     keep = ctrl.flat_keep
+    norm = ctrl.policy.normaliser
     for h in range(29):                                 # X of hour h, rebuilt at hour h + 1
-        expect = recorded[h].reshape(2, -1)[:, keep]
-        np.testing.assert_array_equal(ctrl._hist[:, h + 1], expect)
+        expect = norm.nodes(torch.from_numpy(recorded[h])).numpy().reshape(2, -1)[:, keep]
+        np.testing.assert_array_equal(ctrl._hist[:, h + 1], expect)   # stored normalised
     clipped = twin.components["controller"]._out["n_clipped"]
     assert np.all(clipped == 0)                         # the mapping stays inside the bounds
     # its state (for twin.run's checkpoints) carries the history: a restored copy acts alike
@@ -546,3 +547,30 @@ def test_ddpg_without_torch_says_how_to_install_it(monkeypatch):
     with pytest.raises(ControllerUnavailable, match=r"needs the package 'torch'.*pip install "
                                                     r"torch==2.13.0"):
         resolve_controller("ddpg")
+
+
+def test_controller_decides_as_the_policy_on_the_environments_windows(trained):
+    """After 530 hours (the weekly window reaches back 504) the controller's action is the
+    policy's on the raw windows TwinEnv would observe, built here from the recorded hours."""
+    _, path = trained
+    scenario = load_scenario(SCENARIOS / "year_33.yaml").replace(hours=530, start_hour=2000)
+    twin = build(scenario, seeds=[3], controller=CONTROLLER,
+                 controller_params={"checkpoint": str(path)})
+    twin.setup()
+    net, recorded = twin.net, []
+
+    def record(t, out):
+        g = out["grid"]
+        recorded.append(node_features(
+            net, vm_pu=g["vm_pu"], va_rad=g["va_rad"], p_load_mw=out["load"]["p_load_mw"],
+            q_load_mvar=out["load"]["q_load_mvar"], branch_p_mw=g["branch_p_mw"],
+            branch_q_mvar=g["branch_q_mvar"]).astype(np.float32))
+
+    twin.run(530, [record])
+    ctrl = twin.controller
+    now = ctrl._filled - 1                                # history slot i holds hour i - 1
+    raw = [torch.from_numpy(np.stack([recorded[now - o - 1] for o in off], axis=-1))
+           for off in ctrl.offsets]                       # (1, N, F', T), oldest first
+    with torch.no_grad():
+        want = ctrl.policy(*raw).numpy()
+    np.testing.assert_allclose(ctrl.last_action, want, rtol=0, atol=1e-6)

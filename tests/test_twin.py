@@ -265,7 +265,9 @@ def test_killed_year_run_resumes_to_the_same_results(tmp_path):
 
     scen = tmp_path / "year.yaml"
     scen.write_text((SCENARIOS / "year_118.yaml").read_text().replace(
-        "checkpoint_every_h: 1000", "checkpoint_every_h: 1500"))
+        "checkpoint_every_h: 1000", "checkpoint_every_h: 1500").replace(
+        "controller: {name: ddpg, params: {checkpoint: ieee118}}", "controller: {name: nominal}"))
+    assert "name: nominal" in scen.read_text()
     cmd = [sys.executable, "-m", "twin.run", str(scen), "--quiet", "--no-eval", "--no-plots"]
     cut, full = tmp_path / "cut", tmp_path / "full"
     proc = subprocess.Popen(cmd + ["--out", str(cut)], stdout=subprocess.PIPE,
@@ -319,7 +321,8 @@ def test_control_matters_on_the_118_bus_system():
     """Under nominal (every v = 1.0) units leave their q limits; at unity power factor voltages
     leave theirs: the setpoints a controller picks decide the penalties (bench/control_matters.py)."""
     from twin.grid import solve_batch
-    sc = load_scenario(SCENARIOS / "year_118.yaml").replace(hours=24 * 21, start_hour=24 * 14)
+    sc = load_scenario(SCENARIOS / "year_118.yaml", controller={"name": "nominal"}).replace(
+        hours=24 * 21, start_hour=24 * 14)
     loads = []
     tw, rec = run(sc, tables=("metrics", "generators"), observers=[
         lambda t, o: loads.append((o["load"]["p_load_mw"][0].copy(),

@@ -393,6 +393,23 @@ class Policy(nn.Module):
         x, y = self.state_features(recent, daily, weekly)
         return self.actor(x, y)
 
+    def act_normalised(self, x: torch.Tensor, recent: torch.Tensor, daily: torch.Tensor,
+                       weekly: torch.Tensor) -> torch.Tensor:
+        """The action of windows already normalised (B, N, F', T) and X_t packed and normalised
+        (B, K): :meth:`forward` without its normalisation step."""
+        return self.actor(x, self.encoder(recent, daily, weekly))
+
+
+class _NormalisedPolicy(nn.Module):
+    """``Policy.act_normalised`` as a module's forward, for tracing."""
+
+    def __init__(self, policy: Policy) -> None:
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, x, recent, daily, weekly):
+        return self.policy.act_normalised(x, recent, daily, weekly)
+
 
 def _as_windows(obs: Mapping[str, Any]) -> list[torch.Tensor]:
     """An observation dict (one (N, F', T) or a batch (B, N, F', T) per grain) as batched tensors."""
@@ -882,10 +899,11 @@ class DDPGController(Controller):
     node features of this observation's voltages, angles and branch flows
     (the grid of last hour) with the last observation's load (that hour's
     load), as ``TwinEnv`` records them; keeps the last 505 hours of every
-    scenario; assembles the recent, daily and weekly windows (before enough
-    hours exist, the missing ones are the oldest X available: a run starting
-    cold has no history); runs normaliser, encoder and actor on all B
-    scenarios at once; and maps the tanh action onto the hour's bounds with
+    scenario, normalised as they come in; assembles the recent, daily and
+    weekly windows (before enough hours exist, the missing ones are the oldest
+    X available: a run starting cold has no history); runs encoder and actor
+    on all B scenarios at once (traced, with one thread for a few scenarios
+    and every core for many: ``threads``, ``trace``); and maps the tanh action onto the hour's bounds with
     :class:`twin.env.ExternalController` (the environment's mapping itself).
     At the first hour there is no last observation: its own load stands in.
     """
@@ -893,12 +911,12 @@ class DDPGController(Controller):
     alias = "ddpg"
 
     def __init__(self, net, *, checkpoint: str | os.PathLike | None = None,
-                 reserve_margin: float = 0.1, threads: int | None = 1, trace: bool = True) -> None:
+                 reserve_margin: float = 0.1, threads: int | str | None = "auto",
+                 trace: bool = True) -> None:
         super().__init__(net)
-        if threads is not None:
-            # one scenario's decision is a few ms of small tensor operations: a second thread
-            # only adds synchronisation (on a busy 2-core machine, 8x slower)
-            torch.set_num_threads(int(threads))
+        if not (threads in (None, "auto") or (isinstance(threads, int) and threads >= 1)):
+            raise ValueError(f"ddpg: threads must be 'auto', None or an int >= 1, got {threads!r}")
+        self.threads = threads
         self.trace = bool(trace)
         self._traced: dict[int, Any] = {}
         if checkpoint is None:
@@ -917,6 +935,13 @@ class DDPGController(Controller):
         self.span = history_lookback(grains, n_d) + 1
         self.mapping = ExternalController(net, reserve_margin=reserve_margin)
         self.flat_keep = np.flatnonzero(self.policy.keep.ravel())
+        self._flat_keep_t = torch.as_tensor(self.flat_keep)
+        self._normalised = _NormalisedPolicy(self.policy).eval()
+        norm = self.policy.normaliser
+        self._mean_k = norm.mean.reshape(-1)[self._flat_keep_t]
+        self._scale_k = norm.scale.reshape(-1)[self._flat_keep_t]
+        self._offsets_all = np.concatenate(self.offsets)
+        self._grain_sizes = [int(o.size) for o in self.offsets]
         self.last_action: np.ndarray | None = None
         """(B, 2 n_gen) tanh action of the last hour, for diagnostics."""
         self._hist: np.ndarray | None = None
@@ -928,17 +953,17 @@ class DDPGController(Controller):
         self._hist, self._filled, self._load = None, 0, None
 
     def _windows(self) -> list[torch.Tensor]:
+        """[X_t (B, K), recent, daily, weekly (B, N, F', T)], normalised: the history holds
+        normalised hours, so each hour costs one gather and one scatter onto (N, F')."""
         now = self._filled - 1
         b = self._hist.shape[0]
         n, f = self.policy.keep.shape
-        out = []
-        for off in self.offsets:
-            pos = np.maximum(now - off, 0) % self.span                  # oldest X pads the start
-            packed = self._hist[:, pos]                                  # (B, T, K)
-            full = np.zeros((b, off.size, n * f), dtype=np.float32)
-            full[:, :, self.flat_keep] = packed
-            out.append(torch.from_numpy(full.reshape(b, off.size, n, f).transpose(0, 2, 3, 1)))
-        return out
+        pos = np.maximum(now - self._offsets_all, 0) % self.span            # oldest X pads the start
+        packed = torch.from_numpy(self._hist[:, pos])                        # (B, T_all, K)
+        full = torch.zeros((b, pos.size, n * f), dtype=torch.float32)
+        full.index_copy_(2, self._flat_keep_t, packed)                       # 15x numpy's scatter
+        grains = full.view(b, pos.size, n, f).split(self._grain_sizes, dim=1)
+        return [packed[:, self._grain_sizes[0] - 1], *(g.permute(0, 2, 3, 1) for g in grains)]
 
     def act(self, obs: Observation) -> Action:
         load = (obs.p_load_mw, obs.q_load_mvar) if self._load is None else self._load
@@ -948,7 +973,9 @@ class DDPGController(Controller):
         b = x.shape[0]
         if self._hist is None:
             self._hist = np.zeros((b, self.span, self.flat_keep.size), dtype=np.float32)
-        self._hist[:, self._filled % self.span] = x.reshape(b, -1)[:, self.flat_keep]
+        z = self.policy.normaliser._apply(torch.from_numpy(x.reshape(b, -1)[:, self.flat_keep]),
+                                          self._mean_k, self._scale_k)
+        self._hist[:, self._filled % self.span] = z.numpy()
         self._filled += 1
         self._load = (np.array(obs.p_load_mw, float), np.array(obs.q_load_mvar, float))
         a = self._forward(self._windows()).numpy().astype(np.float64)
@@ -956,11 +983,25 @@ class DDPGController(Controller):
         self.mapping.pending = a
         return self.mapping.act(obs)
 
+    def _set_threads(self, batch: int) -> None:
+        """torch's intra-op threads for a batch: ``threads``, or with "auto" one thread for
+        fewer than 16 scenarios (a decision is then a few ms of small tensor operations, which
+        a second thread only synchronises: 8x slower on a busy 2-core machine) and every core
+        (at most 8) for more (the evaluation protocol's 100 at once: 0.21 s a decision on one
+        core of this 2-core machine, 0.12 s on two). None leaves torch's setting alone."""
+        if self.threads is None:
+            return
+        want = (self.threads if self.threads != "auto"
+                else 1 if batch < 16 else max(1, min(8, os.cpu_count() or 1)))
+        if torch.get_num_threads() != want:
+            torch.set_num_threads(want)
+
     def _forward(self, windows: list[torch.Tensor]) -> torch.Tensor:
         """The policy on the windows; traced and frozen per batch size (``trace``: about 30 %
         less time per decision, the Python overhead of the encoder's many small modules), used
         only where it gives exactly the eager result on the first batch, else eager."""
         b = int(windows[0].shape[0])
+        self._set_threads(b)
         fast = self._traced.get(b) if self.trace else None
         if fast is None and self.trace and b not in self._traced:
             import warnings
@@ -968,15 +1009,15 @@ class DDPGController(Controller):
             with torch.no_grad(), warnings.catch_warnings():
                 warnings.simplefilter("ignore")                      # tracer warnings
                 try:
-                    fast = torch.jit.freeze(torch.jit.trace(self.policy, tuple(windows),
+                    fast = torch.jit.freeze(torch.jit.trace(self._normalised, tuple(windows),
                                                             check_trace=False).eval())
-                    if not torch.equal(fast(*windows), self.policy(*windows)):
+                    if not torch.equal(fast(*windows), self._normalised(*windows)):
                         fast = None
                 except Exception:                                    # noqa: BLE001 (eager still works)
                     fast = None
             self._traced[b] = fast
         with torch.inference_mode():
-            return (fast or self.policy)(*windows)
+            return (fast or self._normalised)(*windows)
 
     def get_state(self) -> dict:
         state = super().get_state()

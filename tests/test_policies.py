@@ -1,0 +1,79 @@
+"""The DDPG policies that ship in twin/data/policies: present, loadable, recorded, and (33 buses)
+better than ``nominal`` under the evaluation protocol."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("safetensors")
+
+from controllers.ddpg import agent as ddpg  # noqa: E402
+from controllers.ddpg.agent import (CheckpointError, DDPGController,  # noqa: E402
+                                    load_checkpoint, resolve_policy, shipped_policies)
+from twin.grid import load_case  # noqa: E402
+from twin.scenario import load_scenario  # noqa: E402
+
+SCENARIOS = Path(__file__).parents[1] / "scenarios"
+NETWORKS = ("ieee33", "ieee69", "ieee118")
+
+
+@pytest.mark.parametrize("name", NETWORKS)
+def test_a_policy_ships_for_each_system_with_its_training_record(name):
+    assert name in shipped_policies()
+    path = resolve_policy(name)
+    assert path.is_file() and path.stat().st_size <= 20e6
+    policy = load_checkpoint(path, net=load_case(name))
+    meta = policy.meta
+    assert meta["network"] == name
+    assert meta["command"].startswith("python -m twin.train scenarios/year_")
+    assert isinstance(meta["seed"], int) and meta["episodes"] >= 1
+    assert meta["eval_reward"] > 0 and "eval_nominal_reward" in meta
+    record = (path.parent / f"{name}.md").read_text(encoding="utf-8")
+    assert meta["command"] in record and "wall time" in record
+    log = (path.parent / f"{name}_train_log.csv").read_text().splitlines()
+    assert log[0].startswith("episode,reward,steps") and len(log) - 1 >= meta["episodes"]
+    assert (path.parent / f"{name}_train_reward.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_shipped_33_bus_policy_beats_nominal_on_score():
+    from twin.run import evaluate_protocol
+
+    sc = load_scenario(SCENARIOS / "year_33.yaml")
+    sc = sc.replace(evaluation=dataclasses.replace(sc.evaluation, episodes=5))
+    nominal = evaluate_protocol(sc, controller="nominal")
+    learned = evaluate_protocol(sc, controller="ddpg")
+    assert learned["non_converged_hours"] == 0
+    assert learned["score"] > nominal["score"], (learned["score"], nominal["score"])
+
+
+def test_a_policy_is_named_or_given_by_path(tmp_path, monkeypatch):
+    assert resolve_policy("ieee33") == ddpg.POLICY_DIR / "ieee33.safetensors"
+    assert resolve_policy(tmp_path / "mine.safetensors") == tmp_path / "mine.safetensors"
+    with pytest.raises(CheckpointError, match="neither a file nor a shipped policy .shipped: "
+                                               "ieee118, ieee33, ieee69"):
+        resolve_policy("ieee34")
+    # the controller defaults to the network's shipped policy; without one it says what to give
+    ctrl = DDPGController(load_case("ieee69"))
+    assert ctrl.checkpoint == str(ddpg.POLICY_DIR / "ieee69.safetensors")
+    monkeypatch.setattr(ddpg, "POLICY_DIR", tmp_path)
+    with pytest.raises(ValueError, match="no policy ships for network 'ieee69'.*checkpoint: PATH"):
+        DDPGController(load_case("ieee69"))
+
+
+def test_the_main_scenario_runs_the_shipped_118_bus_policy():
+    sc = load_scenario(SCENARIOS / "year_118.yaml")
+    assert sc.controller.name == "ddpg" and dict(sc.controller.params) == {"checkpoint": "ieee118"}
+    from twin.build import build
+
+    tw = build(sc.replace(hours=3))
+    tw.setup()
+    tw.run(3)
+    assert isinstance(tw.controller, DDPGController)
+    assert np.all(np.abs(tw.controller.last_action) <= 1.0)
+    json.dumps(load_checkpoint(resolve_policy("ieee118")).meta)      # plain metadata
