@@ -314,6 +314,17 @@ def test_bad_checkpoints_raise_one_clear_error(env, trained, tmp_path):
 
 
 # -- the controller ----------------------------------------------------------------------------
+def _feature_recorder(net, recorded: list):
+    """An observer appending each hour's node features, as TwinEnv._push stores them."""
+    def record(t, out):
+        g = out["grid"]
+        recorded.append(node_features(
+            net, vm_pu=g["vm_pu"], va_rad=g["va_rad"], p_load_mw=out["load"]["p_load_mw"],
+            q_load_mvar=out["load"]["q_load_mvar"], branch_p_mw=g["branch_p_mw"],
+            branch_q_mvar=g["branch_q_mvar"]).astype(np.float32))
+    return record
+
+
 def test_controller_rebuilds_the_node_features_the_environment_records(env, trained):
     _, path = trained
     scenario = load_scenario(SCENARIOS / "short_33.yaml").replace(faults=())
@@ -322,15 +333,7 @@ def test_controller_rebuilds_the_node_features_the_environment_records(env, trai
     twin.setup()
     net = twin.net
     recorded = []
-
-    def record(t, out):                                 # what TwinEnv._push stores
-        g = out["grid"]
-        recorded.append(node_features(
-            net, vm_pu=g["vm_pu"], va_rad=g["va_rad"], p_load_mw=out["load"]["p_load_mw"],
-            q_load_mvar=out["load"]["q_load_mvar"], branch_p_mw=g["branch_p_mw"],
-            branch_q_mvar=g["branch_q_mvar"]).astype(np.float32))
-
-    twin.run(30, [record])
+    twin.run(30, [_feature_recorder(net, recorded)])
     ctrl = twin.controller
     assert ctrl._filled == 30 and ctrl.last_action.shape == (2, 2 * net.n_gen)
     assert np.all(np.abs(ctrl.last_action) <= 1)
@@ -557,16 +560,8 @@ def test_controller_decides_as_the_policy_on_the_environments_windows(trained):
     twin = build(scenario, seeds=[3], controller=CONTROLLER,
                  controller_params={"checkpoint": str(path)})
     twin.setup()
-    net, recorded = twin.net, []
-
-    def record(t, out):
-        g = out["grid"]
-        recorded.append(node_features(
-            net, vm_pu=g["vm_pu"], va_rad=g["va_rad"], p_load_mw=out["load"]["p_load_mw"],
-            q_load_mvar=out["load"]["q_load_mvar"], branch_p_mw=g["branch_p_mw"],
-            branch_q_mvar=g["branch_q_mvar"]).astype(np.float32))
-
-    twin.run(530, [record])
+    recorded = []
+    twin.run(530, [_feature_recorder(twin.net, recorded)])
     ctrl = twin.controller
     now = ctrl._filled - 1                                # history slot i holds hour i - 1
     raw = [torch.from_numpy(np.stack([recorded[now - o - 1] for o in off], axis=-1))
