@@ -81,7 +81,10 @@ episode; 22 per hour, 98 % of hours with a unit outside its q limits):
   the actor's learning rate drifted too, only later. With 30 the policy
   scored above ``nominal`` on its evaluation episodes from episode 5 on;
   the v weight of 300 took alpha_vol from 0.029-0.033 % (weight 30) to 0.015 %
-  (``nominal``: 0.012 %) at about the same SCORE.
+  (``nominal``: 0.012 %) at about the same SCORE. At 3000 (40 episodes, 20
+  evaluation episodes of 100 h) alpha_vol is nominal's within 0.3 % and the
+  SCORE gain shrinks to 1.9 % (300 after 120 episodes: 7.7 %), the price of
+  holding every v at 1.0.
 - gamma = 0.9 instead of 0.99 did not help (2056 against 2304 after 15
   episodes on 10 evaluation episodes of 100 h; ``nominal`` 2204); the
   paper's 0.99 is kept.
