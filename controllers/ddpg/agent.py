@@ -940,9 +940,6 @@ class DDPGController(Controller):
         self.flat_keep = np.flatnonzero(self.policy.keep.ravel())
         self._flat_keep_t = torch.as_tensor(self.flat_keep)
         self._normalised = _NormalisedPolicy(self.policy).eval()
-        norm = self.policy.normaliser
-        self._mean_k = norm.mean.reshape(-1)[self._flat_keep_t]
-        self._scale_k = norm.scale.reshape(-1)[self._flat_keep_t]
         self._offsets_all = np.concatenate(self.offsets)
         self._grain_sizes = [int(o.size) for o in self.offsets]
         self.last_action: np.ndarray | None = None
@@ -976,8 +973,8 @@ class DDPGController(Controller):
         b = x.shape[0]
         if self._hist is None:
             self._hist = np.zeros((b, self.span, self.flat_keep.size), dtype=np.float32)
-        z = self.policy.normaliser._apply(torch.from_numpy(x.reshape(b, -1)[:, self.flat_keep]),
-                                          self._mean_k, self._scale_k)
+        z = self.policy.normaliser.packed(torch.from_numpy(x.reshape(b, -1)[:, self.flat_keep]),
+                                          self._flat_keep_t)
         self._hist[:, self._filled % self.span] = z.numpy()
         self._filled += 1
         self._load = (np.array(obs.p_load_mw, float), np.array(obs.q_load_mvar, float))
