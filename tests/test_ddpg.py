@@ -428,13 +428,53 @@ def test_resume_continues_bit_for_bit(tmp_path):
     argv = [str(edited), *_cli_args(tmp_path / "resumed", "--episodes", "3", "--resume")[1:]]
     assert main(argv) == 0
     lines = (tmp_path / "split" / "train_log.csv").read_text().splitlines()
-    assert lines[0] == ("episode,reward,steps,wall_s,critic_loss,actor_loss,eval_reward")
+    assert lines[0] == ("episode,reward,alpha_vol,steps,wall_s,critic_loss,actor_loss,"
+                        "eval_reward,eval_alpha_vol,eval_learning")
     assert len(lines) == 3
     # the evaluations resume too, and the best policy is the one of the best evaluation
     evals = [r["eval_reward"] for r in a["log"]]
     assert evals == [r["eval_reward"] for r in b["log"]] and all(np.isfinite(evals))
     best = load_checkpoint(tmp_path / "split" / "best_policy.safetensors").meta
     assert best["eval_reward"] == max(evals) and best["episodes"] == 1 + int(np.argmax(evals))
+
+
+def test_learning_reward_takes_off_the_hours_alpha_vol():
+    from twin.train import learning_reward
+
+    r, j = np.array([20.0, -10.0, 25.0]), np.array([3.2e-3, np.nan, 0.0])
+    assert learning_reward(r, j, 32, 0.0) is r
+    np.testing.assert_allclose(learning_reward(r, j, 32, 300.0),
+                               [20.0 - 300.0 * 0.01, -10.0, 25.0], rtol=0, atol=1e-12)
+
+
+def test_voltage_shaping_changes_what_is_learnt_from_not_what_is_logged(tmp_path):
+    """Before any update both runs act alike (the same seed, the same noise), so their
+    episodes are the same: the buffers' rewards differ by W per percent of each hour's
+    alpha_vol, while the logged rewards, Eq. reward_func, are equal."""
+    runs = {}
+    for w in ("0", "300"):
+        out = tmp_path / w
+        assert _cli(out, "--episodes", "1", "--ddpg", "warmup=100,hidden=[32,32,32]",
+                    "--vol-shaping", w) == 0
+        runs[w] = load_state(out / "state")
+    (log0,), (log1,) = runs["0"]["log"], runs["300"]["log"]
+    assert log0["reward"] == log1["reward"] and log0["alpha_vol"] == log1["alpha_vol"] > 0
+    r0 = np.concatenate([ep["reward"] for ep in runs["0"]["agent"]["buffer"]["episodes"]])
+    r1 = np.concatenate([ep["reward"] for ep in runs["300"]["agent"]["buffer"]["episodes"]])
+    assert r0.size == r1.size == log0["steps"] == 8
+    assert np.all(r1 < r0)
+    # the buffer keeps rewards in float32
+    np.testing.assert_allclose(r0.sum(dtype=float) - r1.sum(dtype=float),
+                               300.0 * 8 * log0["alpha_vol"], rtol=1e-6)
+    # the evaluations: the same reward and alpha_vol, the learning reward shaped
+    assert log0["eval_reward"] == log1["eval_reward"] == log0["eval_learning"]
+    assert log1["eval_learning"] == pytest.approx(
+        log1["eval_reward"] - 300.0 * 8 * log1["eval_alpha_vol"], rel=1e-9)
+    from twin.train import TrainOptions, train
+
+    with pytest.raises(ValueError, match="vol_shaping"):
+        train(SCENARIOS / "year_33.yaml", out=tmp_path / "bad",
+              options=TrainOptions(episodes=1, vol_shaping=-1.0), progress=False)
 
 
 def test_short_training_beats_a_random_policy(tmp_path):
@@ -476,7 +516,7 @@ def test_short_training_beats_a_random_policy(tmp_path):
     random_policy = total(lambda obs: rng.uniform(-1, 1, vec.action_space.shape))
     with torch.no_grad():
         learned = total(lambda obs: policy(*_as_windows(obs)).numpy())
-    nominal = nominal_reference(vec, 1000)
+    nominal = nominal_reference(vec, 1000)["reward"]
     assert learned > random_policy + 50, (learned, random_policy)
     assert learned > 0.95 * nominal, (learned, nominal)
     assert np.isfinite(summary["best_eval_reward"]) and np.isfinite(summary["nominal_eval_reward"])

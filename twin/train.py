@@ -15,10 +15,18 @@ into ``--out`` (default ``results/<scenario name>/train``):
 - ``state/``: the whole training state (weights, target networks, optimiser
   states, generators, counters, the replay buffer), for ``--resume``;
 - ``train_log.csv``: one row per episode: episode, reward (sum over the
+  episode), alpha_vol (percent, Eq. SCORE's voltage fluctuation rate over the
   episode), steps, wall time, mean critic and actor loss of its updates, and
-  the evaluation reward (mean over the evaluation episodes; empty between);
+  the evaluation's reward, alpha_vol and learning reward (means over the
+  evaluation episodes; empty between);
 - ``train_reward.png``: the average episode reward over windows of 100
-  episodes (paper Fig. att_train_res), min(100, n) while fewer have run.
+  episodes (paper Fig. att_train_res), min(100, n) while fewer have run, and
+  the evaluations' rewards and alpha_vol beside ``nominal``'s.
+
+``--vol-shaping W`` has the agent learn from Eq. reward_func less W per
+percent of the hour's alpha_vol (:func:`learning_reward` says why); every
+logged reward stays Eq. reward_func, and "best" means the highest learning
+reward of an evaluation (with W = 0, the highest reward).
 
 Both checkpoints are written every ``--checkpoint-every`` episodes and at
 the end, each atomically (temporary name, then ``os.replace``). ``--resume``
@@ -53,7 +61,8 @@ from twin.checkpoint import load_state, save_state
 from twin.errors import TwinError
 from twin.scenario import Scenario, ScenarioError, load_scenario
 
-LOG_COLUMNS = ("episode", "reward", "steps", "wall_s", "critic_loss", "actor_loss", "eval_reward")
+LOG_COLUMNS = ("episode", "reward", "alpha_vol", "steps", "wall_s", "critic_loss", "actor_loss",
+               "eval_reward", "eval_alpha_vol", "eval_learning")
 POLICY_FILE = "policy.safetensors"
 BEST_FILE = "best_policy.safetensors"
 STATE_DIR = "state"
@@ -79,6 +88,34 @@ class TrainOptions:
     ddpg: dict[str, Any] = field(default_factory=dict)
     """:class:`controllers.ddpg.agent.DDPGConfig` fields; ``reward_scale`` defaults to
     :func:`controllers.ddpg.agent.default_reward_scale` of the scenario."""
+    vol_shaping: float = 0.0
+    """Reward units per percent of the hour's alpha_vol (100 J_vol / N_L) taken off the reward
+    the agent learns from (:func:`learning_reward`); 0: Eq. reward_func alone."""
+
+
+RUN_DEFAULTS = {"vol_shaping": 0.0}
+"""Run settings added after training states were first saved: a state without one ran with this."""
+
+
+def learning_reward(reward, j_vol, n_load: int, vol_shaping: float):
+    """The reward the agent learns from: Eq. reward_func less ``vol_shaping`` per percent of the
+    hour's alpha_vol, ``100 J_vol / N_L`` (Eq. SCORE's voltage fluctuation rate of one hour).
+
+    Why a shaping term at all: Eq. reward_func's voltage term,
+    w_vol sqrt(sum_n exp(-(1 - |V_n|)^2)), is flat where the twin's grids operate. Load
+    voltages within about 1e-3 p.u. of 1.0 move it by about 1e-9 per hour, against rewards of
+    20-100 per hour and penalties of 10, so a learner is paid nothing for holding voltages
+    tight, and ``nominal``'s all-1.0 setpoints are hard to beat on alpha_vol (measured in the
+    module docstring of :mod:`controllers.ddpg.agent`). The term is J_vol, the quantity
+    alpha_vol averages and Eq. optimization_obj minimises, in the units alpha_vol is reported
+    in. Hours whose power flow did not converge (J_vol NaN) are not shaped: they end the
+    episode with the reward's own penalty. The environment's reward, the SCORE and every
+    logged reward stay Eq. reward_func.
+    """
+    if not vol_shaping:
+        return reward
+    alpha = 100.0 * np.nan_to_num(np.asarray(j_vol, dtype=float), nan=0.0) / n_load
+    return reward - vol_shaping * alpha
 
 
 def episode_seed(seed: int, episode: int) -> int:
@@ -91,25 +128,45 @@ def eval_seed(seed: int) -> int:
     return int(np.random.SeedSequence([int(seed), 0xE7A1]).generate_state(1)[0] >> 1)
 
 
-def evaluate_policy(agent, vec, seed: int) -> float:
-    """Mean episode reward of ``agent``'s deterministic policy on ``vec``'s episodes from
-    :func:`eval_seed` of the training ``seed`` (each sub-environment one episode; hours after
-    its end count 0)."""
+def _n_load(net) -> int:
+    from twin.components.reward import HourlyMetrics
+    return HourlyMetrics("metrics", net).n_load
+
+
+def _evaluation(rewards, j_vols, n_load: int, vol_shaping: float) -> dict[str, float]:
+    """``reward`` (mean episode sum of Eq. reward_func), ``alpha_vol`` (percent, over the
+    converged hours) and ``learning`` (mean episode sum of :func:`learning_reward`) of (T, B)
+    hourly rewards and J_vol, NaN after an episode's end."""
+    r, jv = np.asarray(rewards, dtype=float), np.asarray(j_vols, dtype=float)
+    played = ~np.isnan(r)
+    learn = np.where(played, learning_reward(np.nan_to_num(r), jv, n_load, vol_shaping), 0.0)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        alpha = float(np.nanmean(np.where(played, jv, np.nan)) / n_load * 100.0)
+    return {"reward": float(np.nansum(r, axis=0).mean()), "alpha_vol": alpha,
+            "learning": float(learn.sum(axis=0).mean())}
+
+
+def evaluate_policy(agent, vec, seed: int, vol_shaping: float = 0.0) -> dict[str, float]:
+    """``agent``'s deterministic policy on ``vec``'s episodes from :func:`eval_seed` of the
+    training ``seed`` (each sub-environment one episode): :func:`_evaluation`'s mean episode
+    reward, alpha_vol and learning reward (hours after an episode's end count 0)."""
     obs, _ = vec.reset(seed=eval_seed(seed))
-    total = np.zeros(vec.num_envs)
+    rewards, j_vols = [], []
     live = np.ones(vec.num_envs, dtype=bool)
     for _ in range(vec.episode_hours):
-        obs, r, term, trunc, _ = vec.step(agent.act(obs))
-        total += np.where(live, r, 0.0)
+        obs, r, term, trunc, info = vec.step(agent.act(obs))
+        rewards.append(np.where(live, r, np.nan))
+        j_vols.append(np.where(live, info["j_vol"], np.nan))
         live &= ~(term | trunc)
         if not live.any():
             break
-    return float(total.mean())
+    return _evaluation(rewards, j_vols, _n_load(vec.net), vol_shaping)
 
 
-def nominal_reference(vec, seed: int) -> float:
-    """Mean episode reward of ``nominal`` on the evaluation episodes of :func:`evaluate_policy`
-    (the same start hours, weather and warm-up), for comparison."""
+def nominal_reference(vec, seed: int, vol_shaping: float = 0.0) -> dict[str, float]:
+    """What ``nominal`` scores on the evaluation episodes of :func:`evaluate_policy` (the same
+    start hours, weather and warm-up), for comparison; the same keys."""
     from twin.build import build
 
     _, info = vec.reset(seed=eval_seed(seed))
@@ -118,15 +175,16 @@ def nominal_reference(vec, seed: int) -> float:
                start_hours=[int(h) - warmup for h in info["start_hour"]], controller="nominal",
                net=vec.net)
     tw.setup()
-    rewards, live = [], np.ones(vec.num_envs, dtype=bool)
+    rewards, j_vols, live = [], [], np.ones(vec.num_envs, dtype=bool)
 
     def keep(t, out):
-        rewards.append(np.where(live, out["metrics"]["reward"], 0.0))
+        rewards.append(np.where(live, out["metrics"]["reward"], np.nan))
+        j_vols.append(np.where(live, out["metrics"]["j_vol"], np.nan))
         if len(rewards) > warmup:
             live[:] &= out["grid"]["converged"]
 
     tw.run(warmup + vec.episode_hours, [keep])
-    return float(np.sum(rewards[warmup:], axis=0).mean())
+    return _evaluation(rewards[warmup:], j_vols[warmup:], _n_load(vec.net), vol_shaping)
 
 
 def default_out(scenario: Scenario) -> Path:
@@ -146,6 +204,7 @@ def _run_config(scenario: Scenario, opts: TrainOptions, enc_cfg, ddpg_cfg) -> di
         "scenario": _trained_on(scenario.replace(source="").to_dict()), "seed": opts.seed,
         "episode_hours": opts.episode_hours, "updates_per_step": opts.updates_per_step,
         "eval_every": opts.eval_every, "eval_episodes": opts.eval_episodes,
+        "vol_shaping": opts.vol_shaping,
         "encoder": enc_cfg.to_dict(), "ddpg": ddpg_cfg.to_dict()}))
 
 
@@ -167,18 +226,20 @@ def train(scenario: Scenario | str | os.PathLike, *, out: str | os.PathLike | No
     if not isinstance(scenario, Scenario):
         scenario = load_scenario(scenario)
     if (opts.episodes < 1 or opts.checkpoint_every < 1 or opts.updates_per_step < 0
-            or opts.eval_every < 0 or opts.eval_episodes < 1):
+            or opts.eval_every < 0 or opts.eval_episodes < 1
+            or not (math.isfinite(opts.vol_shaping) and opts.vol_shaping >= 0)):
         raise ValueError("episodes, checkpoint_every and eval_episodes must be >= 1, "
-                         "updates_per_step and eval_every >= 0")
+                         "updates_per_step, eval_every and vol_shaping >= 0")
     out = Path(out) if out is not None else default_out(scenario)
     state_dir = out / STATE_DIR
     env = TwinEnv(scenario, episode_hours=opts.episode_hours)
     eval_env = reference = None
     if opts.eval_every:
         eval_env = TwinVectorEnv(scenario, opts.eval_episodes, episode_hours=opts.episode_hours)
-        reference = nominal_reference(eval_env, opts.seed)
+        reference = nominal_reference(eval_env, opts.seed, opts.vol_shaping)
         log(f"evaluation every {opts.eval_every} episodes on {opts.eval_episodes} fixed "
-            f"episodes; nominal scores {reference:.1f} on them")
+            f"episodes; nominal scores {reference['reward']:.1f} on them "
+            f"(alpha_vol {reference['alpha_vol']:.4f} %)")
     net = env.net
     enc_cfg = EncoderConfig(n_nodes=net.n_bus, n_features=env.n_features, grains=env.grains,
                             **opts.encoder)
@@ -195,7 +256,7 @@ def train(scenario: Scenario | str | os.PathLike, *, out: str | os.PathLike | No
             raise CheckpointError(state_dir, "no training state to resume from") from None
         diff = []
         for k, mine in run_cfg.items():
-            theirs = _plain(saved["run"].get(k))
+            theirs = _plain(saved["run"].get(k, RUN_DEFAULTS.get(k)))
             if k == "scenario" and isinstance(theirs, dict):
                 theirs = _trained_on(theirs)
             if theirs != mine and isinstance(mine, dict) and isinstance(theirs, dict):
@@ -232,8 +293,12 @@ def train(scenario: Scenario | str | os.PathLike, *, out: str | os.PathLike | No
     meta = {"scenario": scenario.name or str(scenario.source), "seed": opts.seed,
             "command": command or "", "episode_hours": opts.episode_hours}
 
-    evals = [r["eval_reward"] for r in rows if np.isfinite(r.get("eval_reward", math.nan))]
+    def judged(row) -> float:              # what "best" means: the reward the agent learns from
+        return row.get("eval_learning", row.get("eval_reward", math.nan))
+
+    evals = [judged(r) for r in rows if np.isfinite(judged(r))]
     best = max(evals) if evals else -math.inf
+    n_load = _n_load(net)
 
     def checkpoint(n_done: int) -> None:
         save_checkpoint(out / POLICY_FILE, agent, {**meta, "episodes": n_done})
@@ -244,19 +309,24 @@ def train(scenario: Scenario | str | os.PathLike, *, out: str | os.PathLike | No
     t_all = time.perf_counter()
     try:
         for e in range(done, opts.episodes):
-            row = _episode(env, agent, e, opts, first_obs if e == 0 else None, progress)
+            row = _episode(env, agent, e, opts, first_obs if e == 0 else None, progress, n_load)
             if e == 0 and first_obs is not None:
                 row["wall_s"] += t_reset                   # its reset ran before the agent existed
             first_obs = None
-            row["eval_reward"] = math.nan
+            row.update(eval_reward=math.nan, eval_alpha_vol=math.nan, eval_learning=math.nan)
             if eval_env is not None and (e + 1) % opts.eval_every == 0:
-                row["eval_reward"] = evaluate_policy(agent, eval_env, opts.seed)
-                if row["eval_reward"] > best:
-                    best = row["eval_reward"]
+                ev = evaluate_policy(agent, eval_env, opts.seed, opts.vol_shaping)
+                row.update(eval_reward=ev["reward"], eval_alpha_vol=ev["alpha_vol"],
+                           eval_learning=ev["learning"])
+                if ev["learning"] > best:
+                    best = ev["learning"]
                     save_checkpoint(out / BEST_FILE, agent,
-                                    {**meta, "episodes": e + 1, "eval_reward": best,
+                                    {**meta, "episodes": e + 1, "eval_reward": ev["reward"],
+                                     "eval_alpha_vol": ev["alpha_vol"],
+                                     "eval_learning": ev["learning"],
                                      "eval_episodes": opts.eval_episodes,
-                                     "eval_nominal_reward": reference})
+                                     "eval_nominal_reward": reference["reward"],
+                                     "eval_nominal_alpha_vol": reference["alpha_vol"]})
             rows.append(row)
             _write_log(out / LOG_FILE, rows)
             if outer is not None:
@@ -265,36 +335,46 @@ def train(scenario: Scenario | str | os.PathLike, *, out: str | os.PathLike | No
                 outer.update(1)
             if (e + 1) % opts.checkpoint_every == 0 or e + 1 == opts.episodes:
                 checkpoint(e + 1)
-                reward_plot(rows, out / PLOT_FILE, title=scenario.name or "", reference=reference)
+                reward_plot(rows, out / PLOT_FILE, title=scenario.name or "",
+                            reference=None if reference is None else reference["reward"],
+                            reference_alpha_vol=None if reference is None
+                            else reference["alpha_vol"])
     finally:
         if outer is not None:
             outer.close()
     rewards = [r["reward"] for r in rows]
     w = min(100, len(rewards))
+    best_row = next((r for r in rows if np.isfinite(judged(r)) and judged(r) == best), {})
     return {"episodes": len(rows), "out": str(out), "policy": str(out / POLICY_FILE),
             "best_policy": str(out / BEST_FILE) if np.isfinite(best) else None,
-            "best_eval_reward": best, "nominal_eval_reward": reference,
+            "best_eval_reward": best_row.get("eval_reward", math.nan),
+            "best_eval_alpha_vol": best_row.get("eval_alpha_vol", math.nan),
+            "nominal_eval_reward": None if reference is None else reference["reward"],
+            "nominal_eval_alpha_vol": None if reference is None else reference["alpha_vol"],
             "wall_s": time.perf_counter() - t_all, "n_updates": agent.n_updates,
             "last_reward": rewards[-1] if rewards else math.nan,
             "mean_reward_last": float(np.mean(rewards[-w:])) if rewards else math.nan,
             "buffer_transitions": len(agent.buffer), "buffer_bytes": agent.buffer.nbytes}
 
 
-def _episode(env, agent, e: int, opts: TrainOptions, obs, progress: bool) -> dict[str, Any]:
+def _episode(env, agent, e: int, opts: TrainOptions, obs, progress: bool,
+             n_load: int) -> dict[str, Any]:
     """One episode of Algorithm algo:ddpg: act with noise, store, update; a log row."""
     t0 = time.perf_counter()
     if obs is None:
         obs = env.reset(seed=episode_seed(opts.seed, e))[0]
     agent.begin_episode(env.history, env.episode_hours)
     bar = _bar(progress, total=env.episode_hours, desc=f"episode {e + 1}", unit="h", leave=False)
-    total, steps = 0.0, 0
+    total, steps, j_vol = 0.0, 0, []
     losses: dict[str, list[float]] = {"critic_loss": [], "actor_loss": []}
     try:
         while True:
             a = agent.act(obs, explore=True, record=True)
-            obs, r, terminated, truncated, _ = env.step(a)
-            agent.record(a, r, terminated, obs)
+            obs, r, terminated, truncated, info = env.step(a)
+            agent.record(a, learning_reward(r, info["j_vol"], n_load, opts.vol_shaping),
+                         terminated, obs)
             total += r
+            j_vol.append(info["j_vol"])
             steps += 1
             for _ in range(opts.updates_per_step):
                 if agent.ready:
@@ -308,7 +388,10 @@ def _episode(env, agent, e: int, opts: TrainOptions, obs, progress: bool) -> dic
     finally:
         if bar is not None:
             bar.close()
-    return {"episode": e + 1, "reward": total, "steps": steps,
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        alpha = float(np.nanmean(j_vol) / n_load * 100.0) if j_vol else math.nan
+    return {"episode": e + 1, "reward": total, "alpha_vol": alpha, "steps": steps,
             "wall_s": time.perf_counter() - t0,
             **{k: float(np.nanmean(v)) if np.isfinite(v).any() else math.nan
                for k, v in losses.items()}}
@@ -356,15 +439,25 @@ def moving_average(values, window: int) -> np.ndarray:
 
 
 def reward_plot(rows: list[Mapping[str, Any]], path: str | os.PathLike, *, title: str = "",
-                reference: float | None = None) -> Path:
-    """Episode rewards and their average over 100 episodes (min(100, n)); paper Fig. att_train_res."""
+                reference: float | None = None,
+                reference_alpha_vol: float | None = None) -> Path:
+    """Episode rewards and their average over 100 episodes (min(100, n)); paper Fig. att_train_res.
+
+    With evaluations, their rewards beside ``reference`` (nominal's), and a second panel of
+    their alpha_vol beside ``reference_alpha_vol``.
+    """
     from matplotlib.figure import Figure
 
     ep = np.array([r["episode"] for r in rows], dtype=float)
     rew = np.array([r["reward"] for r in rows], dtype=float)
     w = max(1, min(100, rew.size))
-    fig = Figure(figsize=(8, 4.5), layout="constrained")
-    ax = fig.add_subplot()
+    ev_alpha = np.array([r.get("eval_alpha_vol", math.nan) for r in rows], dtype=float)
+    two = bool(np.isfinite(ev_alpha).any())
+    fig = Figure(figsize=(8, 6.5 if two else 4.5), layout="constrained")
+    if two:
+        ax, ax_v = fig.subplots(2, 1, sharex=True, height_ratios=[2, 1])
+    else:
+        ax = fig.add_subplot()
     ax.plot(ep, rew, color="#9ecae1", linewidth=0.8, label="episode reward")
     ax.plot(ep, moving_average(rew, w), color="#1f4e79", linewidth=1.8,
             label=f"average over {w} episodes")
@@ -376,10 +469,20 @@ def reward_plot(rows: list[Mapping[str, Any]], path: str | os.PathLike, *, title
     if reference is not None and np.isfinite(reference):
         ax.axhline(reference, color="#555555", linestyle="--", linewidth=1.0,
                    label="nominal on the evaluation episodes")
-    ax.set(xlabel="episode", ylabel="reward per episode",
+    ax.set(xlabel="" if two else "episode", ylabel="reward per episode",
            title=f"DDPG training{' — ' + title if title else ''}")
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize="small")
+    if two:
+        ok = np.isfinite(ev_alpha)
+        ax_v.plot(ep[ok], ev_alpha[ok], "o-", color="#d95f02", markersize=3, linewidth=1.0,
+                  label="evaluation")
+        if reference_alpha_vol is not None and np.isfinite(reference_alpha_vol):
+            ax_v.axhline(reference_alpha_vol, color="#555555", linestyle="--", linewidth=1.0,
+                         label="nominal")
+        ax_v.set(xlabel="episode", ylabel="alpha_vol (%)")
+        ax_v.grid(alpha=0.3)
+        ax_v.legend(loc="best", fontsize="small")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -435,6 +538,9 @@ def main(argv: list[str] | None = None) -> int:
                              "(default 5; 0: never)")
     parser.add_argument("--eval-episodes", type=int, default=4, metavar="N",
                         help="fixed evaluation episodes (default 4)")
+    parser.add_argument("--vol-shaping", type=float, default=0.0, metavar="W",
+                        help="learn from the reward less W per percent of the hour's alpha_vol "
+                             "(default 0: Eq. reward_func alone; see learning_reward)")
     parser.add_argument("--batch-size", type=int, default=None, help="DDPG batch (default 256)")
     parser.add_argument("--encoder-batch", type=int, default=None, metavar="M",
                         help="rows of a batch encoded afresh, the rest from the embedding cache "
@@ -464,6 +570,7 @@ def main(argv: list[str] | None = None) -> int:
                             updates_per_step=args.updates_per_step,
                             checkpoint_every=args.checkpoint_every,
                             eval_every=args.eval_every, eval_episodes=args.eval_episodes,
+                            vol_shaping=args.vol_shaping,
                             encoder=_key_values(args.encoder), ddpg=ddpg)
         scenario = load_scenario(args.scenario)
         command = " ".join(["python -m twin.train", *(argv if argv is not None else sys.argv[1:])])
