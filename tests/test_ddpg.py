@@ -270,6 +270,42 @@ def test_voltage_noise_and_the_twin_critic_options(env):
         DDPGConfig(action_prior="zero")
 
 
+def test_voltage_entries_scaled_for_the_critic_and_its_target_noise(env):
+    agent = _agent(env, target_noise=0.2, target_noise_clip=0.5, target_noise_v=0.02,
+                   critic_scale_v=10.0, batch_size=64)
+    g = env.net.n_gen
+    np.testing.assert_array_equal(agent.critic.action_scale.numpy(), [1.0] * g + [10.0] * g)
+    n_in = agent.critic.net[0].in_features
+    x, y, a = torch.randn(3, n_in - 2 * g - 5), torch.randn(3, 5), torch.rand(3, 2 * g) - 0.5
+    scaled = torch.cat([a[:, :g], 10.0 * a[:, g:]], dim=1)
+    assert torch.equal(agent.critic(x, y, a), agent.critic.net(torch.cat([x, y, scaled], 1))[:, 0])
+    assert "action_scale" not in agent.critic.state_dict()          # a setting, not a weight
+    # the target action's noise: N(0, 0.2) on p and N(0, 0.02) on v, each clipped at 2.5 std
+    for seed in (1, 2, 3):
+        _play(env, agent, seed)
+    seen = {}
+    actor_fwd, critic_fwd = agent.actor_target.forward, agent.critic_target.forward
+
+    def actor_out(*args):
+        seen["clean"] = actor_fwd(*args)
+        return seen["clean"]
+
+    def critic_in(x, y, a):
+        seen["noisy"] = a
+        return critic_fwd(x, y, a)
+
+    agent.actor_target.forward, agent.critic_target.forward = actor_out, critic_in
+    eps = []
+    for _ in range(6):
+        agent.update()
+        eps.append((seen["noisy"] - seen["clean"]).numpy())
+    eps = np.concatenate(eps)
+    assert 0.15 < eps[:, :g].std() < 0.25 and np.abs(eps[:, :g]).max() <= 0.5 + 1e-6
+    assert 0.015 < eps[:, g:].std() < 0.025 and np.abs(eps[:, g:]).max() <= 0.05 + 1e-6
+    with pytest.raises(ValueError, match="critic_scale_v"):
+        DDPGConfig(critic_scale_v=0.0)
+
+
 # -- checkpoints -------------------------------------------------------------------------------
 def test_checkpoint_round_trip_gives_identical_actions(env, trained):
     agent, path = trained

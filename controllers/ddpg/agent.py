@@ -210,6 +210,14 @@ class DDPGConfig:
     target_noise: float = 0.2
     """Std of the clipped Gaussian noise on the target action (TD3's target smoothing); 0 off."""
     target_noise_clip: float = 0.5
+    target_noise_v: float | None = None
+    """The target noise on the voltage entries, if other than ``target_noise`` (its clip scaled
+    alike: ``target_noise_clip * target_noise_v / target_noise``). 0.2 on a v entry is 0.01 p.u.,
+    ten times the setpoint changes that matter (module docstring)."""
+    critic_scale_v: float = 1.0
+    """The critic reads the voltage entries of the action times this (the p entries as they are),
+    so that the v differences that matter, about 1e-2 of the action range, are not lost among
+    inputs of order 1."""
     policy_delay: int = 2
     """Actor and target updates every that many critic updates (TD3 uses 2); 1 is DDPG."""
     action_prior: str = "nominal"
@@ -224,6 +232,10 @@ class DDPGConfig:
                 problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.encoder_batch is not None and int(self.encoder_batch) < 1:
             problems.append(f"encoder_batch must be >= 1 or None, got {self.encoder_batch}")
+        if self.target_noise_v is not None and not self.target_noise_v >= 0:
+            problems.append(f"target_noise_v must be >= 0 or None, got {self.target_noise_v}")
+        if not (math.isfinite(self.critic_scale_v) and self.critic_scale_v > 0):
+            problems.append(f"critic_scale_v must be > 0, got {self.critic_scale_v}")
         if self.action_prior not in ("middle", "nominal"):
             problems.append(f"action_prior must be 'middle' or 'nominal', got {self.action_prior!r}")
         if not 0.0 < self.rho <= 1.0:
@@ -362,13 +374,23 @@ class Actor(nn.Module):
 
 
 class Critic(nn.Module):
-    """Q_phi(s, a): [X_t (K), y_t (D), a] -> one value (Eq. critic_net)."""
+    """Q_phi(s, a): [X_t (K), y_t (D), a * action_scale] -> one value (Eq. critic_net).
 
-    def __init__(self, n_state: int, hidden: Sequence[int], n_action: int) -> None:
+    ``action_scale`` (n_action,), 1 by default, stretches entries whose useful range is
+    narrow (``DDPGConfig.critic_scale_v``); not a parameter, not saved.
+    """
+
+    def __init__(self, n_state: int, hidden: Sequence[int], n_action: int,
+                 action_scale: torch.Tensor | None = None) -> None:
         super().__init__()
         self.net = _mlp(n_state + n_action, hidden, 1)
+        scale = torch.ones(n_action) if action_scale is None else torch.as_tensor(action_scale)
+        self.register_buffer("action_scale", scale.to(torch.float32), persistent=False)
+        self._scaled = bool((scale != 1).any())
 
     def forward(self, x: torch.Tensor, y: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        if self._scaled:
+            a = a * self.action_scale
         return self.net(torch.cat([x, y, a], dim=-1)).squeeze(-1)
 
 
@@ -473,8 +495,10 @@ class DDPGAgent:
             torch.manual_seed(int(init_ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1)))
             encoder = MGASTGCN(encoder_config, chebyshev_of(net, encoder_config.k))
             actor = Actor(n_x + n_y, config.hidden, self.action_dim)
-            self.critic = Critic(n_x + n_y, config.hidden, self.action_dim)
-            self.critic2 = (Critic(n_x + n_y, config.hidden, self.action_dim)
+            g = self.action_dim // 2
+            scale = torch.cat([torch.ones(g), torch.full((g,), float(config.critic_scale_v))])
+            self.critic = Critic(n_x + n_y, config.hidden, self.action_dim, scale)
+            self.critic2 = (Critic(n_x + n_y, config.hidden, self.action_dim, scale)
                             if config.twin_critic else None)
         self.policy = Policy(encoder, actor, normaliser, self.keep)
         self.encoder_target = copy.deepcopy(encoder)
@@ -618,10 +642,19 @@ class DDPGAgent:
 
         with torch.no_grad():                                            # q_t of Eq. critic_net_update
             a_next = self.actor_target(xn, yn)
-            if cfg.target_noise > 0:
+            if cfg.target_noise > 0 and cfg.target_noise_v is None:
                 eps = torch.from_numpy(self.noise_rng.normal(0.0, cfg.target_noise, tuple(a_next.shape))
                                        .astype(np.float32))
                 eps = eps.clamp(-cfg.target_noise_clip, cfg.target_noise_clip)
+                a_next = (a_next + eps).clamp(-1.0, 1.0)
+            elif cfg.target_noise > 0 or cfg.target_noise_v:
+                # p and v entries each with their own std, each clipped at the same multiple of it
+                ratio = cfg.target_noise_clip / cfg.target_noise if cfg.target_noise > 0 else 2.5
+                std = torch.from_numpy(np.repeat([cfg.target_noise, cfg.target_noise_v],
+                                                 self.action_dim // 2).astype(np.float32))
+                z = torch.from_numpy(self.noise_rng.normal(0.0, 1.0, tuple(a_next.shape))
+                                     .astype(np.float32))
+                eps = torch.maximum(torch.minimum(z * std, ratio * std), -ratio * std)
                 a_next = (a_next + eps).clamp(-1.0, 1.0)
             q_next = self.critic_target(xn, yn, a_next)
             if self.critic2 is not None:
