@@ -474,6 +474,22 @@ def test_resume_continues_bit_for_bit(tmp_path):
     assert best["eval_reward"] == max(evals) and best["episodes"] == 1 + int(np.argmax(evals))
 
 
+def test_a_state_saved_before_the_voltage_options_resumes(tmp_path):
+    """States written before vol_shaping, target_noise_v and critic_scale_v existed ran with
+    their defaults: they resume, and a non-default value is still refused."""
+    from twin.checkpoint import save_state
+
+    assert _cli(tmp_path / "old", "--episodes", "1") == 0
+    state = load_state(tmp_path / "old" / "state")
+    del state["run"]["vol_shaping"]
+    for cfg in (state["run"]["ddpg"], state["agent"]["config"]):
+        del cfg["target_noise_v"], cfg["critic_scale_v"]
+    save_state(tmp_path / "old" / "state", state)
+    assert _cli(tmp_path / "old", "--episodes", "2", "--resume") == 0
+    assert len(load_state(tmp_path / "old" / "state")["log"]) == 2
+    assert _cli(tmp_path / "old", "--episodes", "3", "--resume", "--vol-shaping", "10") == 2
+
+
 def test_learning_reward_takes_off_the_hours_alpha_vol():
     from twin.train import learning_reward
 

@@ -259,6 +259,9 @@ def train(scenario: Scenario | str | os.PathLike, *, out: str | os.PathLike | No
             theirs = _plain(saved["run"].get(k, RUN_DEFAULTS.get(k)))
             if k == "scenario" and isinstance(theirs, dict):
                 theirs = _trained_on(theirs)
+            if k == "ddpg" and isinstance(theirs, dict):
+                # fields added since the state was saved ran with their defaults
+                theirs = {**_plain(DDPGConfig.added_since_v1()), **theirs}
             if theirs != mine and isinstance(mine, dict) and isinstance(theirs, dict):
                 diff += [f"{k}.{j} ({theirs.get(j)!r} saved, {mine.get(j)!r} now)"
                          for j in sorted(set(mine) | set(theirs)) if theirs.get(j) != mine.get(j)]

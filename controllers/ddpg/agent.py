@@ -247,6 +247,12 @@ class DDPGConfig:
         if problems:
             raise ValueError("DDPGConfig: " + "; ".join(problems))
 
+    @staticmethod
+    def added_since_v1() -> dict[str, Any]:
+        """Fields added after training states were first saved, with the defaults (the
+        behaviour before them) a state without them ran with."""
+        return {"target_noise_v": None, "critic_scale_v": 1.0}
+
     @classmethod
     def paper(cls, **changes: Any) -> "DDPGConfig":
         """Algorithm algo:ddpg as the paper writes it: one critic, no target smoothing, the actor
@@ -735,7 +741,10 @@ class DDPGAgent:
         for key, mine in (("config", self.config.to_dict()),
                           ("encoder_config", self.encoder_config.to_dict()),
                           ("network", self.net.name), ("seed", self.seed)):
-            if _plain(state[key]) != _plain(mine):
+            theirs = state[key]
+            if key == "config":                 # fields added since ran with their defaults
+                theirs = {**DDPGConfig.added_since_v1(), **theirs}
+            if _plain(theirs) != _plain(mine):
                 raise ValueError(f"the saved training state has {key} {state[key]!r}, this "
                                  f"agent {mine!r}")
         for k, m in self._modules().items():
