@@ -37,11 +37,13 @@ def test_a_policy_ships_for_each_system_with_its_training_record(name):
     record = (path.parent / f"{name}.md").read_text(encoding="utf-8")
     assert meta["command"] in record and "wall time" in record
     log = (path.parent / f"{name}_train_log.csv").read_text().splitlines()
-    assert log[0].startswith("episode,reward,steps") and len(log) - 1 >= meta["episodes"]
+    assert log[0].startswith("episode,reward,") and len(log) - 1 >= meta["episodes"]
     assert (path.parent / f"{name}_train_reward.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_shipped_33_bus_policy_beats_nominal_on_score():
+def test_shipped_33_bus_policy_beats_nominal_on_score_and_alpha_vol():
+    """On 5 evaluation episodes of 100 h (the scenario's evaluation seed, 7); twin.compare's 20
+    and the protocol's 100 are in the policy's record, ieee33.md."""
     from twin.run import evaluate_protocol
 
     sc = load_scenario(SCENARIOS / "year_33.yaml")
@@ -50,6 +52,8 @@ def test_shipped_33_bus_policy_beats_nominal_on_score():
     learned = evaluate_protocol(sc, controller="ddpg")
     assert learned["non_converged_hours"] == 0
     assert learned["score"] > nominal["score"], (learned["score"], nominal["score"])
+    assert learned["alpha_vol_percent"] < nominal["alpha_vol_percent"], (
+        learned["alpha_vol_percent"], nominal["alpha_vol_percent"])
 
 
 def test_a_policy_is_named_or_given_by_path(tmp_path, monkeypatch):

@@ -226,10 +226,11 @@ def train(scenario: Scenario | str | os.PathLike, *, out: str | os.PathLike | No
     if not isinstance(scenario, Scenario):
         scenario = load_scenario(scenario)
     if (opts.episodes < 1 or opts.checkpoint_every < 1 or opts.updates_per_step < 0
-            or opts.eval_every < 0 or opts.eval_episodes < 1
-            or not (math.isfinite(opts.vol_shaping) and opts.vol_shaping >= 0)):
+            or opts.eval_every < 0 or opts.eval_episodes < 1):
         raise ValueError("episodes, checkpoint_every and eval_episodes must be >= 1, "
-                         "updates_per_step, eval_every and vol_shaping >= 0")
+                         "updates_per_step and eval_every >= 0")
+    if not (math.isfinite(opts.vol_shaping) and opts.vol_shaping >= 0):
+        raise ValueError(f"vol_shaping must be a number >= 0, got {opts.vol_shaping}")
     out = Path(out) if out is not None else default_out(scenario)
     state_dir = out / STATE_DIR
     env = TwinEnv(scenario, episode_hours=opts.episode_hours)

@@ -88,6 +88,27 @@ episode; 22 per hour, 98 % of hours with a unit outside its q limits):
 - gamma = 0.9 instead of 0.99 did not help (2056 against 2304 after 15
   episodes on 10 evaluation episodes of 100 h; ``nominal`` 2204); the
   paper's 0.99 is kept.
+- *Voltage shaping* (``python -m twin.train --vol-shaping W``,
+  :func:`twin.train.learning_reward`): the agent learns from Eq. reward_func
+  less W per percent of the hour's alpha_vol. Eq. reward_func's voltage term
+  moves by about 1e-9 per hour for the 1e-3 p.u. deviations of these grids, so
+  without it nothing pays for tight voltages: with the v anchor of 300 the
+  policy bought its SCORE (+7.7 % over ``nominal`` on 20 x 100 h) with
+  alpha_vol 0.0167 % against 0.0118 %. Measured with W = 1000 (about 12 per
+  hour at nominal's alpha_vol, against rewards of about 22) on the 4
+  evaluation episodes (``nominal``: alpha_vol 0.0123 %): with the v anchor of
+  300 alpha_vol rose from 0.0122 % (episode 5) to 0.0129 % (episode 45;
+  W = 300: 0.0149 %); with a v anchor of 30 (p 300, v noise 0.02) to 0.0200 %
+  by episode 35; with ``critic_scale_v = 10`` and ``target_noise_v = 0.02``
+  to 0.0167 % by episode 20. In each the learning reward fell: the critic
+  does not resolve v changes of 5e-4 p.u. among the p entries' effects, and
+  the actor drifts. With the v anchor of 3000 alpha_vol stayed at
+  0.0120-0.0125 % over 120 episodes, falling after episode 65, and the policy
+  beats ``nominal`` on both SCORE and alpha_vol (the shipped 33-bus policy,
+  ``twin/data/policies/ieee33.md``: 20 x 100 h, +0.8 % SCORE, -5.9 %
+  alpha_vol), but by only about 1 % in SCORE: most of the SCORE the weaker
+  anchor found came from v setpoints off 1.0. W = 3000 with the same anchor
+  gave about the same after 60 episodes (+1.0 %, alpha_vol 0.0111 %).
 
 Input normalisation: fixed at the start of training, stored in the policy
 checkpoint. Voltage magnitudes by their physics, (|V| - 1) / 0.05, the
