@@ -590,8 +590,10 @@ def main(argv: list[str] | None = None) -> int:
               f"mean reward of the last {min(100, summary['episodes'])}: "
               f"{summary['mean_reward_last']:.2f}; policy in {summary['policy']}")
         if summary["best_policy"]:
-            print(f"best evaluation reward {summary['best_eval_reward']:.2f}: "
-                  f"{summary['best_policy']}")
+            print(f"best evaluation: reward {summary['best_eval_reward']:.2f}, alpha_vol "
+                  f"{summary['best_eval_alpha_vol']:.4f} % (nominal "
+                  f"{summary['nominal_eval_reward']:.2f}, "
+                  f"{summary['nominal_eval_alpha_vol']:.4f} %): {summary['best_policy']}")
     return 0
 
 
