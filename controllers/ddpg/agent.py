@@ -108,7 +108,8 @@ episode; 22 per hour, 98 % of hours with a unit outside its q limits):
   ``twin/data/policies/ieee33.md``: 20 x 100 h, +0.8 % SCORE, -5.9 %
   alpha_vol), but by only about 1 % in SCORE: most of the SCORE the weaker
   anchor found came from v setpoints off 1.0. W = 3000 with the same anchor
-  gave about the same after 60 episodes (+1.0 %, alpha_vol 0.0111 %).
+  gave about the same (its best evaluation of 60 episodes, episode 45: +1.0 %,
+  alpha_vol 0.0111 % on the same 20 x 100 h).
 
 Input normalisation: fixed at the start of training, stored in the policy
 checkpoint. Voltage magnitudes by their physics, (|V| - 1) / 0.05, the
