@@ -133,6 +133,14 @@ def _n_load(net) -> int:
     return HourlyMetrics("metrics", net).n_load
 
 
+def _alpha_vol(j_vol, n_load: int) -> float:
+    """alpha_vol in percent of hourly J_vol, over the hours it is defined (NaN if none is)."""
+    jv = np.asarray(j_vol, dtype=float)
+    if not np.isfinite(jv).any():
+        return math.nan
+    return float(np.nanmean(jv) / n_load * 100.0)
+
+
 def _evaluation(rewards, j_vols, n_load: int, vol_shaping: float) -> dict[str, float]:
     """``reward`` (mean episode sum of Eq. reward_func), ``alpha_vol`` (percent, over the
     converged hours) and ``learning`` (mean episode sum of :func:`learning_reward`) of (T, B)
@@ -140,10 +148,7 @@ def _evaluation(rewards, j_vols, n_load: int, vol_shaping: float) -> dict[str, f
     r, jv = np.asarray(rewards, dtype=float), np.asarray(j_vols, dtype=float)
     played = ~np.isnan(r)
     learn = np.where(played, learning_reward(np.nan_to_num(r), jv, n_load, vol_shaping), 0.0)
-    with np.errstate(invalid="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        alpha = float(np.nanmean(np.where(played, jv, np.nan)) / n_load * 100.0)
-    return {"reward": float(np.nansum(r, axis=0).mean()), "alpha_vol": alpha,
+    return {"reward": float(np.nansum(r, axis=0).mean()), "alpha_vol": _alpha_vol(jv, n_load),
             "learning": float(learn.sum(axis=0).mean())}
 
 
@@ -392,10 +397,8 @@ def _episode(env, agent, e: int, opts: TrainOptions, obs, progress: bool,
     finally:
         if bar is not None:
             bar.close()
-    with np.errstate(invalid="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        alpha = float(np.nanmean(j_vol) / n_load * 100.0) if j_vol else math.nan
-    return {"episode": e + 1, "reward": total, "alpha_vol": alpha, "steps": steps,
+    return {"episode": e + 1, "reward": total, "alpha_vol": _alpha_vol(j_vol, n_load),
+            "steps": steps,
             "wall_s": time.perf_counter() - t0,
             **{k: float(np.nanmean(v)) if np.isfinite(v).any() else math.nan
                for k, v in losses.items()}}
@@ -442,6 +445,17 @@ def moving_average(values, window: int) -> np.ndarray:
     return (c[i] - c[lo]) / (i - lo)
 
 
+def _evaluations(ax, episodes, values, reference, label: str, reference_label: str) -> None:
+    """The evaluations (NaN between them) as points, and nominal's value as a dashed line."""
+    ok = np.isfinite(values)
+    if ok.any():
+        ax.plot(episodes[ok], values[ok], "o-", color="#d95f02", markersize=3, linewidth=1.0,
+                label=label)
+    if reference is not None and np.isfinite(reference):
+        ax.axhline(reference, color="#555555", linestyle="--", linewidth=1.0,
+                   label=reference_label)
+
+
 def reward_plot(rows: list[Mapping[str, Any]], path: str | os.PathLike, *, title: str = "",
                 reference: float | None = None,
                 reference_alpha_vol: float | None = None) -> Path:
@@ -466,24 +480,14 @@ def reward_plot(rows: list[Mapping[str, Any]], path: str | os.PathLike, *, title
     ax.plot(ep, moving_average(rew, w), color="#1f4e79", linewidth=1.8,
             label=f"average over {w} episodes")
     ev = np.array([r.get("eval_reward", math.nan) for r in rows], dtype=float)
-    if np.isfinite(ev).any():
-        ok = np.isfinite(ev)
-        ax.plot(ep[ok], ev[ok], "o-", color="#d95f02", markersize=3, linewidth=1.0,
-                label="evaluation (no exploration noise)")
-    if reference is not None and np.isfinite(reference):
-        ax.axhline(reference, color="#555555", linestyle="--", linewidth=1.0,
-                   label="nominal on the evaluation episodes")
+    _evaluations(ax, ep, ev, reference, "evaluation (no exploration noise)",
+                 "nominal on the evaluation episodes")
     ax.set(xlabel="" if two else "episode", ylabel="reward per episode",
            title=f"DDPG training{' — ' + title if title else ''}")
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize="small")
     if two:
-        ok = np.isfinite(ev_alpha)
-        ax_v.plot(ep[ok], ev_alpha[ok], "o-", color="#d95f02", markersize=3, linewidth=1.0,
-                  label="evaluation")
-        if reference_alpha_vol is not None and np.isfinite(reference_alpha_vol):
-            ax_v.axhline(reference_alpha_vol, color="#555555", linestyle="--", linewidth=1.0,
-                         label="nominal")
+        _evaluations(ax_v, ep, ev_alpha, reference_alpha_vol, "evaluation", "nominal")
         ax_v.set(xlabel="episode", ylabel="alpha_vol (%)")
         ax_v.grid(alpha=0.3)
         ax_v.legend(loc="best", fontsize="small")
