@@ -15,6 +15,7 @@ Only the data tables are read (``baseMVA``, ``bus``, ``gen``, ``branch``,
 
 from __future__ import annotations
 
+import ast
 import math
 import re
 from dataclasses import dataclass
@@ -114,12 +115,15 @@ def _statements(text: str, path: str) -> list[tuple[str, int]]:
     buf: list[str] = []
     depth = 0
     start = 1
+    started = False  # the statement in buf has a non-blank character
 
     def flush() -> None:
+        nonlocal started
         stmt = "".join(buf).strip()
         if stmt:
             out.append((stmt, start))
         buf.clear()
+        started = False
 
     for lineno, raw in enumerate(text.splitlines(), start=1):
         line = _strip_comment(raw).rstrip()
@@ -127,8 +131,10 @@ def _statements(text: str, path: str) -> list[tuple[str, int]]:
         if cont:
             line = line[:-3]
         for ch in line:
-            if depth == 0 and not "".join(buf).strip() and not ch.isspace():
-                start = lineno
+            if not started and not ch.isspace():
+                if depth == 0:
+                    start = lineno
+                started = True
             if ch in "[{(":
                 depth += 1
             elif ch in "]})":
@@ -199,7 +205,7 @@ def _matrix(body: str, table: str, path: str, line: int) -> np.ndarray:
 
 
 class _Evaluator:
-    """Runs the conversion statements of a case file on its tables.
+    """Runs the conversion statements of a case file on its tables, without ``eval``.
 
     Understands assignments ``NAME = expr`` and ``mpc.TABLE(:, COLS) = expr``
     where expr uses numbers, + - * / ^, parentheses, sin/cos/tan/asin/acos/
@@ -267,36 +273,112 @@ class _Evaluator:
         return cols
 
     def _eval(self, expr: str, line: int):
-        py = expr
+        """Evaluate one MATLAB expression by walking its syntax tree.
+
+        Table references are replaced by placeholder names first; the rest is parsed
+        by :mod:`ast` and only numbers, names bound here, ``+ - * / ^``, unary signs
+        and calls of the functions in ``_FUNCS`` are evaluated. Any other node kind
+        (attributes, subscripts, comprehensions, lambdas, strings, ...) is refused, so
+        nothing in a case file can reach Python beyond that arithmetic.
+        """
+        if len(expr) > _MAX_EXPRESSION:
+            raise CaseError(f"expression of {len(expr)} characters (at most {_MAX_EXPRESSION})",
+                            file=self.path, line=line)
+        refs: dict[str, object] = {}
+
+        def bind(value: object) -> str:
+            key = f"_ref{len(refs)}_"
+            refs[key] = value
+            return key
 
         def table_ref(m: re.Match) -> str:
             table, rows, cols = m.group(1), m.group(2).strip(), m.group(3)
             idx = self._columns(table, cols, line)
             if rows == ":":
-                return f"__T[{table!r}][:, {idx!r}]"
+                return bind(self.tables[table][:, idx].copy())
             if re.fullmatch(r"\d+", rows):
                 r = int(rows) - 1
                 if not 0 <= r < self.tables[table].shape[0]:
                     raise CaseError(f"row {rows} outside mpc.{table}", file=self.path,
                                     line=line)
-                return f"__T[{table!r}][{r}, {idx!r}]"
+                return bind(self.tables[table][r, idx].copy())
             raise CaseError(f"unsupported row index {rows!r}", file=self.path, line=line)
 
-        py = re.sub(r"mpc\.(\w+)\s*\(\s*([^,()]+)\s*,\s*(\[[^\]]*\]|[^()]+?)\s*\)", table_ref, py)
-        py = py.replace("mpc.baseMVA", repr(self.scalars.get("baseMVA", float("nan"))))
-        py = py.replace("^", "**").replace(".*", "*").replace("./", "/")
-        if "mpc." in py or re.search(r"[^\w\s.+\-*/(),\[\]:'{}_]", py):
-            raise CaseError(f"unsupported expression {expr!r}", file=self.path, line=line)
-        names = {"__T": self.tables, **self._FUNCS, **self.vars,
-                 **{k: v for k, v in _INDEX.items()}, **_BUS_TYPE_NAMES,
-                 "pi": math.pi, "Inf": math.inf}
-        for ident in re.findall(r"(?<![\w.'])([A-Za-z_]\w*)", py):
-            if ident not in names:
-                raise CaseError(f"unknown name {ident!r} in {expr!r}", file=self.path,
-                                line=line)
+        py = re.sub(r"mpc\.(\w+)\s*\(\s*([^,()]+)\s*,\s*(\[[^\]]*\]|[^()]+?)\s*\)", table_ref, expr)
+        py = re.sub(r"mpc\.baseMVA\b", lambda _: bind(self.scalars.get("baseMVA", math.nan)), py)
+        py = py.replace(".^", "^").replace(".*", "*").replace("./", "/").replace("^", "**")
+        if "mpc." in py:
+            raise CaseError(f"unsupported expression {expr!r}: only mpc.baseMVA and "
+                            f"mpc.TABLE(rows, COLS) may be referenced", file=self.path, line=line)
+        names = {**self.vars, **_INDEX, **_BUS_TYPE_NAMES, "pi": math.pi, "Inf": math.inf,
+                 "inf": math.inf, **refs}
         try:
-            value = eval(py, {"__builtins__": {}}, names)  # noqa: S307 - names are whitelisted above
-        except Exception as exc:  # a malformed expression in the user's file
+            tree = ast.parse(py.strip(), mode="eval")
+        except (SyntaxError, ValueError, RecursionError, MemoryError):
+            raise CaseError(f"cannot parse expression {expr!r}", file=self.path,
+                            line=line) from None
+        try:
+            with np.errstate(all="ignore"):
+                return _Walk(names, self._FUNCS, expr).value(tree.body, 0)
+        except _Refused as exc:
+            raise CaseError(f"{exc} in {expr!r}", file=self.path, line=line) from None
+        except (ArithmeticError, ValueError, TypeError) as exc:
             raise CaseError(f"cannot evaluate {expr!r}: {exc}", file=self.path,
                             line=line) from None
-        return value
+
+
+_MAX_EXPRESSION = 10_000
+_MAX_DEPTH = 64
+
+
+class _Refused(Exception):
+    """A syntax-tree node outside the arithmetic a case file's conversion block may use."""
+
+
+class _Walk:
+    """Evaluates an :mod:`ast` expression tree of numbers, bound names, arithmetic and calls."""
+
+    _BINARY = {ast.Add: np.add, ast.Sub: np.subtract, ast.Mult: np.multiply,
+               ast.Div: np.divide, ast.Pow: np.power}
+    _UNARY = {ast.UAdd: np.positive, ast.USub: np.negative}
+
+    def __init__(self, names: dict[str, object], funcs: dict[str, object], expr: str) -> None:
+        self.names = names
+        self.funcs = funcs
+        self.expr = expr
+
+    def value(self, node: ast.AST, depth: int):
+        if depth > _MAX_DEPTH:
+            raise _Refused(f"nested more than {_MAX_DEPTH} levels deep")
+        if isinstance(node, ast.Constant):
+            if isinstance(node.value, bool) or not isinstance(node.value, (int, float)):
+                raise _Refused(f"{node.value!r} is not a number")
+            return float(node.value)
+        if isinstance(node, ast.Name):
+            if node.id not in self.names:
+                raise _Refused(f"unknown name {node.id!r}")
+            return self.names[node.id]
+        if isinstance(node, ast.BinOp) and type(node.op) in self._BINARY:
+            left = np.asarray(self.value(node.left, depth + 1), dtype=float)
+            right = np.asarray(self.value(node.right, depth + 1), dtype=float)
+            return self._BINARY[type(node.op)](left, right)
+        if isinstance(node, ast.UnaryOp) and type(node.op) in self._UNARY:
+            operand = np.asarray(self.value(node.operand, depth + 1), dtype=float)
+            return self._UNARY[type(node.op)](operand)
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name):
+            if node.func.id not in self.funcs:
+                raise _Refused(f"unknown name {node.func.id!r}")
+            if node.keywords or len(node.args) != 1:
+                raise _Refused(f"{node.func.id} takes one argument")
+            arg = np.asarray(self.value(node.args[0], depth + 1), dtype=float)
+            return self.funcs[node.func.id](arg)
+        raise _Refused(f"unsupported {_describe(node)} (only numbers, names, + - * / ^, "
+                       f"parentheses and {'/'.join(self.funcs)} are allowed)")
+
+
+def _describe(node: ast.AST) -> str:
+    if isinstance(node, ast.Attribute):
+        return f"attribute access '.{node.attr}'"
+    if isinstance(node, ast.Call):
+        return "call"
+    return f"{type(node).__name__} expression"
