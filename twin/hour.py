@@ -117,7 +117,7 @@ class HourModel:
         would record (the iterates are the same); one that needs more counts as not
         converged, a conservative verdict on a point close to voltage collapse.
         """
-        net, idx = self.net, self.index
+        net = self.net
         p_mw = np.atleast_2d(np.asarray(p_mw, dtype=float))
         vm_pu = np.atleast_2d(np.asarray(vm_pu, dtype=float))
         n_p = p_mw.shape[0]
@@ -140,14 +140,7 @@ class HourModel:
             def row(a):
                 return np.asarray(a)[s]
         p, v = bound_setpoints(net, row(obs.p_lo_mw), row(obs.p_hi_mw), p_mw, vm_pu)
-        th = idx["thermal"]
-        in_service = np.array(row(obs.gen_available), dtype=bool)
-        c_th = np.zeros((n_p, th.size))
-        if th.size:
-            p_th, on_th = self.thermal_output(obs, s, p[:, th], commit)
-            p[:, th] = p_th
-            in_service[:, th] &= on_th
-            c_th = metrics.thermal_cost(p_th, self.cost_a, self.cost_b, self.cost_c, on=on_th)
+        p, in_service, c_th = self._units(obs, s, p, row(obs.gen_available), commit)
         fixed = self._fixed_rows(obs, scenario if np.ndim(scenario) == 0 else s)
         v0 = fixed["v0"]
         if v0.shape[0] != n_p:
@@ -172,6 +165,33 @@ class HourModel:
         graded.update(converged=res.converged, vm_pu=res.vm_pu, gen_p_mw=res.gen_p_mw,
                       gen_q_mvar=res.gen_q_mvar)
         return graded
+
+    def unit_output(self, obs: Observation, p_mw: np.ndarray, commit: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """What the units of every observation row put out this hour for requests ``p_mw``
+        (B, n_gen): ``(p_mw, in_service)``, the stage's bounds and the thermal rules applied
+        exactly as :meth:`evaluate` applies them."""
+        rows = np.arange(np.shape(obs.p_lo_mw)[0])
+        p, _ = bound_setpoints(self.net, obs.p_lo_mw, obs.p_hi_mw, np.asarray(p_mw, float),
+                               np.ones_like(np.asarray(p_mw, float)))
+        p, in_service, _ = self._units(obs, rows, p, obs.gen_available, commit)
+        return p, in_service
+
+    def warm_start(self, obs: Observation) -> np.ndarray:
+        """(B, n_bus) the power flow's start for every observation row (see :meth:`_fixed_rows`)."""
+        return self._fixed_rows(obs, np.arange(np.shape(obs.vm_pu)[0]))["v0"]
+
+    def _units(self, obs, s, p, available, commit):
+        """Bounded requests ``p`` to output: the thermal rules, in-service flags and fuel cost."""
+        th = self.index["thermal"]
+        in_service = np.array(available, dtype=bool)
+        c_th = np.zeros((p.shape[0], th.size))
+        if th.size:
+            p_th, on_th = self.thermal_output(obs, s, p[:, th], commit)
+            p[:, th] = p_th
+            in_service[:, th] &= on_th
+            c_th = metrics.thermal_cost(p_th, self.cost_a, self.cost_b, self.cost_c, on=on_th)
+        return p, in_service, c_th
 
     def _fixed_rows(self, obs: Observation, rows) -> dict[str, np.ndarray]:
         """What every candidate of these observation rows shares: the power flow's warm start
