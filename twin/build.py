@@ -178,7 +178,7 @@ def _wiring() -> list[Connection]:
                                ("can_shut_down", "can_shut_down"),
                                ("can_start_up", "can_start_up")):
         cons.append(C("thermal", src_port, "controller", dst_port, delayed=True))
-    for port in ("vm_pu", "va_rad", "branch_p_mw", "branch_q_mvar"):
+    for port in ("vm_pu", "va_rad", "branch_p_mw", "branch_q_mvar", "gen_q_mvar"):
         cons.append(C("grid", port, "controller", port, delayed=True))
     cons += [C("controller", "p_request_mw", "thermal", "p_request_mw"),
              C("controller", "commit_request", "thermal", "commit_request"),

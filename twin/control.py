@@ -66,6 +66,9 @@ class Observation:
     branch_q_mvar: np.ndarray
     gen_available: np.ndarray
     """(B, n_gen) False for a failed unit."""
+    gen_q_mvar: np.ndarray | None = None
+    """(B, n_gen) last hour's reactive output of every unit (None where the stage is not wired
+    to the grid's output)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -212,6 +215,7 @@ class ControllerStage(Component):
         Port("va_rad", "rad", "input", ("bus",), "last hour"),
         Port("branch_p_mw", "MW", "input", ("branch",), "last hour"),
         Port("branch_q_mvar", "MVAr", "input", ("branch",), "last hour"),
+        Port("gen_q_mvar", "MVAr", "input", _G, "last hour's reactive output"),
         Port("gen_p_mw", "MW", "output", _G, "active setpoints, inside the hour's bounds"),
         Port("gen_vm_pu", "p.u.", "output", _G), Port("p_avail_mw", "MW", "output", _G),
         Port("p_request_mw", "MW", "output", _T, "thermal setpoints"),
@@ -268,7 +272,7 @@ class ControllerStage(Component):
             thermal_p_mw=inp["thermal_p_mw"], can_shut_down=inp["can_shut_down"],
             can_start_up=inp["can_start_up"], vm_pu=inp["vm_pu"], va_rad=inp["va_rad"],
             branch_p_mw=inp["branch_p_mw"], branch_q_mvar=inp["branch_q_mvar"],
-            gen_available=avail_gen)
+            gen_available=avail_gen, gen_q_mvar=inp.get("gen_q_mvar"))
 
     def _step(self, t_h: float, dt_h: float) -> None:
         obs = self.observe(t_h)

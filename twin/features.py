@@ -12,15 +12,33 @@ branch is not in it). Buses with fewer branches than the best-connected bus
 are padded with zeros to F' = 4 + 2 max_degree (Eq. graph_feature_vec); the
 incident branches of a bus are in branch order. :func:`node_features` turns
 the power flow's outputs of B scenarios into X of shape (B, N, F').
+
+X_t is the grid as it was solved in the hour before the one a controller acts
+for. What that controller knows of its own hour, the controller observation's
+load, available power and windows, is :func:`hour_features`, Z_t of shape
+(B, N, F_h): for each bus, summed over the units at it where there are any
+
+    z_{t,n} = [p^L, q^L, p_avail, p_lo, p_hi, 5 quantiles of p_avail,
+               q_min, q_max (at p_hi), last q, last q's place in its window,
+               sin and cos of the hour of day]
+
+powers in p.u. of the system base; "last q's place" is 2 (q - q_min) / (q_max
+- q_min) - 1 of last hour's output and window (+-1 at the limits, beyond them
+outside), averaged over the bus's units, 0 at a bus without any.
 """
 
 from __future__ import annotations
+
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from twin.grid import Network
 
-__all__ = ["node_feature_size", "node_features", "incidence"]
+if TYPE_CHECKING:
+    from twin.control import Observation
+
+__all__ = ["node_feature_size", "node_features", "incidence", "hour_feature_size", "hour_features"]
 
 
 def incidence(net: Network) -> tuple[np.ndarray, np.ndarray]:
@@ -74,3 +92,62 @@ def node_features(net: Network, *, vm_pu, va_rad, p_load_mw, q_load_mvar, branch
     x[:, :, 4::2] = p
     x[:, :, 5::2] = q
     return x
+
+
+HOUR_QUANTILES = 5
+"""Forecast quantiles in Z_t: this many, evenly spaced over the observation's."""
+
+
+def hour_feature_size(n_quantiles: int = HOUR_QUANTILES) -> int:
+    """F_h of :func:`hour_features`: 11 + the number of forecast quantiles."""
+    return 11 + int(n_quantiles)
+
+
+def hour_features(net: Network, obs: "Observation", n_quantiles: int = HOUR_QUANTILES
+                  ) -> np.ndarray:
+    """Z_t of B scenarios, (B, N, F_h), float64: what the controller knows of the hour it acts for.
+
+    ``n_quantiles`` of the observation's forecast quantiles are kept, evenly spaced
+    (first and last included).
+    """
+    base = net.base_mva
+    gens = net.gens
+    b = np.shape(obs.p_load_mw)[0]
+    n_q = int(n_quantiles)
+    at_bus = _unit_bus_matrix(net)                                     # (n_gen, N)
+    z = np.zeros((b, net.n_bus, hour_feature_size(n_q)))
+    z[:, :, 0] = np.asarray(obs.p_load_mw, float) / base
+    z[:, :, 1] = np.asarray(obs.q_load_mvar, float) / base
+    if gens.name:
+        p_hi = np.asarray(obs.p_hi_mw, float)
+        for j, a in enumerate((obs.p_avail_mw, obs.p_lo_mw, p_hi)):
+            z[:, :, 2 + j] = (np.asarray(a, float) / base) @ at_bus
+        quant = np.asarray(obs.p_quantiles_mw, float) / base           # (B, n_gen, Q)
+        pick = np.round(np.linspace(0, quant.shape[-1] - 1, n_q)).astype(int)
+        quant = quant[:, :, pick]
+        z[:, :, 5:5 + n_q] = np.einsum("bgq,gn->bnq", quant, at_bus)
+        q_lo, q_hi = gens.q_limits_mvar(p_hi)
+        z[:, :, 5 + n_q] = (q_lo / base) @ at_bus
+        z[:, :, 6 + n_q] = (q_hi / base) @ at_bus
+        if obs.gen_q_mvar is not None:
+            q = np.asarray(obs.gen_q_mvar, float)
+            z[:, :, 7 + n_q] = (q / base) @ at_bus
+            width = np.maximum(q_hi - q_lo, 1e-9)
+            place = np.clip(2.0 * (q - q_lo) / width - 1.0, -3.0, 3.0)
+            count = np.maximum(at_bus.sum(axis=0), 1.0)
+            z[:, :, 8 + n_q] = (place @ at_bus) / count
+    hour = np.asarray(obs.hour_of_year, float) % 24.0
+    z[:, :, 9 + n_q] = np.sin(2 * np.pi * hour / 24.0)[:, None]
+    z[:, :, 10 + n_q] = np.cos(2 * np.pi * hour / 24.0)[:, None]
+    return z
+
+
+def _unit_bus_matrix(net: Network) -> np.ndarray:
+    """(n_gen, N) 1 where unit g sits at bus n: sums per bus as one matrix product."""
+    cached = net.__dict__.get("_unit_bus_matrix")
+    if cached is None:
+        cached = np.zeros((net.n_gen, net.n_bus))
+        cached[np.arange(net.n_gen), np.asarray(net.gens.bus, int)] = 1.0
+        cached.setflags(write=False)
+        net.__dict__["_unit_bus_matrix"] = cached
+    return cached
