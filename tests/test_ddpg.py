@@ -43,14 +43,15 @@ def one_thread():
 
 @pytest.fixture(scope="module")
 def env():
-    return TwinEnv(SCENARIOS / "year_33.yaml", episode_hours=6)
+    return TwinEnv(SCENARIOS / "year_33.yaml", episode_hours=6, action_mode="v")
 
 
 def _agent(env, *, seed=0, **ddpg) -> DDPGAgent:
     env.reset(seed=0)
     norm = Normaliser.from_history(env.history, feature_mask(env.net))
     cfg = EncoderConfig(n_nodes=env.net.n_bus, n_features=env.n_features, **TINY)
-    args = dict(batch_size=8, warmup=8, hidden=(32, 32, 32), reward_scale=0.03)
+    args = dict(batch_size=8, warmup=8, hidden=(32, 32, 32), reward_scale=0.03,
+                action_mode=env.action_mode)
     args.update(ddpg)
     return DDPGAgent(env.net, cfg, norm, config=DDPGConfig(**args), seed=seed)
 

@@ -92,7 +92,8 @@ def test_windows_are_the_history_at_the_papers_offsets(env):
                                env.twin.components["grid"].outputs()["vm_pu"][0], rtol=1e-6)
 
 
-def test_actions_map_onto_the_hours_bounds(env):
+def test_actions_map_onto_the_hours_bounds():
+    env = TwinEnv(SCENARIOS / "year_33.yaml", episode_hours=24, action_mode="v")
     env.reset(seed=2)
     g = env.net.n_gen
     stage = env.twin.components["controller"]
@@ -111,10 +112,27 @@ def test_actions_map_onto_the_hours_bounds(env):
         env.step(np.zeros(3))
 
 
+def test_q_actions_map_onto_each_units_capability(env):
+    """The default action mode: the second half sets each unit's q inside its window at the
+    output it has, and the grid's power flow puts out exactly that q."""
+    assert env.action_mode == "q"
+    env.reset(seed=2)
+    g = env.net.n_gen
+    rng = np.random.default_rng(0)
+    for a_q in (np.full(g, -0.5), np.zeros(g), rng.uniform(-0.6, 0.6, g)):
+        env.step(np.concatenate([np.ones(g), a_q]))
+        grid = env.twin.components["grid"].outputs()
+        p, on = grid["gen_p_mw"][0], grid["gen_in_service"][0]
+        lo, hi = env.net.gens.q_limits_mvar(p)
+        want = lo + (a_q + 1) / 2 * (hi - lo)
+        np.testing.assert_allclose(grid["gen_q_mvar"][0][on], want[on], atol=1e-6)
+        assert not grid["gen_q_violation"][0].any()
+
+
 def test_the_reward_is_the_twins_and_a_diverged_hour_ends_the_episode():
     sc = load_scenario(SCENARIOS / "year_33.yaml").replace(load=ModelSpec("rts79",
                                                                           {"peak_scale": 6.0}))
-    env = TwinEnv(sc, episode_hours=48)
+    env = TwinEnv(sc, episode_hours=48, action_mode="v")
     env.reset(seed=0)
     ended = False
     for _ in range(48):

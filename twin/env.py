@@ -5,13 +5,24 @@ twin with a controller whose action comes from outside, and steps it one hour
 per :meth:`TwinEnv.step`:
 
 - **Action** ``a`` in [-1, 1]^(2 n_gen): the first n_gen entries are each
-  unit's active power, the others its voltage setpoint, mapped linearly onto
-  the hour's bounds (paper Sec. III-B-1, the bounds as the action space): p
-  onto the unit's reachable window [p_lo, p_hi] of the observation (renewables
-  [0, available], a committed thermal unit its ramp window, an off unit 0), v
-  onto [v_min, v_max]. Every action is thus feasible for the units; the grid
-  decides the rest. Thermal commitment follows the rule every built-in
-  controller uses (:func:`controllers.nominal.commitment`).
+  unit's active power, mapped linearly onto the hour's bounds (paper
+  Sec. III-B-1, the bounds as the action space): p onto the unit's reachable
+  window [p_lo, p_hi] of the observation (renewables [0, available], a
+  committed thermal unit its ramp window, an off unit 0). The other n_gen
+  entries, by ``action_mode``:
+
+  - ``"q"`` (the default): each unit's reactive output, mapped onto its
+    capability at the output it then has (:func:`twin.reactive.q_window`: the
+    thermal unit's box, the inverter's circle) and held as the v setpoint that
+    gives it (:func:`twin.reactive.v_setpoints`). On these stiff feeders the v
+    setpoints that keep q inside its limits span 1e-4 to 5e-3 p.u. and move
+    from hour to hour; the q range is fixed and wide.
+  - ``"v"``: the paper's Eq. action, each unit's voltage setpoint mapped onto
+    [v_min, v_max].
+
+  Every action is thus feasible for the units; the grid decides the rest.
+  Thermal commitment follows the rule every built-in controller uses
+  (:func:`controllers.nominal.commitment`).
 - **Observation**: the node feature matrix X_t of Eq. (node_feature_vec)
   (:mod:`twin.features`: |V|, angle, load P and Q, the P and Q of connected
   branches, padded to F') and its multi-grained history, Eqs.
@@ -52,9 +63,11 @@ from twin.build import Twin, build
 from twin.components.base import HOURS_PER_YEAR
 from twin.control import Action, Controller, Observation
 from twin.features import node_feature_size, node_features
+from twin.reactive import q_window, v_setpoints
 from twin.scenario import Scenario, load_scenario
 
-__all__ = ["TwinEnv", "TwinVectorEnv", "ExternalController", "history_lookback", "window_offsets"]
+__all__ = ["TwinEnv", "TwinVectorEnv", "ExternalController", "ACTION_MODES", "history_lookback",
+           "window_offsets"]
 
 ENV_ID = "twin/Grid-v0"
 
@@ -72,45 +85,85 @@ def history_lookback(grains: tuple[int, int, int] = (32, 16, 4), n_d: int = 24) 
     return int(max(int(o[0]) for o in window_offsets(grains, n_d)))
 
 
+ACTION_MODES = ("q", "v")
+"""What the second n_gen action entries set: each unit's reactive output, or its voltage."""
+
+
+def check_action_mode(mode: str) -> str:
+    if mode not in ACTION_MODES:
+        raise ValueError(f"action_mode must be one of {', '.join(map(repr, ACTION_MODES))}, "
+                         f"got {mode!r}")
+    return mode
+
+
 class ExternalController(Controller):
     """The environment's controller: acts with the normalised action it was given.
 
     ``pending`` is the (B, 2 n_gen) action in [-1, 1] for the coming hour; with
     none pending it acts as ``nominal`` (the history before an episode).
+    ``action_mode`` says what the second half of the entries sets (module docstring).
     """
 
     alias = "external"
 
-    def __init__(self, net, *, reserve_margin: float = 0.1) -> None:
+    def __init__(self, net, *, reserve_margin: float = 0.1, action_mode: str = "q") -> None:
         super().__init__(net)
         self.nominal = NominalController(net, reserve_margin=reserve_margin)
+        self.action_mode = check_action_mode(action_mode)
         self.pending: np.ndarray | None = None
         self.nominal_log: list[np.ndarray] = []
-        """The normalised actions (B, 2 n_gen) ``nominal`` took in the hours without one pending."""
+        """The normalised actions (B, 2 n_gen) ``nominal`` took in the hours without one pending
+        (in q mode its q entries are NaN: ``nominal`` sets voltages, its q is the grid's)."""
+        self.last_q_mvar: np.ndarray | None = None
+        """(B, n_gen) in q mode, the reactive output the last action asked of each unit."""
 
-    def normalise(self, obs: Observation, action: Action) -> np.ndarray:
-        """The inverse map: ``action``'s p and v as entries in [-1, 1] (NaN where a window is a
-        point, as a renewable unit's with nothing available: any action gives that output)."""
+    def normalise(self, obs: Observation, action: Action, q_mvar: np.ndarray | None = None
+                  ) -> np.ndarray:
+        """The inverse map: ``action``'s p and, by mode, v or q (``q_mvar``, the units' reactive
+        output, held against each unit's window at ``action.p_mw``; NaN if not given) as entries
+        in [-1, 1]. NaN where a window is a point, as a renewable unit's with nothing
+        available: any action gives that output."""
         gens = self.net.gens
+        p = np.asarray(action.p_mw, float)
         width_p = obs.p_hi_mw - obs.p_lo_mw
-        width_v = np.broadcast_to(gens.vm_max_pu - gens.vm_min_pu, width_p.shape)
         with np.errstate(invalid="ignore", divide="ignore"):
-            a_p = np.where(width_p > 1e-9, 2.0 * (action.p_mw - obs.p_lo_mw) / width_p - 1.0, np.nan)
-            a_v = np.where(width_v > 1e-9, 2.0 * (action.vm_pu - gens.vm_min_pu) / width_v - 1.0, np.nan)
-        return np.clip(np.concatenate([a_p, a_v], axis=-1), -1.0, 1.0)
+            a_p = np.where(width_p > 1e-9, 2.0 * (p - obs.p_lo_mw) / width_p - 1.0, np.nan)
+            if self.action_mode == "v":
+                width = np.broadcast_to(gens.vm_max_pu - gens.vm_min_pu, width_p.shape)
+                a_2 = np.where(width > 1e-9, 2.0 * (action.vm_pu - gens.vm_min_pu) / width - 1.0,
+                               np.nan)
+            elif q_mvar is None:
+                a_2 = np.full_like(a_p, np.nan)
+            else:
+                lo, hi = q_window(self.net, p)
+                a_2 = np.where(hi - lo > 1e-9, 2.0 * (np.asarray(q_mvar, float) - lo)
+                               / (hi - lo) - 1.0, np.nan)
+        return np.clip(np.concatenate([a_p, a_2], axis=-1), -1.0, 1.0)
 
     def act(self, obs: Observation) -> Action:
         base = self.nominal.act(obs)
         if self.pending is None:
             self.nominal_log.append(self.normalise(obs, base))
             return base
-        a = np.clip(np.asarray(self.pending, dtype=float), -1.0, 1.0)
+        return self.from_normalised(obs, self.pending, base.commit)
+
+    def from_normalised(self, obs: Observation, a: np.ndarray, commit: np.ndarray | None
+                        ) -> Action:
+        """The setpoints of the normalised action ``a`` (B, 2 n_gen) for this hour."""
+        a = np.clip(np.asarray(a, dtype=float), -1.0, 1.0)
         g = self.net.n_gen
         gens = self.net.gens
-        u_p, u_v = (a[:, :g] + 1.0) / 2.0, (a[:, g:] + 1.0) / 2.0
+        u_p, u_2 = (a[:, :g] + 1.0) / 2.0, (a[:, g:] + 1.0) / 2.0
         p = obs.p_lo_mw + u_p * (obs.p_hi_mw - obs.p_lo_mw)
-        v = gens.vm_min_pu + u_v * (gens.vm_max_pu - gens.vm_min_pu)
-        return Action(p_mw=p, vm_pu=v, commit=base.commit)
+        if self.action_mode == "v":
+            v = gens.vm_min_pu + u_2 * (gens.vm_max_pu - gens.vm_min_pu)
+            return Action(p_mw=p, vm_pu=v, commit=commit)
+        p_out, _ = self.model.unit_output(obs, p, commit)
+        lo, hi = q_window(self.net, p_out)
+        q = lo + u_2 * (hi - lo)
+        held = v_setpoints(self.model, obs, p, q, commit)
+        self.last_q_mvar = held.q_mvar
+        return Action(p_mw=p, vm_pu=held.vm_pu, commit=commit)
 
 
 class _Cohort:
@@ -122,8 +175,8 @@ class _Cohort:
         warmup = env.lookback + 1
         self.twin = build(env.scenario, seeds=[int(w) for w in weathers],
                           start_hours=[int(s) - warmup for s in starts],
-                          controller="twin.env:ExternalController", controller_params={},
-                          net=env.net)
+                          controller="twin.env:ExternalController",
+                          controller_params={"action_mode": env.action_mode}, net=env.net)
         self.twin.setup()
         self.controller: ExternalController = self.twin.controller
         self.controller.pending = None
@@ -168,8 +221,9 @@ class TwinEnv(gym.Env):
 
     def __init__(self, scenario: str | Path | Scenario = "scenarios/year_33.yaml", *,
                  episode_hours: int = 128, grains: tuple[int, int, int] = (32, 16, 4),
-                 n_d: int = 24) -> None:
+                 n_d: int = 24, action_mode: str = "q") -> None:
         self.scenario = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+        self.action_mode = check_action_mode(action_mode)
         if episode_hours < 1:
             raise ValueError(f"episode_hours must be >= 1, got {episode_hours}")
         self.episode_hours = int(episode_hours)
@@ -213,7 +267,7 @@ class TwinEnv(gym.Env):
         a = np.asarray(action, dtype=float).reshape(1, -1)
         if a.shape[1] != self.action_space.shape[0]:
             raise ValueError(f"action has {a.shape[1]} entries; expected "
-                             f"{self.action_space.shape[0]} (p and v of each unit)")
+                             f"{self.action_space.shape[0]} (p and {self.action_mode} of each unit)")
         m = self._cohort.step(a)
         self.t += 1
         reward = float(m["reward"][0])
@@ -268,10 +322,12 @@ class TwinVectorEnv(gym.vector.VectorEnv):
 
     def __init__(self, scenario: str | Path | Scenario = "scenarios/year_33.yaml",
                  num_envs: int = 8, *, episode_hours: int = 128,
-                 grains: tuple[int, int, int] = (32, 16, 4), n_d: int = 24) -> None:
+                 grains: tuple[int, int, int] = (32, 16, 4), n_d: int = 24,
+                 action_mode: str = "q") -> None:
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        self.single = TwinEnv(scenario, episode_hours=episode_hours, grains=grains, n_d=n_d)
+        self.single = TwinEnv(scenario, episode_hours=episode_hours, grains=grains, n_d=n_d,
+                              action_mode=action_mode)
         self.num_envs = int(num_envs)
         self.single_observation_space = self.single.observation_space
         self.single_action_space = self.single.action_space
@@ -303,7 +359,8 @@ class TwinVectorEnv(gym.vector.VectorEnv):
         a = np.asarray(actions, dtype=float).reshape(self.num_envs, -1)
         if a.shape[1] != self.single_action_space.shape[0]:
             raise ValueError(f"actions have {a.shape[1]} entries per environment; expected "
-                             f"{self.single_action_space.shape[0]} (p and v of each unit)")
+                             f"{self.single_action_space.shape[0]} (p and "
+                             f"{self.single.action_mode} of each unit)")
         restart = np.flatnonzero(self._ended)
         live = np.flatnonzero(~self._ended)
         rewards = np.zeros(self.num_envs)

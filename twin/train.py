@@ -238,10 +238,12 @@ def train(scenario: Scenario | str | os.PathLike, *, out: str | os.PathLike | No
         raise ValueError(f"vol_shaping must be a number >= 0, got {opts.vol_shaping}")
     out = Path(out) if out is not None else default_out(scenario)
     state_dir = out / STATE_DIR
-    env = TwinEnv(scenario, episode_hours=opts.episode_hours)
+    mode = str(opts.ddpg.get("action_mode", DDPGConfig.action_mode))
+    env = TwinEnv(scenario, episode_hours=opts.episode_hours, action_mode=mode)
     eval_env = reference = None
     if opts.eval_every:
-        eval_env = TwinVectorEnv(scenario, opts.eval_episodes, episode_hours=opts.episode_hours)
+        eval_env = TwinVectorEnv(scenario, opts.eval_episodes, episode_hours=opts.episode_hours,
+                                 action_mode=mode)
         reference = nominal_reference(eval_env, opts.seed, opts.vol_shaping)
         log(f"evaluation every {opts.eval_every} episodes on {opts.eval_episodes} fixed "
             f"episodes; nominal scores {reference['reward']:.1f} on them "

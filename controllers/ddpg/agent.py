@@ -158,11 +158,12 @@ from torch import nn
 
 from controllers.ddpg.astgcn import GRAIN_NAMES, MGASTGCN, EncoderConfig, config_dict
 from controllers.ddpg.buffer import Batch, ReplayBuffer, feature_mask
+from controllers.ddpg.hourstate import HourNormaliser
 import twin
 from twin.control import Action, Controller, Observation
 from twin.env import ExternalController, history_lookback, window_offsets
 from twin.errors import TwinError
-from twin.features import node_feature_size, node_features
+from twin.features import hour_features, node_feature_size, node_features
 
 __all__ = ["DDPGConfig", "DDPGAgent", "Normaliser", "Policy", "CheckpointError",
            "save_checkpoint", "load_checkpoint", "DDPGController", "shipped_policies",
@@ -244,7 +245,12 @@ class DDPGConfig:
     """Actor and target updates every that many critic updates (TD3 uses 2); 1 is DDPG."""
     action_prior: str = "nominal"
     """Where the actor starts: "middle" of the bounds (a = 0), or "nominal", the mean
-    normalised action of ``nominal`` over the first warm-up (:meth:`DDPGAgent.set_action_prior`)."""
+    normalised action of ``nominal`` over the first warm-up (:meth:`DDPGAgent.set_action_prior`;
+    in q mode nominal's q entries are unknown and start mid-range)."""
+    action_mode: str = "q"
+    """What the second n_gen action entries set (:class:`twin.env.ExternalController`): "q",
+    each unit's reactive output inside its capability, or "v", its voltage setpoint (the
+    paper's Eq. action). The ``*_v`` options apply to these entries in either mode."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
@@ -258,6 +264,8 @@ class DDPGConfig:
             problems.append(f"target_noise_v must be >= 0 or None, got {self.target_noise_v}")
         if not (math.isfinite(self.critic_scale_v) and self.critic_scale_v > 0):
             problems.append(f"critic_scale_v must be > 0, got {self.critic_scale_v}")
+        if self.action_mode not in ("q", "v"):
+            problems.append(f"action_mode must be 'q' or 'v', got {self.action_mode!r}")
         if self.action_prior not in ("middle", "nominal"):
             problems.append(f"action_prior must be 'middle' or 'nominal', got {self.action_prior!r}")
         if not 0.0 < self.rho <= 1.0:
@@ -273,14 +281,14 @@ class DDPGConfig:
     def added_since_v1() -> dict[str, Any]:
         """Fields added after training states were first saved, with the defaults (the
         behaviour before them) a state without them ran with."""
-        return {"target_noise_v": None, "critic_scale_v": 1.0}
+        return {"target_noise_v": None, "critic_scale_v": 1.0, "action_mode": "v"}
 
     @classmethod
     def paper(cls, **changes: Any) -> "DDPGConfig":
         """Algorithm algo:ddpg as the paper writes it: one critic, no target smoothing, the actor
         every update, N(0, 0.1) on every entry, no actor penalty, the actor starting mid-range."""
         plain = dict(noise_std_v=None, actor_l2=0.0, actor_l2_v=None, twin_critic=False,
-                     target_noise=0.0, policy_delay=1, action_prior="middle")
+                     target_noise=0.0, policy_delay=1, action_prior="middle", action_mode="v")
         return cls(**{**plain, **changes})
 
     @property
@@ -424,26 +432,37 @@ class Critic(nn.Module):
 
 class Policy(nn.Module):
     """What ships: normaliser, encoder and actor. ``forward(recent, daily, weekly)`` takes raw
-    windows (B, N, F', T) as ``TwinEnv`` observes them and returns the tanh action (B, 2 n_gen)."""
+    windows (B, N, F', T) as ``TwinEnv`` observes them and returns the tanh action (B, 2 n_gen).
+
+    With ``hour`` (:class:`~controllers.ddpg.hourstate.HourNormaliser`) the state also holds
+    Z_t, the hour the action is for (:func:`twin.features.hour_features`), passed as ``hour``
+    (B, N, F_h): the actor reads [X_t, Z_t, y_t]."""
 
     def __init__(self, encoder: MGASTGCN, actor: Actor, normaliser: Normaliser,
-                 keep: np.ndarray) -> None:
+                 keep: np.ndarray, hour: HourNormaliser | None = None) -> None:
         super().__init__()
         self.encoder, self.actor, self.normaliser = encoder, actor, normaliser
+        self.hour = hour
         keep = np.asarray(keep, bool)
         self.register_buffer("flat_keep", torch.as_tensor(np.flatnonzero(keep.ravel())))
         self.keep = keep
         self.meta: dict[str, Any] = {}
 
-    def state_features(self, recent: torch.Tensor, daily: torch.Tensor,
-                       weekly: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(X_t packed and normalised (B, K), y_t (B, D)) of raw windows."""
+    def state_features(self, recent: torch.Tensor, daily: torch.Tensor, weekly: torch.Tensor,
+                       hour: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(the state's node part: X_t packed and normalised (B, K), with Z_t's kept entries
+        after it (B, K + K_h) for a policy that reads the hour; y_t (B, D)) of raw windows."""
         wins = [self.normaliser.windows(w) for w in (recent, daily, weekly)]
         x = wins[0][..., -1].reshape(wins[0].shape[0], -1)[:, self.flat_keep]
+        if self.hour is not None:
+            if hour is None:
+                raise ValueError("this policy reads the current hour: pass hour=Z_t (B, N, F_h)")
+            x = torch.cat([x, self.hour(hour)], dim=-1)
         return x, self.encoder(*wins)
 
-    def forward(self, recent: torch.Tensor, daily: torch.Tensor, weekly: torch.Tensor) -> torch.Tensor:
-        x, y = self.state_features(recent, daily, weekly)
+    def forward(self, recent: torch.Tensor, daily: torch.Tensor, weekly: torch.Tensor,
+                hour: torch.Tensor | None = None) -> torch.Tensor:
+        x, y = self.state_features(recent, daily, weekly, hour)
         return self.actor(x, y)
 
     def act_normalised(self, x: torch.Tensor, recent: torch.Tensor, daily: torch.Tensor,
@@ -500,7 +519,8 @@ class DDPGAgent:
 
     def __init__(self, net, encoder_config: EncoderConfig, normaliser: Normaliser, *,
                  config: DDPGConfig = DDPGConfig(), seed: int = 0,
-                 grains: tuple[int, int, int] = (32, 16, 4), n_d: int = 24) -> None:
+                 grains: tuple[int, int, int] = (32, 16, 4), n_d: int = 24,
+                 hour: HourNormaliser | None = None) -> None:
         f = node_feature_size(net)
         if (encoder_config.n_nodes, encoder_config.n_features) != (net.n_bus, f):
             raise ValueError(f"encoder config is for {encoder_config.n_nodes} buses x "
@@ -517,7 +537,7 @@ class DDPGAgent:
         ss = np.random.SeedSequence(self.seed)
         init_ss, noise_ss, buffer_ss = ss.spawn(3)
         self.noise_rng = np.random.default_rng(noise_ss)
-        n_x, n_y = int(self.keep.sum()), encoder_config.out_dim
+        n_x, n_y = int(self.keep.sum()) + (hour.size if hour is not None else 0), encoder_config.out_dim
         with torch.random.fork_rng(devices=[]):
             # the global generator is forked: initialising an agent draws nothing from it
             torch.manual_seed(int(init_ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1)))
@@ -528,7 +548,7 @@ class DDPGAgent:
             self.critic = Critic(n_x + n_y, config.hidden, self.action_dim, scale)
             self.critic2 = (Critic(n_x + n_y, config.hidden, self.action_dim, scale)
                             if config.twin_critic else None)
-        self.policy = Policy(encoder, actor, normaliser, self.keep)
+        self.policy = Policy(encoder, actor, normaliser, self.keep, hour)
         self.encoder_target = copy.deepcopy(encoder)
         self.actor_target = copy.deepcopy(actor)
         self.critic_target = copy.deepcopy(self.critic)
@@ -639,6 +659,10 @@ class DDPGAgent:
         Returns the critic loss (Eq. critic_net_update) and the actor loss -Q(s, pi(s)).
         """
         cfg = self.config
+        if self.policy.hour is not None:
+            raise NotImplementedError(
+                "DDPG updates of a policy that reads the current hour need Z_t of every stored "
+                "hour; the replay buffer and TwinEnv's observation do not hold it yet")
         b = self.buffer.sample(cfg.batch_size) if batch is None else batch
         n = len(b)
         train_enc = self.n_updates % cfg.encoder_every == 0
@@ -828,6 +852,8 @@ def save_checkpoint(path: str | os.PathLike, agent: DDPGAgent, meta: Mapping[str
                                   "first warm-up's mean and std per bus and feature",
                           "clip": policy.normaliser.clip},
         "ddpg": agent.config.to_dict(), "grains": list(agent.grains), "n_d": agent.n_d,
+        "action_mode": agent.config.action_mode,
+        "hour": None if policy.hour is None else policy.hour.describe(),
         **dict(meta or {}),
     }
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -943,16 +969,24 @@ def load_checkpoint(path: str | os.PathLike, *, net=None,
                                     f"of network {net.name!r}: another topology")
     hidden = [int(h) for h in info.get("hidden", [])]
     n = node_feature_size(net)
+    hour_info = info.get("hour")
     try:
+        hour = None if not hour_info else HourNormaliser.empty(
+            int(hour_info["n_kept"]), n_bus=int(hour_info["n_bus"]),
+            n_quantiles=int(hour_info["n_quantiles"]))
         encoder = MGASTGCN(cfg, cheb)
-        actor = Actor(int(keep.sum()) + cfg.out_dim, hidden, 2 * net.n_gen)
+        actor = Actor(int(keep.sum()) + (hour.size if hour is not None else 0) + cfg.out_dim,
+                      hidden, 2 * net.n_gen)
         norm = Normaliser(np.zeros((net.n_bus, n)), np.ones((net.n_bus, n)),
                           float(info.get("normalisation", {}).get("clip", CLIP)))
-        policy = Policy(encoder, actor, norm, keep)
+        policy = Policy(encoder, actor, norm, keep, hour)
         policy.load_state_dict(tensors, strict=True)
-    except (RuntimeError, ValueError, KeyError) as exc:
+    except (RuntimeError, ValueError, KeyError, TypeError) as exc:
         raise CheckpointError(path, f"weights do not match the configuration in the metadata: "
                                     f"{exc}") from None
+    if policy.hour is not None and policy.hour.n_bus != net.n_bus:
+        raise CheckpointError(path, f"its current-hour features are for {policy.hour.n_bus} "
+                                    f"buses, not {net.n_bus}")
     policy.meta = info
     return policy.eval()
 
@@ -979,7 +1013,7 @@ class DDPGController(Controller):
 
     def __init__(self, net, *, checkpoint: str | os.PathLike | None = None,
                  reserve_margin: float = 0.1, threads: int | str | None = "auto",
-                 trace: bool = True) -> None:
+                 trace: bool = True, action_mode: str | None = None) -> None:
         super().__init__(net)
         if not (threads in (None, "auto") or (isinstance(threads, int) and threads >= 1)):
             raise ValueError(f"ddpg: threads must be 'auto', None or an int >= 1, got {threads!r}")
@@ -1000,7 +1034,13 @@ class DDPGController(Controller):
         n_d = int(self.policy.meta.get("n_d", 24))
         self.offsets = window_offsets(grains, n_d)
         self.span = history_lookback(grains, n_d) + 1
-        self.mapping = ExternalController(net, reserve_margin=reserve_margin)
+        trained = str(self.policy.meta.get("action_mode",
+                                            self.policy.meta.get("ddpg", {}).get("action_mode", "v")))
+        if action_mode is not None and action_mode != trained:
+            raise CheckpointError(self.checkpoint, f"the policy was trained with action_mode "
+                                                   f"{trained!r}, not {action_mode!r}")
+        self.action_mode = trained
+        self.mapping = ExternalController(net, reserve_margin=reserve_margin, action_mode=trained)
         self.flat_keep = np.flatnonzero(self.policy.keep.ravel())
         self._flat_keep_t = torch.as_tensor(self.flat_keep)
         self._normalised = _NormalisedPolicy(self.policy).eval()
@@ -1011,6 +1051,10 @@ class DDPGController(Controller):
         self._hist: np.ndarray | None = None
         self._filled = 0
         self._load: tuple[np.ndarray, np.ndarray] | None = None
+
+    def bind(self, model) -> None:
+        super().bind(model)
+        self.mapping.bind(model)                 # q actions are held by the scenario's power flow
 
     def reset(self, *, seeds) -> None:
         super().reset(seeds=seeds)
@@ -1042,7 +1086,12 @@ class DDPGController(Controller):
         self._hist[:, self._filled % self.span] = z.numpy()
         self._filled += 1
         self._load = (np.array(obs.p_load_mw, float), np.array(obs.q_load_mvar, float))
-        a = self._forward(self._windows()).numpy().astype(np.float64)
+        windows = self._windows()
+        hour = self.policy.hour
+        if hour is not None:
+            z = hour_features(self.net, obs, hour.n_quantiles).astype(np.float32)
+            windows[0] = torch.cat([windows[0], hour(torch.from_numpy(z))], dim=-1)
+        a = self._forward(windows).numpy().astype(np.float64)
         self.last_action = a
         self.mapping.pending = a
         return self.mapping.act(obs)
