@@ -58,6 +58,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from twin.checkpoint import load_state, save_state
+from twin.clone import CloneOptions, clone_policy
 from twin.errors import TwinError
 from twin.scenario import Scenario, ScenarioError, load_scenario
 
@@ -534,7 +535,8 @@ def _key_values(text: str) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m twin.train", description=__doc__.splitlines()[0])
     parser.add_argument("scenario", help="scenario YAML (e.g. scenarios/year_33.yaml)")
-    parser.add_argument("--episodes", type=int, default=1000, help="total episodes (default 1000)")
+    parser.add_argument("--episodes", type=int, default=None,
+                        help="total DDPG episodes (default 1000; 0 with --clone)")
     parser.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
     parser.add_argument("--out", help="output folder (default results/<scenario>/train)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/state")
@@ -564,8 +566,35 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1,
                         help="torch threads (default 1: on a shared 2-core machine a second "
                              "thread mostly waits for a core)")
+    stage = parser.add_argument_group(
+        "behaviour cloning (the first stage; twin.clone)",
+        "--clone TEACHER fits the actor and encoder to TEACHER's hours on the batched twin and "
+        "writes OUT/policy.safetensors, clone_log.csv and clone_loss.png")
+    stage.add_argument("--clone", metavar="TEACHER", default=None,
+                       help="the controller to clone (e.g. qsens)")
+    stage.add_argument("--clone-rows", type=int, default=CloneOptions.rows, metavar="R",
+                       help=f"weather years collected side by side (default {CloneOptions.rows})")
+    stage.add_argument("--clone-hours", type=int, default=CloneOptions.hours, metavar="H",
+                       help=f"decision hours per year (default {CloneOptions.hours})")
+    stage.add_argument("--clone-epochs", type=int, default=CloneOptions.epochs, metavar="E",
+                       help=f"epochs of the fit (default {CloneOptions.epochs})")
+    stage.add_argument("--clone-batch", type=int, default=CloneOptions.batch_size, metavar="B",
+                       help=f"minibatch (default {CloneOptions.batch_size})")
+    stage.add_argument("--clone-lr", type=float, default=CloneOptions.lr,
+                       help=f"Adam's step (default {CloneOptions.lr})")
+    stage.add_argument("--clone-val-rows", type=int, default=CloneOptions.val_rows, metavar="V",
+                       help=f"years held out of the fit (default {CloneOptions.val_rows})")
+    stage.add_argument("--no-hour-features", action="store_true",
+                       help="the policy does not read Z_t, the hour it acts for (ablation)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
+    if args.episodes is None:
+        args.episodes = 0 if args.clone else 1000
+    if args.clone and args.episodes:
+        print("error: --clone with --episodes > 0: DDPG fine-tuning of a cloned policy is not "
+              "available yet (the environment does not observe the current hour); run the "
+              "cloning stage with --episodes 0", file=sys.stderr)
+        return 2
     import torch
 
     torch.set_num_threads(max(1, args.threads))
@@ -584,6 +613,22 @@ def main(argv: list[str] | None = None) -> int:
                             encoder=_key_values(args.encoder), ddpg=ddpg)
         scenario = load_scenario(args.scenario)
         command = " ".join(["python -m twin.train", *(argv if argv is not None else sys.argv[1:])])
+        if args.clone:
+            copts = CloneOptions(teacher=args.clone, rows=args.clone_rows,
+                                 hours=args.clone_hours, epochs=args.clone_epochs,
+                                 batch_size=args.clone_batch, lr=args.clone_lr,
+                                 val_rows=args.clone_val_rows,
+                                 hour_features=not args.no_hour_features)
+            done = clone_policy(scenario, args.out or default_out(scenario), copts,
+                                seed=args.seed, encoder=_key_values(args.encoder), ddpg=ddpg,
+                                command=command, progress=not args.quiet,
+                                log=(lambda *a, **k: None) if args.quiet else print)
+            if not args.quiet:
+                print(f"cloned {copts.teacher} in {done['collect_s'] + done['fit_s']:.0f} s "
+                      f"(collect {done['collect_s']:.0f} s, fit {done['fit_s']:.0f} s): "
+                      f"mse {done['train_mse']:.5f} on its hours, {done['val_mse']:.5f} held "
+                      f"out; policy in {done['policy']}")
+            return 0
         summary = train(scenario, out=args.out, options=opts, resume=args.resume,
                         progress=not args.quiet, command=command,
                         log=(lambda *a, **k: None) if args.quiet else print)
