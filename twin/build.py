@@ -58,8 +58,9 @@ class Twin:
     def setup(self) -> None:
         self.scheduler.setup(self.start_hours, self.seeds)
 
-    def run(self, hours: int, observers=()) -> None:
-        self.scheduler.run(hours, observers)
+    def run(self, hours: int, observers=(), *, pause_before: str | None = None) -> bool:
+        """Step ``hours`` (see :meth:`twin.scheduler.Scheduler.run`); True if it paused."""
+        return self.scheduler.run(hours, observers, pause_before=pause_before)
 
 
 def scenario_seeds(scenario: Scenario, n: int | None = None) -> tuple[int, ...]:

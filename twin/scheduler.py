@@ -19,6 +19,12 @@ process schedules its next step right after stepping, so the order of the
 first hour is kept for the whole run. Scheduled input changes (a generator
 failure and its repair) are SimPy processes too and act at the start of their
 hour, before any component steps.
+
+A run may also stop inside an hour, just before one component steps (its
+inputs set): ``run(hours, pause_before=name)``, the way an FMI master holds a
+slave between exchanging its inputs and calling doStep. The next ``run``
+continues that hour from there. The Gymnasium environment uses it to show an
+agent the hour it acts for before it acts.
 """
 
 from __future__ import annotations
@@ -112,6 +118,10 @@ class Scheduler:
         self.hour_times: dict[str, float] = {}
         """Wall time of each component in the hour being stepped (seconds)."""
         self._failure: ComponentError | None = None
+        self._phase = 0
+        """Components of the hour ``now_h`` that have stepped already (a paused run)."""
+        self._pause_before: str | None = None
+        self._paused_at: float | None = None
         self._previous: dict[str, dict] = {}
         self._outputs: dict[str, dict] = {}
         self._ext: dict[str, dict[str, np.ndarray]] = {}
@@ -172,33 +182,60 @@ class Scheduler:
                      for name, ports in self.external.items()}
         self._outputs = {name: dict(self.components[name].outputs()) for name in self.order}
         self.now_h = 0.0
+        self._phase = 0
         self.times = StepTimes()
         self.event_log = []
 
-    def run(self, hours: float, observers: Sequence[Callable[[float, dict], None]] = ()) -> None:
+    @property
+    def paused(self) -> bool:
+        """True while a run stopped inside the hour ``now_h`` (see ``pause_before``)."""
+        return self._phase > 0
+
+    def run(self, hours: float, observers: Sequence[Callable[[float, dict], None]] = (), *,
+            pause_before: str | None = None) -> bool:
         """Advance ``hours`` from the current time; ``observers(t_h, outputs)`` see each hour.
 
         ``outputs`` maps component name to its output dict after that hour's step.
         A component error stops the run at that hour (earlier hours are observed).
+        ``pause_before``: after the ``hours``, go on into the next hour up to that
+        component's step (its inputs set) and stop there; returns True if the run paused.
+        From a pause, ``hours`` count from the start of the paused hour: ``run(1,
+        pause_before=c)`` finishes it and pauses before ``c`` in the next.
         """
+        if pause_before is not None and pause_before not in self.components:
+            raise SchedulerError(f"pause_before: no component {pause_before!r} (components: "
+                                 f"{', '.join(self.order)})")
         env = simpy.Environment(initial_time=self.now_h)
         t0 = time.perf_counter()
+        resumed = self._phase
         for ev in self.events:
-            if ev.t_h >= self.now_h:
+            if ev.t_h > self.now_h or (ev.t_h == self.now_h and not resumed):
                 env.process(self._event_process(env, ev))
-        for name in self.order:
-            env.process(self._component_process(env, self.components[name]))
+        for k, name in enumerate(self.order):
+            env.process(self._component_process(env, self.components[name], wait=k < resumed))
         env.process(self._observer_process(env, observers))
-        end = self.now_h + hours
+        target = self.now_h + hours
+        end = target + (self.dt_h if pause_before is not None else 0.0)
+        if pause_before is not None and resumed and hours == 0:
+            return True                                  # already there
         self._failure = None
+        self._pause_before = pause_before
+        self._pause_hour = target
+        self._paused_at: float | None = None
         try:
             env.run(until=end)
         finally:
             self.times.total += time.perf_counter() - t0
+            self._pause_before = None
         if self._failure is not None:
             failure, self._failure = self._failure, None
             raise failure
+        if self._paused_at is not None:
+            self.now_h = self._paused_at
+            return True
         self.now_h = end
+        self._phase = 0
+        return False
 
     def _inputs(self, name: str, previous: dict[str, dict]) -> dict:
         values = dict(self._ext.get(name, {}))
@@ -207,10 +244,12 @@ class Scheduler:
             values[con.dst_port] = source[con.src][con.src_port]
         return values
 
-    def _component_process(self, env: simpy.Environment, comp: Component):
+    def _component_process(self, env: simpy.Environment, comp: Component, wait: bool = False):
         name = comp.name
         spent = self.times.per_component
-        while self._failure is None:
+        if wait:                        # it stepped in the paused hour before the pause
+            yield env.timeout(self.dt_h)
+        while self._failure is None and self._paused_at is None:
             t_h = env.now
             if self._hour_start != t_h:
                 # first component of the hour: freeze last hour's outputs for delayed feeds
@@ -220,6 +259,15 @@ class Scheduler:
             t = time.perf_counter()
             try:
                 comp.set_inputs(self._inputs(name, self._previous))
+                if name == self._pause_before and t_h == self._pause_hour:
+                    # hold it here: stop the run before any other event of this time (an
+                    # urgent stop event, as simpy's own run(until=...) schedules one)
+                    self._paused_at, self._phase = t_h, self.order.index(name)
+                    stop = env.event()
+                    stop.callbacks.append(simpy.core.StopSimulation.callback)
+                    stop._ok, stop._value = True, None
+                    env.schedule(stop, simpy.events.URGENT)
+                    return
                 comp.do_step(t_h, self.dt_h)
             except ComponentError as exc:
                 # stop this hour here: nothing downstream may step on stale inputs
@@ -237,7 +285,7 @@ class Scheduler:
             yield env.timeout(self.dt_h)
 
     def _observer_process(self, env: simpy.Environment, observers):
-        while self._failure is None:
+        while self._failure is None and self._paused_at is None:
             t = time.perf_counter()
             for obs in observers:
                 obs(env.now, self._outputs)
@@ -261,6 +309,9 @@ class Scheduler:
     # -- state ----------------------------------------------------------------------------
     def get_state(self) -> dict:
         """The scheduler's and every component's state, to continue later exactly."""
+        if self._phase:
+            raise SchedulerError(f"the run is paused inside hour {self.now_h:g}: its state is "
+                                 "saved between hours only")
         return {"now_h": self.now_h,
                 "external": {n: {k: v.copy() for k, v in p.items()} for n, p in self._ext.items()},
                 "outputs": {n: {k: np.array(v) for k, v in o.items()}
