@@ -209,3 +209,20 @@ def test_make_vec_builds_the_twins_vector_env():
                        episode_hours=3)
     obs, _ = vec.reset(seed=1)
     assert obs["recent"].shape[0] == 2 and vec.metadata["autoreset_mode"].name == "NEXT_STEP"
+
+
+def test_the_observation_holds_the_hour_the_action_is_for(env):
+    """Z_t in the observation is what the controller stage then acts on: the hour's own load,
+    not last hour's."""
+    from twin.features import hour_features
+
+    obs, _ = env.reset(seed=4)
+    assert env.observation_space.contains(obs)
+    for _ in range(3):
+        before = obs["hour"]
+        obs, *_ = env.step(np.zeros(env.action_space.shape))
+        acted_on = env.twin.components["controller"].last_observation
+        np.testing.assert_array_equal(before, hour_features(env.net, acted_on)[0].astype(np.float32))
+        np.testing.assert_allclose(before[:, 0].sum() * env.net.base_mva,
+                                   acted_on.p_load_mw[0].sum(), rtol=1e-6)
+    assert not np.array_equal(before, obs["hour"])

@@ -30,7 +30,13 @@ per :meth:`TwinEnv.step`:
   ``daily`` T_d = 16 days at the same hour, ``weekly`` T_w = 4 weeks at the same
   hour (N_d = 24), each (N, F', T) float32, oldest first, X_t last. X_t is the
   state the controller sees at the start of hour t: the grid solved in hour
-  t - 1 with that hour's load.
+  t - 1 with that hour's load. And ``hour``, Z_t (N, F_h) float32
+  (:func:`twin.features.hour_features`): the hour t itself as the controller
+  stage observes it, its loads, available power and quantiles, each unit's p
+  window and last hour's q against its limits. The twin is held inside hour t
+  between the components that make it (weather, load) and the controller
+  (:meth:`twin.scheduler.Scheduler.run`'s ``pause_before``), so the agent sees
+  the hour it acts for, as every controller in ``twin.run`` does.
 - **Reward**: the metrics component's, Eq. (reward_func) with the -10
   penalties. ``info`` holds the hour's metrics (``j_vol``, ``j_rer``,
   ``n_violated``, ...).
@@ -62,7 +68,7 @@ from controllers.nominal import NominalController
 from twin.build import Twin, build
 from twin.components.base import HOURS_PER_YEAR
 from twin.control import Action, Controller, Observation
-from twin.features import node_feature_size, node_features
+from twin.features import hour_feature_size, hour_features, node_feature_size, node_features
 from twin.reactive import q_window, v_setpoints
 from twin.scenario import Scenario, load_scenario
 
@@ -185,7 +191,11 @@ class _Cohort:
         self.hist = np.zeros((b, warmup + env.episode_hours, n, f), dtype=np.float32)
         self.filled = 0
         self.last: dict[str, np.ndarray] = {}
-        self.twin.run(warmup, [lambda t, out: self._push(out)])
+        self.stage = self.twin.components["controller"]
+        # the warm-up, then the first episode hour up to the controller's step: the agent sees
+        # the hour it acts for (Z_t) before it acts
+        self.twin.run(warmup, [lambda t, out: self._push(out)], pause_before="controller")
+        self._hour_now()
         self.nominal_actions = np.concatenate(self.controller.nominal_log, axis=0).reshape(
             warmup, b, -1).transpose(1, 0, 2)
         """(B, warm-up hours, 2 n_gen): ``nominal``'s normalised actions in the warm-up."""
@@ -193,8 +203,14 @@ class _Cohort:
     def step(self, actions: np.ndarray) -> dict[str, np.ndarray]:
         """One hour with ``actions`` (B, 2 n_gen); the metrics of that hour, (B,) each."""
         self.controller.pending = actions
-        self.twin.run(1, [lambda t, out: self._push(out)])
+        self.twin.run(1, [lambda t, out: self._push(out)], pause_before="controller")
+        self._hour_now()
         return self.last
+
+    def _hour_now(self) -> None:
+        """Z_t of the hour the twin is paused in, for every row (:func:`hour_features`)."""
+        obs = self.stage.observe(self.twin.scheduler.now_h)
+        self.hour = hour_features(self.net, obs).astype(np.float32)
 
     def _push(self, out: dict) -> None:
         grid = out["grid"]
@@ -207,11 +223,15 @@ class _Cohort:
 
     def observation(self, row: int) -> dict[str, np.ndarray]:
         now = self.filled - 1
-        return {name: np.ascontiguousarray(self.hist[row, now - o].transpose(1, 2, 0))
-                for name, o in zip(GRAINS, self.offsets)}
+        obs = {name: np.ascontiguousarray(self.hist[row, now - o].transpose(1, 2, 0))
+               for name, o in zip(GRAINS, self.offsets)}
+        obs[HOUR] = self.hour[row].copy()
+        return obs
 
 
 GRAINS = ("recent", "daily", "weekly")
+HOUR = "hour"
+"""The observation's entry for Z_t, the hour the action is for (:func:`hour_features`)."""
 
 
 class TwinEnv(gym.Env):
@@ -242,9 +262,10 @@ class TwinEnv(gym.Env):
         n, f, g = self.net.n_bus, node_feature_size(self.net), self.net.n_gen
         self.n_features = f
         self.action_space = spaces.Box(-1.0, 1.0, (2 * g,), dtype=np.float32)
-        self.observation_space = spaces.Dict({
-            name: spaces.Box(-np.inf, np.inf, (n, f, len(o)), dtype=np.float32)
-            for name, o in zip(GRAINS, self.offsets)})
+        spaces_ = {name: spaces.Box(-np.inf, np.inf, (n, f, len(o)), dtype=np.float32)
+                   for name, o in zip(GRAINS, self.offsets)}
+        spaces_[HOUR] = spaces.Box(-np.inf, np.inf, (n, hour_feature_size()), dtype=np.float32)
+        self.observation_space = spaces.Dict(spaces_)
         self._cohort: _Cohort | None = None
 
     def draw_episode(self, rng: np.random.Generator) -> tuple[int, int]:
@@ -399,7 +420,7 @@ class TwinVectorEnv(gym.vector.VectorEnv):
 
     def _observations(self) -> dict[str, np.ndarray]:
         obs = [c.observation(j) for c, j in self._where]
-        return {name: np.stack([o[name] for o in obs]) for name in GRAINS}
+        return {name: np.stack([o[name] for o in obs]) for name in (*GRAINS, HOUR)}
 
     def _info(self, metrics: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         return {**metrics, "start_hour": self._start.copy(), "weather_seed": self._weather.copy()}
