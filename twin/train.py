@@ -92,9 +92,12 @@ class TrainOptions:
     vol_shaping: float = 0.0
     """Reward units per percent of the hour's alpha_vol (100 J_vol / N_L) taken off the reward
     the agent learns from (:func:`learning_reward`); 0: Eq. reward_func alone."""
+    init: str = ""
+    """A policy file to start from (the cloning stage's): its encoder, actor, normalisation,
+    current-hour features and action mode; "" starts from scratch."""
 
 
-RUN_DEFAULTS = {"vol_shaping": 0.0}
+RUN_DEFAULTS = {"vol_shaping": 0.0, "init": ""}
 """Run settings added after training states were first saved: a state without one ran with this."""
 
 
@@ -210,7 +213,7 @@ def _run_config(scenario: Scenario, opts: TrainOptions, enc_cfg, ddpg_cfg) -> di
         "scenario": _trained_on(scenario.replace(source="").to_dict()), "seed": opts.seed,
         "episode_hours": opts.episode_hours, "updates_per_step": opts.updates_per_step,
         "eval_every": opts.eval_every, "eval_episodes": opts.eval_episodes,
-        "vol_shaping": opts.vol_shaping,
+        "vol_shaping": opts.vol_shaping, "init": opts.init,
         "encoder": enc_cfg.to_dict(), "ddpg": ddpg_cfg.to_dict()}))
 
 
@@ -223,7 +226,8 @@ def train(scenario: Scenario | str | os.PathLike, *, out: str | os.PathLike | No
     checkpoint's metadata (the CLI passes its command line).
     """
     from controllers.ddpg.agent import (CheckpointError, DDPGAgent, DDPGConfig, Normaliser,
-                                        default_reward_scale, save_checkpoint)
+                                        default_reward_scale, load_checkpoint, save_checkpoint)
+    from controllers.ddpg.hourstate import HourNormaliser
     from controllers.ddpg.astgcn import EncoderConfig
     from controllers.ddpg.buffer import feature_mask
     from twin.env import TwinEnv, TwinVectorEnv
@@ -239,6 +243,17 @@ def train(scenario: Scenario | str | os.PathLike, *, out: str | os.PathLike | No
         raise ValueError(f"vol_shaping must be a number >= 0, got {opts.vol_shaping}")
     out = Path(out) if out is not None else default_out(scenario)
     state_dir = out / STATE_DIR
+    start = None
+    if opts.init:
+        start = load_checkpoint(opts.init)
+        trained = start.meta.get("action_mode", start.meta.get("ddpg", {}).get("action_mode", "v"))
+        asked = opts.ddpg.get("action_mode", trained)
+        if asked != trained:
+            raise CheckpointError(opts.init, f"the policy was trained with action_mode "
+                                             f"{trained!r}, not {asked!r}")
+        opts = TrainOptions(**{**opts.__dict__, "ddpg": {
+            "hidden": tuple(start.meta.get("hidden", ())), "anchor": "policy", **opts.ddpg,
+            "action_mode": trained}})
     mode = str(opts.ddpg.get("action_mode", DDPGConfig.action_mode))
     env = TwinEnv(scenario, episode_hours=opts.episode_hours, action_mode=mode)
     eval_env = reference = None
@@ -252,6 +267,14 @@ def train(scenario: Scenario | str | os.PathLike, *, out: str | os.PathLike | No
     net = env.net
     enc_cfg = EncoderConfig(n_nodes=net.n_bus, n_features=env.n_features, grains=env.grains,
                             **opts.encoder)
+    if start is not None:
+        if opts.encoder and start.encoder.config.to_dict() != enc_cfg.to_dict():
+            raise CheckpointError(opts.init, "--encoder differs from the policy's encoder")
+        enc_cfg = start.encoder.config
+
+    def hour_of(policy):
+        return None if policy is None or policy.hour is None else HourNormaliser.empty(
+            policy.hour.size, n_bus=policy.hour.n_bus, n_quantiles=policy.hour.n_quantiles)
     ddpg_args = dict(opts.ddpg)
     ddpg_args.setdefault("reward_scale", default_reward_scale(net, scenario.reward))
     ddpg_cfg = DDPGConfig(**ddpg_args)
@@ -281,7 +304,8 @@ def train(scenario: Scenario | str | os.PathLike, *, out: str | os.PathLike | No
                                              "resume with the options it was started with")
         n, f = net.n_bus, env.n_features
         agent = DDPGAgent(net, enc_cfg, Normaliser(np.zeros((n, f)), np.ones((n, f))),
-                          config=ddpg_cfg, seed=opts.seed, grains=env.grains, n_d=24)
+                          config=ddpg_cfg, seed=opts.seed, grains=env.grains, n_d=24,
+                          hour=hour_of(start))
         agent.load_state_dict(saved["agent"])
         rows = [dict(r) for r in saved["log"]]
         done = int(saved["episodes_done"])
@@ -295,8 +319,10 @@ def train(scenario: Scenario | str | os.PathLike, *, out: str | os.PathLike | No
         t_reset = time.perf_counter() - t_reset
         normaliser = Normaliser.from_history(env.history, feature_mask(net))
         agent = DDPGAgent(net, enc_cfg, normaliser, config=ddpg_cfg, seed=opts.seed,
-                          grains=env.grains, n_d=24)
-        if ddpg_cfg.action_prior == "nominal":
+                          grains=env.grains, n_d=24, hour=hour_of(start))
+        if start is not None:
+            agent.start_from(start)
+        elif ddpg_cfg.action_prior == "nominal":
             with np.errstate(invalid="ignore"), warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)     # a unit never free to move
                 prior = np.nanmean(env.nominal_actions, axis=0)
@@ -375,7 +401,7 @@ def _episode(env, agent, e: int, opts: TrainOptions, obs, progress: bool,
     t0 = time.perf_counter()
     if obs is None:
         obs = env.reset(seed=episode_seed(opts.seed, e))[0]
-    agent.begin_episode(env.history, env.episode_hours)
+    agent.begin_episode(env.history, env.episode_hours, obs.get("hour"))
     bar = _bar(progress, total=env.episode_hours, desc=f"episode {e + 1}", unit="h", leave=False)
     total, steps, j_vol = 0.0, 0, []
     losses: dict[str, list[float]] = {"critic_loss": [], "actor_loss": []}
@@ -571,7 +597,11 @@ def main(argv: list[str] | None = None) -> int:
         "--clone TEACHER fits the actor and encoder to TEACHER's hours on the batched twin and "
         "writes OUT/policy.safetensors, clone_log.csv and clone_loss.png")
     stage.add_argument("--clone", metavar="TEACHER", default=None,
-                       help="the controller to clone (e.g. qsens)")
+                       help="the controller to clone (e.g. qsens); with --episodes > 0 the "
+                            "cloned policy goes to OUT/clone/ and DDPG fine-tunes it")
+    stage.add_argument("--init", metavar="POLICY", default=None,
+                       help="start DDPG from this policy file (e.g. a cloned one), its actor "
+                            "anchored to it (anchor=policy)")
     stage.add_argument("--clone-rows", type=int, default=CloneOptions.rows, metavar="R",
                        help=f"weather years collected side by side (default {CloneOptions.rows})")
     stage.add_argument("--clone-hours", type=int, default=CloneOptions.hours, metavar="H",
@@ -590,10 +620,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.episodes is None:
         args.episodes = 0 if args.clone else 1000
-    if args.clone and args.episodes:
-        print("error: --clone with --episodes > 0: DDPG fine-tuning of a cloned policy is not "
-              "available yet (the environment does not observe the current hour); run the "
-              "cloning stage with --episodes 0", file=sys.stderr)
+    if args.clone and args.init:
+        print("error: --clone and --init both say where training starts; give one",
+              file=sys.stderr)
         return 2
     import torch
 
@@ -609,7 +638,7 @@ def main(argv: list[str] | None = None) -> int:
                             updates_per_step=args.updates_per_step,
                             checkpoint_every=args.checkpoint_every,
                             eval_every=args.eval_every, eval_episodes=args.eval_episodes,
-                            vol_shaping=args.vol_shaping,
+                            vol_shaping=args.vol_shaping, init=args.init or "",
                             encoder=_key_values(args.encoder), ddpg=ddpg)
         scenario = load_scenario(args.scenario)
         command = " ".join(["python -m twin.train", *(argv if argv is not None else sys.argv[1:])])
@@ -619,7 +648,8 @@ def main(argv: list[str] | None = None) -> int:
                                  batch_size=args.clone_batch, lr=args.clone_lr,
                                  val_rows=args.clone_val_rows,
                                  hour_features=not args.no_hour_features)
-            done = clone_policy(scenario, args.out or default_out(scenario), copts,
+            out = Path(args.out) if args.out else default_out(scenario)
+            done = clone_policy(scenario, out / "clone" if args.episodes else out, copts,
                                 seed=args.seed, encoder=_key_values(args.encoder), ddpg=ddpg,
                                 command=command, progress=not args.quiet,
                                 log=(lambda *a, **k: None) if args.quiet else print)
@@ -628,7 +658,9 @@ def main(argv: list[str] | None = None) -> int:
                       f"(collect {done['collect_s']:.0f} s, fit {done['fit_s']:.0f} s): "
                       f"mse {done['train_mse']:.5f} on its hours, {done['val_mse']:.5f} held "
                       f"out; policy in {done['policy']}")
-            return 0
+            if not args.episodes:
+                return 0
+            opts.init = done["policy"]
         summary = train(scenario, out=args.out, options=opts, resume=args.resume,
                         progress=not args.quiet, command=command,
                         log=(lambda *a, **k: None) if args.quiet else print)

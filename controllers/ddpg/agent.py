@@ -247,6 +247,10 @@ class DDPGConfig:
     """Where the actor starts: "middle" of the bounds (a = 0), or "nominal", the mean
     normalised action of ``nominal`` over the first warm-up (:meth:`DDPGAgent.set_action_prior`;
     in q mode nominal's q entries are unknown and start mid-range)."""
+    anchor: str = "prior"
+    """What ``actor_l2`` pulls the actor's pre-tanh output towards: "prior", the constant
+    :meth:`DDPGAgent.set_action_prior` set, or "policy", the output of the policy the agent
+    started from (:meth:`DDPGAgent.start_from`, e.g. a cloned one) on the same state."""
     action_mode: str = "q"
     """What the second n_gen action entries set (:class:`twin.env.ExternalController`): "q",
     each unit's reactive output inside its capability, or "v", its voltage setpoint (the
@@ -264,6 +268,8 @@ class DDPGConfig:
             problems.append(f"target_noise_v must be >= 0 or None, got {self.target_noise_v}")
         if not (math.isfinite(self.critic_scale_v) and self.critic_scale_v > 0):
             problems.append(f"critic_scale_v must be > 0, got {self.critic_scale_v}")
+        if self.anchor not in ("prior", "policy"):
+            problems.append(f"anchor must be 'prior' or 'policy', got {self.anchor!r}")
         if self.action_mode not in ("q", "v"):
             problems.append(f"action_mode must be 'q' or 'v', got {self.action_mode!r}")
         if self.action_prior not in ("middle", "nominal"):
@@ -281,7 +287,8 @@ class DDPGConfig:
     def added_since_v1() -> dict[str, Any]:
         """Fields added after training states were first saved, with the defaults (the
         behaviour before them) a state without them ran with."""
-        return {"target_noise_v": None, "critic_scale_v": 1.0, "action_mode": "v"}
+        return {"target_noise_v": None, "critic_scale_v": 1.0, "action_mode": "v",
+                "anchor": "prior"}
 
     @classmethod
     def paper(cls, **changes: Any) -> "DDPGConfig":
@@ -565,7 +572,9 @@ class DDPGAgent:
         cache = n_y if config.encoder_batch is not None else 0
         self.buffer = ReplayBuffer(config.buffer_capacity, self.keep, self.action_dim,
                                    grains=self.grains, n_d=self.n_d, embed_dim=cache,
-                                   seed=buffer_ss)
+                                   seed=buffer_ss, hour_dim=hour.size if hour is not None else 0)
+        self.anchor_actor: Actor | None = None
+        """The actor the agent started from (``anchor = "policy"``), frozen."""
         self.n_updates = 0
         self.n_steps = 0
 
@@ -610,7 +619,7 @@ class DDPGAgent:
         [-1, 1] with ``explore``. ``record``: s_t is the buffer's current hour (training), whose
         y_t goes into the embedding cache."""
         wins = _as_windows(obs)
-        x, y = self.policy.state_features(*wins)
+        x, y = self.policy.state_features(*wins, hour=self._hour_tensor(obs))
         a = self.actor(x, y).numpy().astype(np.float64)
         if record and self.cached:
             self.buffer.store_current(y[0].numpy(), None)
@@ -619,16 +628,26 @@ class DDPGAgent:
         a = a.astype(np.float32)
         return a[0] if np.asarray(obs["recent"]).ndim == 3 else a
 
-    def begin_episode(self, history: np.ndarray, max_steps: int) -> int:
-        """A new episode in the buffer from the environment's stream after ``reset``."""
-        return self.buffer.begin_episode(history, max_steps)
+    def _hour_tensor(self, obs: Mapping[str, Any]) -> torch.Tensor | None:
+        if self.policy.hour is None:
+            return None
+        z = torch.as_tensor(np.asarray(obs["hour"], dtype=np.float32))
+        return z.unsqueeze(0) if z.ndim == 2 else z
+
+    def begin_episode(self, history: np.ndarray, max_steps: int,
+                      hour: np.ndarray | None = None) -> int:
+        """A new episode in the buffer from the environment's stream after ``reset``; ``hour``
+        is the first observation's Z_t (a policy that reads the hour)."""
+        z = None if self.policy.hour is None or hour is None else self.policy.hour.pack(hour)
+        return self.buffer.begin_episode(history, max_steps, z)
 
     @torch.no_grad()
     def record(self, action: np.ndarray, reward: float, terminated: bool,
                next_obs: Mapping[str, Any]) -> None:
         """Store the transition of the step just taken; X_{t+1} is ``next_obs``'s last recent slice."""
         next_x = np.asarray(next_obs["recent"])[..., -1]
-        self.buffer.add(action, reward, terminated, next_x)
+        z = None if self.policy.hour is None else self.policy.hour.pack(next_obs["hour"])
+        self.buffer.add(action, reward, terminated, next_x, z)
         self.n_steps += 1
         if self.cached:
             # y'_{t+1} is needed as soon as the transition can be drawn (the next update)
@@ -659,10 +678,6 @@ class DDPGAgent:
         Returns the critic loss (Eq. critic_net_update) and the actor loss -Q(s, pi(s)).
         """
         cfg = self.config
-        if self.policy.hour is not None:
-            raise NotImplementedError(
-                "DDPG updates of a policy that reads the current hour need Z_t of every stored "
-                "hour; the replay buffer and TwinEnv's observation do not hold it yet")
         b = self.buffer.sample(cfg.batch_size) if batch is None else batch
         n = len(b)
         train_enc = self.n_updates % cfg.encoder_every == 0
@@ -670,6 +685,10 @@ class DDPGAgent:
         fk = self.policy.flat_keep
         x = self.normaliser.packed(torch.from_numpy(self.buffer.node_states(b.slot, b.t)), fk)
         xn = self.normaliser.packed(torch.from_numpy(self.buffer.node_states(b.slot, b.next)), fk)
+        if self.policy.hour is not None:                   # the state's current-hour part
+            hz = self.policy.hour.packed
+            x = torch.cat([x, hz(torch.from_numpy(self.buffer.hour_states(b.slot, b.t)))], -1)
+            xn = torch.cat([xn, hz(torch.from_numpy(self.buffer.hour_states(b.slot, b.next)))], -1)
         a = torch.from_numpy(b.action)
         r = torch.from_numpy(b.reward) * cfg.reward_scale
         done = torch.from_numpy(b.done)
@@ -728,7 +747,12 @@ class DDPGAgent:
             u = self.actor.preactivation(x, y_d)
             actor_loss = -self.critic(x, y_d, torch.tanh(u)).mean()
             if cfg.actor_l2 or cfg.actor_l2_v:
-                actor_loss = actor_loss + torch.mean(self.anchor_weight * (u - self.actor.prior) ** 2)
+                if cfg.anchor == "policy" and self.anchor_actor is not None:
+                    with torch.no_grad():
+                        centre = self.anchor_actor.preactivation(x, y_d)
+                else:
+                    centre = self.actor.prior
+                actor_loss = actor_loss + torch.mean(self.anchor_weight * (u - centre) ** 2)
             self.actor_opt.zero_grad(set_to_none=True)
             actor_loss.backward()
             self.actor_opt.step()
@@ -751,6 +775,10 @@ class DDPGAgent:
                 "actor_target": self.actor_target, "critic_target": self.critic_target}
         if self.critic2 is not None:
             mods.update(critic2=self.critic2, critic2_target=self.critic2_target)
+        if self.policy.hour is not None:
+            mods["hour"] = self.policy.hour
+        if self.anchor_actor is not None:
+            mods["anchor_actor"] = self.anchor_actor
         return mods
 
     def set_action_prior(self, action: np.ndarray, limit: float = 0.999) -> None:
@@ -765,6 +793,16 @@ class DDPGAgent:
             for actor in (self.actor, self.actor_target):
                 actor.net[-1].bias.copy_(u0)
                 actor.prior.copy_(u0)
+
+    def start_from(self, policy: "Policy") -> None:
+        """Start from a trained policy (e.g. the cloning stage's): its encoder, actor and
+        normalisation, in the target networks too; with ``anchor = "policy"`` the actor is
+        pulled towards that actor's output. The architectures must match."""
+        with torch.no_grad():
+            self.policy.load_state_dict(policy.state_dict(), strict=True)
+            self.encoder_target.load_state_dict(self.encoder.state_dict())
+            self.actor_target.load_state_dict(self.actor.state_dict())
+        self.anchor_actor = copy.deepcopy(self.actor).requires_grad_(False)
 
     def _optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"actor": self.actor_opt, "critic": self.critic_opt, "encoder": self.encoder_opt}
@@ -793,6 +831,8 @@ class DDPGAgent:
             if _plain(theirs) != _plain(mine):
                 raise ValueError(f"the saved training state has {key} {state[key]!r}, this "
                                  f"agent {mine!r}")
+        if "anchor_actor" in state["modules"] and self.anchor_actor is None:
+            self.anchor_actor = copy.deepcopy(self.actor).requires_grad_(False)
         for k, m in self._modules().items():
             m.load_state_dict({n: torch.from_numpy(np.array(v)) for n, v in state["modules"][k].items()})
         for k, o in self._optimizers().items():

@@ -105,7 +105,7 @@ class _Episode:
     """The stream of one episode and its transitions (preallocated, filled in order)."""
 
     def __init__(self, eid: int, packed: np.ndarray, max_steps: int, action_dim: int,
-                 embed_dim: int) -> None:
+                 embed_dim: int, hour_dim: int = 0) -> None:
         self.id = eid
         h0, k = packed.shape
         self.first = h0 - 1                         # hour of the first state s_0 (X_t of reset)
@@ -121,6 +121,8 @@ class _Episode:
         # one row per state hour (first .. first + max_steps); online y, target y'
         self.y = np.full((max_steps + 1, embed_dim), np.nan, dtype=np.float32)
         self.y_target = np.full((max_steps + 1, embed_dim), np.nan, dtype=np.float32)
+        # Z_t of each state hour (kept entries, raw), for policies that read the hour
+        self.z = np.zeros((max_steps + 1, hour_dim), dtype=np.float32)
 
     @property
     def max_steps(self) -> int:
@@ -128,7 +130,7 @@ class _Episode:
 
     def nbytes(self) -> int:
         return sum(a.nbytes for a in (self.feats, self.t, self.next, self.action, self.reward,
-                                      self.done, self.y, self.y_target))
+                                      self.done, self.y, self.y_target, self.z))
 
     def state(self) -> dict:
         # views, not copies: a full buffer is ~2 GB, and the state is written at once
@@ -136,7 +138,7 @@ class _Episode:
         return {"id": self.id, "first": self.first, "max_steps": self.max_steps,
                 "feats": self.feats[:h], "t": self.t[:n], "next": self.next[:n],
                 "action": self.action[:n], "reward": self.reward[:n], "done": self.done[:n],
-                "y": self.y, "y_target": self.y_target}
+                "y": self.y, "y_target": self.y_target, "z": self.z}
 
     @classmethod
     def from_state(cls, s: Mapping[str, Any]) -> "_Episode":
@@ -144,8 +146,10 @@ class _Episode:
         first = int(s["first"])
         action = np.asarray(s["action"], dtype=np.float32)
         y = np.asarray(s["y"], dtype=np.float32)
+        z = np.asarray(s.get("z", np.zeros((y.shape[0], 0))), dtype=np.float32)
         ep = cls(int(s["id"]), feats[:first + 1], int(s["max_steps"]),
-                 action.shape[1] if action.ndim == 2 else 0, y.shape[1])
+                 action.shape[1] if action.ndim == 2 else 0, y.shape[1], z.shape[1])
+        ep.z[:] = z
         ep.feats[:feats.shape[0]] = feats
         ep.n_hours = feats.shape[0]
         n = int(np.asarray(s["t"]).size)
@@ -172,13 +176,15 @@ class ReplayBuffer:
         The windows' lengths (T_r, T_d, T_w) and hours per day, as the environment's.
     embed_dim : int
         Size of the cached encoder outputs per state hour; 0 keeps no cache.
+    hour_dim : int
+        Entries of Z_t stored per state hour (a policy that reads the hour); 0 none.
     seed : int or numpy.random.SeedSequence
         Seed of the sampling generator.
     """
 
     def __init__(self, capacity: int, keep: np.ndarray, action_dim: int, *,
                  grains: tuple[int, int, int] = (32, 16, 4), n_d: int = 24, embed_dim: int = 0,
-                 seed: int | np.random.SeedSequence = 0) -> None:
+                 seed: int | np.random.SeedSequence = 0, hour_dim: int = 0) -> None:
         if int(capacity) < 1:
             raise ValueError(f"capacity must be >= 1 transition, got {capacity}")
         self.capacity = int(capacity)
@@ -188,6 +194,7 @@ class ReplayBuffer:
         self.n_bus, self.n_features = self.keep.shape
         self.action_dim = int(action_dim)
         self.embed_dim = int(embed_dim)
+        self.hour_dim = int(hour_dim)
         self.grains, self.n_d = tuple(int(g) for g in grains), int(n_d)
         self.offsets = window_offsets(self.grains, self.n_d)
         self.lookback = int(max(int(o[0]) for o in self.offsets))
@@ -209,7 +216,8 @@ class ReplayBuffer:
         out[..., self.flat_keep] = packed
         return out.reshape(*lead, self.n_bus, self.n_features)
 
-    def begin_episode(self, history: np.ndarray, max_steps: int) -> int:
+    def begin_episode(self, history: np.ndarray, max_steps: int,
+                      hour: np.ndarray | None = None) -> int:
         """Start an episode from the environment's stream after ``reset`` (``env.history``).
 
         ``history`` (H0, N, F') holds at least the lookback + 1 hours the first
@@ -226,14 +234,27 @@ class ReplayBuffer:
             raise ValueError(f"an episode of {max_steps} steps does not fit a buffer of "
                              f"{self.capacity} transitions")
         ep = _Episode(self.next_id, self.pack(history), int(max_steps), self.action_dim,
-                      self.embed_dim)
+                      self.embed_dim, self.hour_dim)
+        if self.hour_dim:
+            ep.z[0] = self._hour(hour)
         self.next_id += 1
         self.episodes.append(ep)
         return ep.id
 
-    def add(self, action: np.ndarray, reward: float, done: bool, next_x: np.ndarray) -> None:
+    def _hour(self, z) -> np.ndarray:
+        if z is None:
+            raise ValueError(f"this buffer stores Z_t ({self.hour_dim} entries) of every state "
+                             "hour: pass it")
+        z = np.asarray(z, dtype=np.float32).reshape(-1)
+        if z.size != self.hour_dim:
+            raise ValueError(f"Z_t has {z.size} entries; expected {self.hour_dim}")
+        return z
+
+    def add(self, action: np.ndarray, reward: float, done: bool, next_x: np.ndarray,
+            next_hour: np.ndarray | None = None) -> None:
         """Record a step of the current episode: a_t, r_t, done, and X of the next hour
-        (``env.history[-1]`` after ``step``); s_t is the episode's last hour so far."""
+        (``env.history[-1]`` after ``step``) and, where stored, its Z (``next_hour``, the
+        kept entries); s_t is the episode's last hour so far."""
         if not self.episodes:
             raise RuntimeError("begin_episode() before add()")
         ep = self.episodes[-1]
@@ -241,6 +262,8 @@ class ReplayBuffer:
         if i >= ep.max_steps:
             raise ValueError(f"episode {ep.id} already holds its {ep.max_steps} steps")
         ep.feats[ep.n_hours] = self.pack(next_x)
+        if self.hour_dim:
+            ep.z[ep.n_hours - ep.first] = self._hour(next_hour)
         ep.t[i] = ep.n_hours - 1
         ep.next[i] = ep.n_hours
         ep.action[i] = np.asarray(action, dtype=np.float32).reshape(self.action_dim)
@@ -300,6 +323,13 @@ class ReplayBuffer:
     def node_states(self, slot: np.ndarray, hours: np.ndarray) -> np.ndarray:
         """X at ``hours`` as the K stored entries, (B, K) float32 (the padding is constant)."""
         return self._gather(slot, hours)
+
+    def hour_states(self, slot: np.ndarray, hours: np.ndarray) -> np.ndarray:
+        """Z of state ``hours`` as the stored entries, (B, hour_dim) float32."""
+        out = np.empty((len(hours), self.hour_dim), dtype=np.float32)
+        for i, (ep, r) in enumerate(self._cache_rows(slot, hours)):
+            out[i] = ep.z[r]
+        return out
 
     def packed_windows(self, slot: np.ndarray, hours: np.ndarray) -> tuple[np.ndarray, ...]:
         """The three windows ending at ``hours``, packed: each (B, T_grain, K), oldest first."""

@@ -60,8 +60,17 @@ class HourNormaliser(nn.Module):
         """K_h, the entries the actor reads."""
         return int(self.keep.numel())
 
+    def pack(self, z: np.ndarray) -> np.ndarray:
+        """(B, N, F_h) or (N, F_h) raw Z_t -> its kept entries, raw, float32 ((B, K_h) or (K_h,))."""
+        z = np.asarray(z, dtype=np.float32)
+        lead = z.shape[:-2]
+        return z.reshape(*lead, -1)[..., self.keep.numpy()]
+
     def forward(self, z: torch.Tensor) -> torch.Tensor:
-        flat = z.reshape(z.shape[0], -1)[:, self.keep]
+        return self.packed(z.reshape(z.shape[0], -1)[:, self.keep])
+
+    def packed(self, flat: torch.Tensor) -> torch.Tensor:
+        """Kept entries (B, K_h), raw, -> standardised and clipped."""
         out = (flat - self.mean) / self.scale
         return torch.nan_to_num(out, nan=0.0, posinf=self.clip, neginf=-self.clip).clamp(
             -self.clip, self.clip)
