@@ -77,3 +77,35 @@ def test_cloning_fits_held_out_years_and_ships_a_policy_the_controller_runs(scen
     assert np.all(seen)
     with pytest.raises(CheckpointError, match="action_mode 'q', not 'v'"):
         DDPGController(twin.net, checkpoint=done["policy"], action_mode="v")
+
+
+def test_hinge_reward_replaces_the_steps_it_names_and_no_others():
+    from twin.train import hinge_reward
+
+    base = dict(branch_loading_max_percent=101.5, vm_dev_max_pu=0.01, penalty=-20.0,
+                n_violated=2, load_voltage=0.0, branch_rating=1.0, gen_q=1.0)
+    # the branch step (-10) comes off, the reactive-limit step stays, the hinge is 1.5 x W
+    assert hinge_reward(50.0, base, 4.0) == pytest.approx(50.0 + 10.0 - 4.0 * 1.5)
+    inside = {**base, "branch_loading_max_percent": 96.0, "penalty": -10.0, "n_violated": 1,
+              "branch_rating": 0.0}
+    assert hinge_reward(50.0, inside, 4.0) == 50.0
+    assert hinge_reward(50.0, base, 0.0) == 50.0
+
+
+def test_fine_tuning_starts_from_the_cloned_policy_and_resumes(scenario, tmp_path):
+    from twin.train import TrainOptions, train
+
+    opts = CloneOptions(teacher="nominal", rows=2, hours=30, epochs=1, batch_size=32, val_rows=1)
+    cloned = clone_policy(scenario, tmp_path / "clone", opts, seed=0, encoder=TINY,
+                          progress=False, log=lambda *a: None)["policy"]
+    train_opts = dict(episodes=1, episode_hours=12, eval_every=0, checkpoint_every=1,
+                      init=cloned, hinge=2.0, ddpg=dict(batch_size=8, warmup=8))
+    train(scenario, out=tmp_path / "ft", options=TrainOptions(**train_opts), progress=False,
+          log=lambda *a: None)
+    start, tuned = load_checkpoint(cloned), load_checkpoint(tmp_path / "ft" / "policy.safetensors")
+    assert tuned.meta["ddpg"]["anchor"] == "policy" and tuned.hour is not None
+    assert not torch.equal(start.actor.net[0].weight, tuned.actor.net[0].weight)  # it learned
+    np.testing.assert_array_equal(start.hour.mean.numpy(), tuned.hour.mean.numpy())
+    summary = train(scenario, out=tmp_path / "ft", resume=True, progress=False,
+                    options=TrainOptions(**{**train_opts, "episodes": 2}), log=lambda *a: None)
+    assert summary["episodes"] == 2

@@ -39,7 +39,8 @@ per :meth:`TwinEnv.step`:
   the hour it acts for, as every controller in ``twin.run`` does.
 - **Reward**: the metrics component's, Eq. (reward_func) with the -10
   penalties. ``info`` holds the hour's metrics (``j_vol``, ``j_rer``,
-  ``n_violated``, ...).
+  ``n_violated``, ...), the largest branch loading (``branch_loading_max_percent``)
+  and the largest load-bus deviation from 1 p.u. (``vm_dev_max_pu``).
 - **Episodes**: ``episode_hours`` (128) hours from a start hour drawn by
   ``reset(seed=...)`` with room for the weekly history: the twin runs the
   505 hours before it under ``nominal`` to fill the history, in the same
@@ -219,7 +220,10 @@ class _Cohort:
             p_load_mw=out["load"]["p_load_mw"], q_load_mvar=out["load"]["q_load_mvar"],
             branch_p_mw=grid["branch_p_mw"], branch_q_mvar=grid["branch_q_mvar"])
         self.filled += 1
-        self.last = {**out["metrics"], "converged": grid["converged"]}
+        load_bus = self.twin.components["metrics"].load_bus
+        self.last = {**out["metrics"], "converged": grid["converged"],
+                     "branch_loading_max_percent": np.max(grid["branch_loading_percent"], axis=1),
+                     "vm_dev_max_pu": np.max(np.abs(grid["vm_pu"][:, load_bus] - 1.0), axis=1)}
 
     def observation(self, row: int) -> dict[str, np.ndarray]:
         now = self.filled - 1

@@ -92,12 +92,16 @@ class TrainOptions:
     vol_shaping: float = 0.0
     """Reward units per percent of the hour's alpha_vol (100 J_vol / N_L) taken off the reward
     the agent learns from (:func:`learning_reward`); 0: Eq. reward_func alone."""
+    hinge: float = 0.0
+    """With a weight > 0 the agent learns, in place of the -10 steps of the load-voltage and
+    branch-rating penalties, dense hinges that start inside the limits (:func:`hinge_reward`);
+    0: Eq. reward_func's steps."""
     init: str = ""
     """A policy file to start from (the cloning stage's): its encoder, actor, normalisation,
     current-hour features and action mode; "" starts from scratch."""
 
 
-RUN_DEFAULTS = {"vol_shaping": 0.0, "init": ""}
+RUN_DEFAULTS = {"vol_shaping": 0.0, "init": "", "hinge": 0.0}
 """Run settings added after training states were first saved: a state without one ran with this."""
 
 
@@ -120,6 +124,32 @@ def learning_reward(reward, j_vol, n_load: int, vol_shaping: float):
         return reward
     alpha = 100.0 * np.nan_to_num(np.asarray(j_vol, dtype=float), nan=0.0) / n_load
     return reward - vol_shaping * alpha
+
+
+HINGE_LOADING = 0.97
+"""The branch-loading hinge starts at this share of the rating."""
+HINGE_VM_PU = 0.045
+"""The voltage hinge starts at this deviation from 1 p.u. (the band is +-0.05)."""
+
+
+def hinge_reward(reward: float, info: Mapping[str, float], weight: float) -> float:
+    """The reward with the step penalties of the load-voltage and branch-rating classes replaced
+    by dense hinges, for learning only: ``weight`` x (max(0, L_max / 100 - 0.97) / 0.03 +
+    max(0, dV_max - 0.045) / 0.005), L_max the largest branch loading in percent and dV_max
+    the largest load-bus deviation from 1 p.u. of the hour.
+
+    Why: a -10 step says only that a limit was crossed, the same for 0.1 % over as for 20 %,
+    and nothing before it is crossed; a hinge that starts inside the limit gives the critic a
+    slope towards the margin. Every logged reward and SCORE stay Eq. reward_func.
+    """
+    if not weight or not np.isfinite(info.get("branch_loading_max_percent", np.nan)):
+        return reward
+    n = float(info.get("n_violated", 0.0))
+    per_class = float(info.get("penalty", 0.0)) / n if n else 0.0      # -10 each (Eq. reward_func)
+    steps = per_class * (float(info.get("load_voltage", 0.0)) + float(info.get("branch_rating", 0.0)))
+    over_l = max(0.0, info["branch_loading_max_percent"] / 100.0 - HINGE_LOADING) / (1 - HINGE_LOADING)
+    over_v = max(0.0, info["vm_dev_max_pu"] - HINGE_VM_PU) / (0.05 - HINGE_VM_PU)
+    return reward - steps - weight * (over_l + over_v)
 
 
 def episode_seed(seed: int, episode: int) -> int:
@@ -213,7 +243,7 @@ def _run_config(scenario: Scenario, opts: TrainOptions, enc_cfg, ddpg_cfg) -> di
         "scenario": _trained_on(scenario.replace(source="").to_dict()), "seed": opts.seed,
         "episode_hours": opts.episode_hours, "updates_per_step": opts.updates_per_step,
         "eval_every": opts.eval_every, "eval_episodes": opts.eval_episodes,
-        "vol_shaping": opts.vol_shaping, "init": opts.init,
+        "vol_shaping": opts.vol_shaping, "init": opts.init, "hinge": opts.hinge,
         "encoder": enc_cfg.to_dict(), "ddpg": ddpg_cfg.to_dict()}))
 
 
@@ -409,8 +439,9 @@ def _episode(env, agent, e: int, opts: TrainOptions, obs, progress: bool,
         while True:
             a = agent.act(obs, explore=True, record=True)
             obs, r, terminated, truncated, info = env.step(a)
-            agent.record(a, learning_reward(r, info["j_vol"], n_load, opts.vol_shaping),
-                         terminated, obs)
+            learn = hinge_reward(learning_reward(r, info["j_vol"], n_load, opts.vol_shaping),
+                                 info, opts.hinge)
+            agent.record(a, learn, terminated, obs)
             total += r
             j_vol.append(info["j_vol"])
             steps += 1
@@ -579,6 +610,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--vol-shaping", type=float, default=0.0, metavar="W",
                         help="learn from the reward less W per percent of the hour's alpha_vol "
                              "(default 0: Eq. reward_func alone; see learning_reward)")
+    parser.add_argument("--hinge", type=float, default=0.0, metavar="W",
+                        help="learn from dense hinges on branch loading and voltage-band excess "
+                             "in place of their -10 steps (default 0: the steps; see hinge_reward)")
     parser.add_argument("--batch-size", type=int, default=None, help="DDPG batch (default 256)")
     parser.add_argument("--encoder-batch", type=int, default=None, metavar="M",
                         help="rows of a batch encoded afresh, the rest from the embedding cache "
@@ -639,6 +673,7 @@ def main(argv: list[str] | None = None) -> int:
                             checkpoint_every=args.checkpoint_every,
                             eval_every=args.eval_every, eval_episodes=args.eval_episodes,
                             vol_shaping=args.vol_shaping, init=args.init or "",
+                            hinge=args.hinge,
                             encoder=_key_values(args.encoder), ddpg=ddpg)
         scenario = load_scenario(args.scenario)
         command = " ".join(["python -m twin.train", *(argv if argv is not None else sys.argv[1:])])
