@@ -21,6 +21,11 @@ What it measures, in one process (``time.perf_counter``, medians), on the
 - **vector environment**: hours per second of ``TwinVectorEnv`` with 1 and
   ``--num-envs`` sub-environments (random p, voltages near 1.0; the reset is
   not timed), the speed-up of data collection through the twin's batched run;
+- **cloning stage** (``--clone TEACHER``, default ``qsens``): the wall time of
+  :func:`twin.clone.collect` per decision hour (``--clone-rows`` weather years of
+  ``--clone-hours`` hours after the 505-hour history, batched) and of one epoch
+  of :func:`twin.clone.fit` per 1000 decision hours (batch 128); a full stage of
+  R years x H hours x E epochs costs about collect x R x H + fit x E x R x H / 1000;
 - **main job** (``--main-job``): ``python -m twin.run scenarios/year_118.yaml``
   in a subprocess, wall time, target 60 s.
 
@@ -170,6 +175,37 @@ def vector_rate(system: str, num_envs: int, hours: int) -> float:
     return num_envs * hours / (time.perf_counter() - t0)
 
 
+def clone_stage(system: str, teacher: str, rows: int, hours: int) -> dict:
+    """Seconds per decision hour of collecting and per 1000 decision hours of one fit epoch."""
+    import torch
+
+    from controllers.ddpg.agent import DDPGAgent, DDPGConfig, Normaliser
+    from controllers.ddpg.astgcn import EncoderConfig
+    from controllers.ddpg.buffer import feature_mask
+    from controllers.ddpg.hourstate import HourNormaliser
+    from twin.build import build
+    from twin.clone import collect, fit
+    from twin.scenario import load_scenario
+
+    torch.set_num_threads(1)
+    sc = load_scenario(ROOT / "scenarios" / f"year_{system}.yaml")
+    t0 = time.perf_counter()
+    data = collect(sc, teacher=teacher, rows=rows, hours=hours, seed=0)
+    collect_s = time.perf_counter() - t0
+    net = build(sc, seeds=[0], controller="nominal").net
+    seen = data.history[:, data.lookback:]
+    norm = Normaliser.from_history(seen.reshape(-1, *seen.shape[2:]), feature_mask(net))
+    hour = HourNormaliser.from_data(data.hour.reshape(-1, *data.hour.shape[2:]))
+    enc = EncoderConfig(n_nodes=net.n_bus, n_features=data.history.shape[-1])
+    agent = DDPGAgent(net, enc, norm, config=DDPGConfig(), seed=0, hour=hour)
+    t0 = time.perf_counter()
+    fit(agent.policy, data, epochs=1, batch_size=128, val_rows=0, log=lambda *a: None)
+    fit_s = time.perf_counter() - t0
+    n = rows * hours
+    return {"collect_per_h": collect_s / n, "history_h": data.lookback + 1,
+            "fit_per_1000": 1000 * fit_s / n, "teacher_reward": float(data.reward.mean())}
+
+
 def main_job() -> float:
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
@@ -186,6 +222,10 @@ def main(argv=None) -> int:
     ap.add_argument("--systems", default="33,69,118")
     ap.add_argument("--hours", type=int, default=48, help="timed hours of inference")
     ap.add_argument("--num-envs", type=int, default=8, help="sub-environments of the vector env")
+    ap.add_argument("--clone", default="qsens", metavar="TEACHER",
+                    help="teacher of the cloning stage's timing (default qsens; '' skips it)")
+    ap.add_argument("--clone-rows", type=int, default=4)
+    ap.add_argument("--clone-hours", type=int, default=200)
     ap.add_argument("--main-job", action="store_true",
                     help="also time python -m twin.run scenarios/year_118.yaml")
     args = ap.parse_args(argv)
@@ -219,6 +259,13 @@ def main(argv=None) -> int:
         many = vector_rate(s, args.num_envs, 24)
         print(f"{s:>7} 1 env {one:>7.1f} h/s   {args.num_envs} envs {many:>7.1f} h/s   "
               f"{many / one:.1f}x", flush=True)
+    if args.clone:
+        print(f"\ncloning stage, teacher {args.clone}, {args.clone_rows} years x "
+              f"{args.clone_hours} h (+ the 505 h of history each)")
+        print(f"{'system':>7} {'collect, s per decision hour':>29} {'fit epoch, s per 1000 h':>24}")
+        for s in systems:
+            r = clone_stage(s, args.clone, args.clone_rows, args.clone_hours)
+            print(f"{s:>7} {r['collect_per_h']:>29.4f} {r['fit_per_1000']:>24.1f}", flush=True)
     if args.main_job:
         wall = main_job()
         print(f"\nmain job, python -m twin.run scenarios/year_118.yaml: {wall:.1f} s "
