@@ -130,6 +130,7 @@ BUILTIN = {
     "nominal": "controllers.nominal:NominalController",
     "ip": "controllers.ip:InteriorPointController",
     "lqp": "controllers.lqp:LinDistFlowController",
+    "qsens": "controllers.qsens:ReactiveSensitivityController",
     "hho": "controllers.swarm:HarrisHawksController",
     "gwo": "controllers.swarm:GreyWolfController",
     "ddpg": "controllers.ddpg.agent:DDPGController",

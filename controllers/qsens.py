@@ -1,0 +1,136 @@
+"""The ``qsens`` controller: reactive power by LinDistFlow sensitivities, held with margins.
+
+Each hour, for all B scenarios at once:
+
+1. Active power and thermal commitment are the ``nominal`` controller's
+   (:class:`controllers.nominal.NominalController`): renewables at their
+   available power, thermal units on the residual load.
+2. q: one AC power flow with every unit at q = 0 gives the operating point;
+   a few projected Newton iterations on the feeder's LinDistFlow sensitivities
+   (:mod:`twin.sensitivity`) then choose every unit's q inside its capability
+   window shrunk by ``q_margin`` to bring the load-bus voltages toward 1.0 p.u.
+   (Eq. voltage_flcutuation_editor_comment2), with the voltage band tightened by
+   ``vm_margin_pu`` and the branch ratings by ``rating_margin`` as penalties.
+   A renewable unit is curtailed only where a branch stays overloaded
+   whatever the q.
+3. One power flow of the result checks it (and gives the v setpoints that make
+   every unit put out its q, :func:`twin.reactive.v_setpoints`); a scenario still
+   outside the limits by half the margins gets one more pass, re-linearised there.
+
+Why margins: this is the teacher the learning controller is cloned from, and a
+teacher whose solutions sit on the limits (``lqp``) was measured to clone badly:
+an imitation's small errors then cross them. Deterministic (no random draws); a
+scenario's action does not depend on the others in the batch, bit for bit.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from controllers.nominal import NominalController
+from twin.control import Action, Controller, Observation
+from twin.sensitivity import Limits, optimise, sensitivities
+
+__all__ = ["ReactiveSensitivityController"]
+
+
+class ReactiveSensitivityController(Controller):
+    """Nominal p and commitment; q toward 1.0 p.u. by voltage sensitivities, inside limits with margins.
+
+    Parameters
+    ----------
+    vm_margin_pu : float
+        Tightening of the load-bus voltage band (default 0.005 p.u.).
+    rating_margin : float
+        Tightening of every branch rating, a share of it (default 0.03).
+    q_margin : float
+        Tightening of each unit's reactive window at each end, a share of its width
+        (default 0.05).
+    vm_weight : float
+        Weight of ``sum (V - 1)^2 / N_L`` against the distance of each unit's q from 0
+        in units of its window (weight ``q_weight``); default 1.0.
+    q_weight : float
+        Default 1e-4: q is nearly free, a tie-breaker toward using less of it.
+    rho : float
+        Weight of the squared excess over the tightened limits, in units of the margins
+        (default 100).
+    curtail_weight : float
+        Cost of curtailing a renewable unit by its whole p_max (default 1.0): far below
+        ``rho``, so a unit is curtailed where a branch needs it, and only there.
+    iterations : int
+        Projected Newton iterations per pass (default 8).
+    passes : int
+        Passes at most (default 2); the second only for scenarios whose checked power flow
+        is outside the limits by half the margins.
+    reserve_margin : float
+        Thermal commitment reserve, as ``nominal`` (default 0.1).
+    """
+
+    alias = "qsens"
+
+    def __init__(self, net, *, vm_margin_pu: float = 0.005, rating_margin: float = 0.03,
+                 q_margin: float = 0.05, vm_weight: float = 1.0, q_weight: float = 1e-4,
+                 rho: float = 100.0, curtail_weight: float = 1.0, iterations: int = 8,
+                 passes: int = 2, reserve_margin: float = 0.1) -> None:
+        super().__init__(net)
+
+        def need(ok: bool, name: str, what: str, value) -> None:
+            if not ok:
+                raise ValueError(f"qsens: {name} must be {what}, got {value!r}")
+
+        def number(x) -> bool:
+            return (isinstance(x, (int, float, np.integer, np.floating))
+                    and not isinstance(x, (bool, np.bool_)) and math.isfinite(x))
+
+        def whole(x) -> bool:
+            return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
+
+        need(number(vm_margin_pu) and 0 <= vm_margin_pu < 0.05, "vm_margin_pu",
+             "a number in [0, 0.05)", vm_margin_pu)
+        need(number(rating_margin) and 0 <= rating_margin < 0.5, "rating_margin",
+             "a number in [0, 0.5)", rating_margin)
+        need(number(q_margin) and 0 <= q_margin < 0.5, "q_margin", "a number in [0, 0.5)",
+             q_margin)
+        need(number(vm_weight) and vm_weight >= 0, "vm_weight", "a number >= 0", vm_weight)
+        need(number(q_weight) and q_weight > 0, "q_weight", "a number > 0", q_weight)
+        need(number(rho) and rho > 0, "rho", "a number > 0", rho)
+        need(number(curtail_weight) and curtail_weight >= 0, "curtail_weight",
+             "a number >= 0", curtail_weight)
+        need(whole(iterations) and 1 <= iterations <= 100, "iterations",
+             "an integer in 1..100", iterations)
+        need(whole(passes) and 1 <= passes <= 5, "passes", "an integer in 1..5", passes)
+        need(number(reserve_margin) and reserve_margin >= 0, "reserve_margin",
+             "a number >= 0", reserve_margin)
+        if not net.topology.is_radial:
+            raise ValueError(f"qsens: LinDistFlow sensitivities need a radial feeder; "
+                             f"{net.name} has {len(net.topology.loops)} loop(s) of in-service "
+                             "branches (open a branch of each loop, or use another controller)")
+        self.limits = Limits(vm_margin_pu=float(vm_margin_pu), rating_margin=float(rating_margin),
+                             q_margin=float(q_margin))
+        self.vm_weight, self.q_weight = float(vm_weight), float(q_weight)
+        self.rho, self.curtail_weight = float(rho), float(curtail_weight)
+        self.iterations, self.passes = int(iterations), int(passes)
+        self._nominal = NominalController(net, reserve_margin=float(reserve_margin))
+        sensitivities(net)                     # built once, here rather than in the first hour
+        self.last_q_mvar: np.ndarray | None = None
+        """(B, n_gen) the reactive output chosen in the last hour (what a clone learns)."""
+
+    def bind(self, model) -> None:
+        super().bind(model)
+        self._nominal.bind(model)
+
+    def act(self, obs: Observation) -> Action:
+        nominal = self._nominal.act(obs)
+        zero = np.zeros_like(nominal.p_mw)
+        out = optimise(self.model, obs, nominal.p_mw, zero, nominal.commit, self.limits,
+                       w_vm=self.vm_weight, w_anchor=self.q_weight, q_ref_mvar=zero,
+                       curtail=True, w_curtail=self.curtail_weight, rho=self.rho,
+                       iterations=self.iterations, passes=self.passes, only_outside=False)
+        self.last_q_mvar = out.q_mvar
+        bad = np.flatnonzero(~np.asarray(out.setpoints.converged, bool))
+        if bad.size:
+            self.messages.append(f"scenarios {bad.tolist()}: the power flow of the chosen q "
+                                 f"did not converge at hour {obs.t_h:g}; v = 1.0 p.u. there")
+        return Action(p_mw=out.p_mw, vm_pu=out.vm_pu, commit=nominal.commit)
