@@ -69,7 +69,7 @@ def measure(system: str, controller: str, hours: int, start: int) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--systems", default="33,69,118")
-    ap.add_argument("--controllers", default="nominal,lqp,ip,hho,gwo")
+    ap.add_argument("--controllers", default="nominal,qsens,lqp,ip,hho,gwo")
     ap.add_argument("--hours", type=int, default=24, help="timed hours per run")
     ap.add_argument("--start", type=int, default=4000, help="hour of the year of the first")
     args = ap.parse_args(argv)

@@ -37,7 +37,7 @@ __all__ = ["ReactiveSensitivityController"]
 
 
 class ReactiveSensitivityController(Controller):
-    """Nominal p and commitment; q toward 1.0 p.u. by voltage sensitivities, inside limits with margins.
+    """Nominal p and commitment; q toward 1.0 p.u. by voltage sensitivities, with margins.
 
     Parameters
     ----------
@@ -57,10 +57,12 @@ class ReactiveSensitivityController(Controller):
         Weight of the squared excess over the tightened limits, in units of the margins
         (default 100).
     curtail_weight : float
-        Cost of curtailing a renewable unit by its whole p_max (default 1.0): far below
+        Cost of curtailing a renewable unit by its whole available power (default 1.0; the
+        reward loses e per unit of that ratio, Eq. reward_func), plus its square: far below
         ``rho``, so a unit is curtailed where a branch needs it, and only there.
     iterations : int
-        Projected Newton iterations per pass (default 8).
+        Projected Newton iterations per pass (default 16; on 118 buses, 20 episodes, 8 gave
+        0.1 % violated hours and a SCORE 0.03 % lower, 30 one 0.01 % higher).
     passes : int
         Passes at most (default 2); the second only for scenarios whose checked power flow
         is outside the limits by half the margins.
@@ -72,7 +74,7 @@ class ReactiveSensitivityController(Controller):
 
     def __init__(self, net, *, vm_margin_pu: float = 0.005, rating_margin: float = 0.03,
                  q_margin: float = 0.05, vm_weight: float = 1.0, q_weight: float = 1e-4,
-                 rho: float = 100.0, curtail_weight: float = 1.0, iterations: int = 8,
+                 rho: float = 100.0, curtail_weight: float = 1.0, iterations: int = 16,
                  passes: int = 2, reserve_margin: float = 0.1) -> None:
         super().__init__(net)
 

@@ -226,7 +226,7 @@ def observation_rows(obs: Observation, rows: np.ndarray) -> Observation:
 class Problem:
     """One pass's programme over z = [q / q_scale (n_gen), p_ren / p_scale (n_ren)], per row.
 
-    minimise  sum w_a (z - z_ref)^2 + w_c sum (z_ref_p - z_p) + w_v / N_L sum (V - 1)^2
+    minimise  sum w_a (z - z_ref)^2 + sum w_c (z_ref - z) + w_v / N_L sum (V - 1)^2
               + rho sum (band excess / vm_margin)^2 + rho sum (rating excess / (margin rate))^2
     over the box [lo, hi]; V and the flows linear in z from the linearisation point ``z_lin``.
     """
@@ -236,8 +236,9 @@ class Problem:
     lo: np.ndarray
     hi: np.ndarray
     w_anchor: np.ndarray
-    """(nz,) weight of the distance to z_ref."""
-    w_curtail: float
+    """(B, nz) weight of the squared distance to z_ref."""
+    w_curtail: np.ndarray
+    """(B, nz) cost per unit of z below z_ref (0 for the q block)."""
     w_vm: float
     rho: float
 
@@ -248,7 +249,12 @@ _MAX_STEP = 0.25
 
 def _solve(sens: Sensitivities, st: State, prob: Problem, limits: Limits, maps, *,
            iterations: int, z0: np.ndarray) -> np.ndarray:
-    """Projected Newton (Bertsekas) on the programme; rows are independent, bit for bit."""
+    """Projected Newton (Bertsekas) on the programme, Levenberg-Marquardt damped.
+
+    Rows are independent, bit for bit: each row's products are its own (:func:`rowmat`,
+    stacked matrix products over a fixed inner size), and a row that has converged is left
+    out of the later iterations.
+    """
     mv, mf, is_p = maps                   # (nz, N_L), (nz, K), (nz,) bool
     n_l = sens.vm_lo_pu.size
     vlo = sens.vm_lo_pu + limits.vm_margin_pu
@@ -258,84 +264,98 @@ def _solve(sens: Sensitivities, st: State, prob: Problem, limits: Limits, maps, 
     m_v = max(limits.vm_margin_pu, 1e-3)
     k_v, k_b = prob.rho / m_v ** 2, prob.rho / s_unit ** 2
     wa, wc, wv = prob.w_anchor, prob.w_curtail, prob.w_vm / max(n_l, 1)
+    diag = (slice(None), np.arange(z0.shape[1]), np.arange(z0.shape[1]))
     is_p_f = is_p.astype(float)
     is_q_f = 1.0 - is_p_f
+    mf_p, mf_q = np.ascontiguousarray((mf * is_p_f[:, None]).T), np.ascontiguousarray(
+        (mf * is_q_f[:, None]).T)                                   # (K, nz) each
+    mv_t = np.ascontiguousarray(mv.T)
+    # the Hessian's part that no limit changes: the voltage objective (the anchor's is
+    # each row's diagonal)
+    h_fixed = 2.0 * wv * (mv @ mv_t)
 
-    def model(z):
-        dz = z - prob.z_lin
-        v = st.vm_pu + rowmat(dz, mv)
-        flow = rowmat(dz * is_p_f, mf), rowmat(dz * is_q_f, mf)
-        p = st.p_mw + st.sign * flow[0]
-        q = st.q_mvar + st.sign * flow[1]
+    def model(z, r):
+        dz = z - prob.z_lin[r]
+        v = st.vm_pu[r] + rowmat(dz, mv)
+        sign = st.sign[r]
+        p = st.p_mw[r] + sign * rowmat(dz * is_p_f, mf)
+        q = st.q_mvar[r] + sign * rowmat(dz * is_q_f, mf)
         s = np.hypot(p, q)
         over_v = np.maximum(v - vhi, 0.0) - np.maximum(vlo - v, 0.0)
         over_b = np.maximum(s - s_cap, 0.0)
-        f = (row_sum(wa * (z - prob.z_ref) ** 2) + wc * row_sum((prob.z_ref - z) * is_p_f)
+        f = (row_sum(wa[r] * (z - prob.z_ref[r]) ** 2) + row_sum(wc[r] * (prob.z_ref[r] - z))
              + wv * row_sum((v - 1.0) ** 2) + k_v * row_sum(over_v ** 2)
              + row_sum(k_b * over_b ** 2))
-        return f, v, p, q, s, over_v, over_b
+        return [f, v, p, q, s, over_v, over_b]
 
+    n_b, nz = z0.shape
     z = np.clip(z0, prob.lo, prob.hi)
-    cur = model(z)
-    nz = z.shape[1]
+    cur = model(z, np.arange(n_b))
     eye = np.eye(nz)
-    mu = np.full(z.shape[0], np.nan)        # each row's damping, from its first Hessian
-    active = np.ones(z.shape[0], dtype=bool)
+    mu = np.full(n_b, np.nan)            # each row's damping, from its first Hessian
+    active = np.ones(n_b, dtype=bool)
+    # limits violated at a rejected trial point: curvature for them in the next model
     seen_v = np.zeros(cur[1].shape, dtype=bool)
     seen_b = np.zeros(cur[4].shape, dtype=bool)
     for _ in range(iterations):
-        f, v, p, q, s, over_v, over_b = cur
-        # gradient and Gauss-Newton Hessian (the hinges' curvature where they are active)
+        r = np.flatnonzero(active)
+        if not r.size:
+            break
+        f, v, p, q, s, over_v, over_b = (a[r] for a in cur)
+        zr, sign = z[r], st.sign[r]
+        # gradient
         r_v = 2.0 * wv * (v - 1.0) + 2.0 * k_v * over_v
         ds = np.where(over_b > 0, 2.0 * k_b * over_b / np.maximum(s, 1e-12), 0.0)
-        g = (2.0 * wa * (z - prob.z_ref) - wc * is_p_f + rowmat(r_v, mv.T)
-             + rowmat(ds * p * st.sign, mf.T) * is_p_f + rowmat(ds * q * st.sign, mf.T) * is_q_f)
-        # curvature of every limit that is active here or was at a rejected trial point: a
-        # Newton model that does not see an inactive limit walks straight through it
-        near_v = seen_v | (over_v != 0)
-        near_b = seen_b | (over_b > 0)
-        h_v = 2.0 * wv + 2.0 * k_v * near_v                             # (B, N_L)
-        hess = np.matmul(mv[None] * h_v[:, None, :], mv.T) + 2.0 * np.diag(wa)[None]
-        if near_b.any():
-            # J[b, k, :] = d|S_k|/dz: the flow's direction times the sensitivity
-            cs = np.where(near_b, st.sign * p / np.maximum(s, 1e-12), 0.0)
-            sn = np.where(near_b, st.sign * q / np.maximum(s, 1e-12), 0.0)
-            jac = (cs[:, :, None] * (mf.T * is_p_f)[None] + sn[:, :, None] * (mf.T * is_q_f)[None])
-            hess = hess + np.matmul(jac.transpose(0, 2, 1) * (2.0 * k_b * near_b)[:, None, :],
-                                    jac)
-            # and |S|'s own curvature across the flow's direction, where the hinge is active
+        g = (2.0 * wa[r] * (zr - prob.z_ref[r]) - wc[r] + rowmat(r_v, mv_t)
+             + rowmat(ds * p * sign, mf_p) + rowmat(ds * q * sign, mf_q))
+        # Gauss-Newton Hessian with the curvature of every limit active here or at the last
+        # rejected trial: a Newton model that does not see an inactive limit walks through it
+        hess = np.broadcast_to(h_fixed, (r.size, nz, nz)).copy()
+        hess[diag] += 2.0 * wa[r]
+        near_v = seen_v[r] | (over_v != 0)
+        near_b = seen_b[r] | (over_b > 0)
+        rv = np.flatnonzero(near_v.any(axis=1))
+        if rv.size:
+            hess[rv] += np.matmul(mv[None] * (2.0 * k_v * near_v[rv])[:, None, :], mv_t)
+        rb = np.flatnonzero(near_b.any(axis=1))
+        if rb.size:
+            nb, sb = near_b[rb], sign[rb]
+            cs = np.where(nb, sb * p[rb] / np.maximum(s[rb], 1e-12), 0.0)[:, :, None]
+            sn = np.where(nb, sb * q[rb] / np.maximum(s[rb], 1e-12), 0.0)[:, :, None]
+            jac = cs * mf_p + sn * mf_q                               # d|S_k|/dz (b, K, nz)
+            # and |S|'s own curvature across the flow's direction where the hinge is active
             # (k_b is large: without it a step that turns the flow overshoots)
-            perp = (-sn[:, :, None] * (mf.T * is_p_f)[None]
-                    + cs[:, :, None] * (mf.T * is_q_f)[None])
-            w_perp = 2.0 * k_b * over_b / np.maximum(s, 1e-12)
-            hess = hess + np.matmul(perp.transpose(0, 2, 1) * w_perp[:, None, :], perp)
-        diag = np.diagonal(hess, axis1=1, axis2=2)
-        scale = row_sum(diag) / nz
-        mu = np.where(np.isnan(mu), 1e-6 * scale, mu)
+            perp = cs * mf_q - sn * mf_p
+            w_j = 2.0 * k_b * nb
+            w_p = 2.0 * k_b * over_b[rb] / np.maximum(s[rb], 1e-12)
+            hess[rb] += (np.matmul((jac * w_j[:, :, None]).transpose(0, 2, 1), jac)
+                         + np.matmul((perp * w_p[:, :, None]).transpose(0, 2, 1), perp))
+        scale = row_sum(np.diagonal(hess, axis1=1, axis2=2)) / nz
+        mu_r = np.where(np.isnan(mu[r]), 1e-6 * scale, mu[r])
         # the free variables (Bertsekas): not at a bound the gradient pushes against
-        free = ~(((z <= prob.lo) & (g > 0)) | ((z >= prob.hi) & (g < 0)))
+        lo, hi = prob.lo[r], prob.hi[r]
+        free = ~(((zr <= lo) & (g > 0)) | ((zr >= hi) & (g < 0)))
         ff = free.astype(float)
         # Levenberg-Marquardt damping: the reduced Hessian is near-singular where units
         # act alike, and an undamped step goes far out of the box, where its projection
         # no longer descends
-        damped = hess + (mu[:, None, None] + 1e-12 * scale[:, None, None]) * eye[None]
-        h_free = damped * ff[:, :, None] * ff[:, None, :] + eye[None] * (1.0 - ff)[:, :, None]
-        d = -np.linalg.solve(h_free, (g * ff)[:, :, None])[:, :, 0]
-        # a trust region in z: no unit moves by more than MAX_STEP of its range in one step
-        d = d * np.minimum(1.0, _MAX_STEP / np.maximum(np.max(np.abs(d), axis=1), 1e-300))[:, None]
-        z_t = np.clip(z + d, prob.lo, prob.hi)
-        trial = model(z_t)
-        ok = active & (trial[0] < f - 1e-12 * (1.0 + np.abs(f)))
-        seen_v = ~ok[:, None] & (trial[5] != 0)
-        seen_b = ~ok[:, None] & (trial[6] > 0)
-        small = np.max(np.abs(z_t - z), axis=1) <= 1e-9
-        z = np.where(ok[:, None], z_t, z)
-        cur = tuple(np.where(ok.reshape((-1,) + (1,) * (a.ndim - 1)), a_t, a)
-                    for a, a_t in zip(cur, trial))
-        mu = np.where(ok, mu / 10.0, mu * 10.0)
-        active &= ~small
-        if not active.any():
-            break
+        hess += (mu_r + 1e-12 * scale)[:, None, None] * eye
+        hess *= ff[:, :, None] * ff[:, None, :]
+        hess += eye * (1.0 - ff)[:, :, None]
+        d = -np.linalg.solve(hess, (g * ff)[:, :, None])[:, :, 0]
+        # a trust region in z: no variable moves by more than _MAX_STEP in one step
+        d *= np.minimum(1.0, _MAX_STEP / np.maximum(np.max(np.abs(d), axis=1), 1e-300))[:, None]
+        z_t = np.clip(zr + d, lo, hi)
+        trial = model(z_t, r)
+        ok = trial[0] < f - 1e-12 * (1.0 + np.abs(f))
+        seen_v[r] = ~ok[:, None] & (trial[5] != 0)
+        seen_b[r] = ~ok[:, None] & (trial[6] > 0)
+        acc = r[ok]
+        z[acc] = z_t[ok]
+        for a, a_t in zip(cur, trial):
+            a[acc] = a_t[ok]
+        mu[r] = np.where(ok, mu_r / 10.0, mu_r * 10.0)
+        active[r] = np.max(np.abs(z_t - zr), axis=1) > 1e-9
     return z
 
 
@@ -411,9 +431,17 @@ def optimise(model: "HourModel", obs: Observation, p_mw: np.ndarray, q_mvar: np.
     p_lo = (np.minimum(obs.p_lo_mw[:, ren], p_out[:, ren]) if curtail else p_out[:, ren]) / p_scale
     p_hi = p_out[:, ren] / p_scale
     z_ref_q = (q_in if q_ref_mvar is None else np.asarray(q_ref_mvar, float)) / q_scale
-    # curtailment also costs its square: without curvature in p the Newton model sees it as
-    # free, jumps to a deep curtailment and unwinds it one damped step at a time
-    w_a = np.concatenate([np.full(net.n_gen, w_anchor), np.full(ren.size, max(w_anchor, 1.0))])
+    # curtailment costs w_curtail per unit of the accommodation ratio p / p_avail that it
+    # takes (the reward's r_RER is a sum over units of exp(ratio): a MW off a unit with little
+    # available costs more), and also its square: without curvature in p the Newton model
+    # sees it as free, jumps to a deep curtailment and unwinds it one damped step at a time
+    avail = np.asarray(obs.p_avail_mw, float)[:, ren]
+    per_ratio = np.minimum(p_scale / np.maximum(avail, 1e-9), 1e3)     # ratio per unit of z
+    n_b = p_out.shape[0]
+    w_a = np.concatenate([np.full((n_b, net.n_gen), w_anchor),
+                          max(w_anchor, 1.0) * per_ratio ** 2], axis=1)
+    w_c = np.concatenate([np.zeros((n_b, net.n_gen)), w_curtail * per_ratio], axis=1)
+    p_lo = np.where(avail > 1e-6, p_lo, p_hi)           # next to nothing available: not a choice
     for _ in range(passes):
         if not todo.size:
             break
@@ -424,7 +452,7 @@ def optimise(model: "HourModel", obs: Observation, p_mw: np.ndarray, q_mvar: np.
             z_ref=np.concatenate([z_ref_q[todo], p_hi[todo]], axis=1),
             lo=np.concatenate([q_lo[todo], p_lo[todo]], axis=1),
             hi=np.concatenate([q_hi[todo], p_hi[todo]], axis=1),
-            w_anchor=w_a, w_curtail=w_curtail, w_vm=w_vm, rho=rho)
+            w_anchor=w_a[todo], w_curtail=w_c[todo], w_vm=w_vm, rho=rho)
         st_t = State(vm_pu=st.vm_pu[todo], p_mw=st.p_mw[todo], q_mvar=st.q_mvar[todo],
                      sign=st.sign[todo], converged=st.converged[todo])
         z = _solve(sens, st_t, prob, limits, maps, iterations=iterations, z0=z_lin)
@@ -489,11 +517,12 @@ def correct(model: "HourModel", obs: Observation, p_mw: np.ndarray, q_mvar: np.n
        flows are inside the limits by ``accept x`` the margins is done: its action is the
        proposal's, and its v setpoints come from that power flow.
     2. Each other row: up to ``iterations`` projected Newton iterations on the LinDistFlow
-       sensitivities around that operating point, minimising the distance to the
-       proposal (in units of each unit's q width) plus ``w_curtail`` per unit of
-       renewable curtailment (a share of p_max) plus ``rho`` x the squared excess over the
-       tightened limits (in units of the margins): q moves first, and a renewable is
-       curtailed only where a branch stays overloaded without it (``curtail=False``: never).
+       sensitivities around that operating point, minimising the squared distance to
+       the proposal (in units of each unit's q width), ``w_curtail`` per unit of
+       renewable curtailment (a share of the unit's available power) and its square, and
+       ``rho`` x the squared excess over the tightened limits (in units of the margins):
+       q moves first, and a renewable is curtailed only where a branch stays overloaded
+       without it (``curtail=False``: never).
     3. One AC power flow of the result (the check); rows still outside by ``accept x``
        the margins get another pass, re-linearised at that power flow (``passes`` in all).
 
