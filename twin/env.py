@@ -113,10 +113,16 @@ class ExternalController(Controller):
 
     alias = "external"
 
-    def __init__(self, net, *, reserve_margin: float = 0.1, action_mode: str = "q") -> None:
+    def __init__(self, net, *, reserve_margin: float = 0.1, action_mode: str = "q",
+                 correction=None) -> None:
         super().__init__(net)
         self.nominal = NominalController(net, reserve_margin=reserve_margin)
         self.action_mode = check_action_mode(action_mode)
+        if correction is not None and self.action_mode != "q":
+            raise ValueError("the correction step works on q actions (action_mode 'q')")
+        self.correction = correction
+        """:class:`twin.sensitivity.Limits` of the correction step every q action goes
+        through (:func:`twin.sensitivity.correct`), or None: the action as it is."""
         self.pending: np.ndarray | None = None
         self.nominal_log: list[np.ndarray] = []
         """The normalised actions (B, 2 n_gen) ``nominal`` took in the hours without one pending
@@ -168,6 +174,12 @@ class ExternalController(Controller):
         p_out, _ = self.model.unit_output(obs, p, commit)
         lo, hi = q_window(self.net, p_out)
         q = lo + u_2 * (hi - lo)
+        if self.correction is not None:
+            from twin.sensitivity import correct
+
+            fixed = correct(self.model, obs, p, q, commit, limits=self.correction)
+            self.last_q_mvar = fixed.q_mvar
+            return Action(p_mw=fixed.p_mw, vm_pu=fixed.vm_pu, commit=commit)
         held = v_setpoints(self.model, obs, p, q, commit)
         self.last_q_mvar = held.q_mvar
         return Action(p_mw=p, vm_pu=held.vm_pu, commit=commit)

@@ -1053,7 +1053,8 @@ class DDPGController(Controller):
 
     def __init__(self, net, *, checkpoint: str | os.PathLike | None = None,
                  reserve_margin: float = 0.1, threads: int | str | None = "auto",
-                 trace: bool = True, action_mode: str | None = None) -> None:
+                 trace: bool = True, action_mode: str | None = None,
+                 correction: bool | None = None) -> None:
         super().__init__(net)
         if not (threads in (None, "auto") or (isinstance(threads, int) and threads >= 1)):
             raise ValueError(f"ddpg: threads must be 'auto', None or an int >= 1, got {threads!r}")
@@ -1080,7 +1081,18 @@ class DDPGController(Controller):
             raise CheckpointError(self.checkpoint, f"the policy was trained with action_mode "
                                                    f"{trained!r}, not {action_mode!r}")
         self.action_mode = trained
-        self.mapping = ExternalController(net, reserve_margin=reserve_margin, action_mode=trained)
+        if correction is None:
+            correction = trained == "q"
+        if not isinstance(correction, bool):
+            raise ValueError(f"ddpg: correction must be true or false, got {correction!r}")
+        if correction and trained != "q":
+            raise CheckpointError(self.checkpoint, "the correction step works on q actions; "
+                                                   "this policy sets v (action_mode 'v')")
+        self.correction = correction
+        from twin.sensitivity import Limits
+
+        self.mapping = ExternalController(net, reserve_margin=reserve_margin, action_mode=trained,
+                                          correction=Limits() if correction else None)
         self.flat_keep = np.flatnonzero(self.policy.keep.ravel())
         self._flat_keep_t = torch.as_tensor(self.flat_keep)
         self._normalised = _NormalisedPolicy(self.policy).eval()
