@@ -3,10 +3,16 @@
 State, Eq. state: s_t = [x_{t,1}, ..., x_{t,N}, y_t], the node states X_t of
 the hour (Eq. node_feature_vec, flattened; the constant zero padding of
 Eq. graph_feature_vec left out, K entries) and the encoder's output y_t
-(Eq. output_ASTGCN) of the recent/daily/weekly windows. Action, Eq. action:
-each unit's [p, v] in [-1, 1] (tanh), mapped onto the hour's bounds exactly as
+(Eq. output_ASTGCN) of the recent/daily/weekly windows; for a policy with an
+:class:`~controllers.ddpg.hourstate.HourNormaliser` also Z_t, the hour the
+action is for (:func:`twin.features.hour_features`), after X_t. Action: each
+unit's [p, q] (``action_mode`` "q", the default) or the paper's [p, v]
+(Eq. action, "v") in [-1, 1] (tanh), mapped onto the hour's bounds exactly as
 :class:`twin.env.ExternalController` does. Reward, Eq. reward_func, from the
-twin, times ``reward_scale``.
+twin, times ``reward_scale``. Training runs in stages (``python -m
+twin.train``): behaviour cloning of a teacher (:mod:`twin.clone`), then DDPG
+from the cloned policy (``--init``), its actor anchored to it
+(``anchor = "policy"``).
 
 Networks and parameters (Table tab:parameters and the brief): actor
 pi_theta(s) and critic Q_phi(s, a) each with three hidden layers of 400
@@ -1047,6 +1053,13 @@ class DDPGController(Controller):
     and every core for many: ``threads``, ``trace``); and maps the tanh action onto the hour's bounds with
     :class:`twin.env.ExternalController` (the environment's mapping itself).
     At the first hour there is no last observation: its own load stands in.
+
+    A policy that reads the hour gets Z_t of this observation. The action mode is
+    the policy's (``action_mode``, if given, must match it: a policy of the other mode
+    is refused naming the file). A q policy's action goes through the correction step
+    (``correction``, on by default for q: :func:`twin.sensitivity.correct`, a few
+    iterations on LinDistFlow sensitivities and one power flow that pull it back inside
+    the limits with margins, leaving an action already inside them as it is).
     """
 
     alias = "ddpg"
