@@ -17,12 +17,12 @@ import difflib
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from twin.errors import CaseError
 from twin.grid.cases import case_path, data_dir, network_from_matpower
 from twin.grid.matpower import read_matpower
 from twin.grid.network import GENERATOR_KINDS, Generators, Network
+from twin.safeyaml import YamlError, load_yaml
 
 SHIPPED_SYSTEMS = ("ieee33", "ieee69", "ieee118")
 
@@ -56,11 +56,10 @@ def load_system(system: str | Path) -> Network:
     path = system_path(system)
     src = str(path)
     try:
-        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        raise CaseError(f"malformed YAML: {getattr(exc, 'problem', exc)}", file=src,
-                        line=mark.line + 1 if mark else None) from None
+        doc = load_yaml(path)
+    except YamlError as exc:
+        raise CaseError(f"malformed YAML: {exc.problem}" if exc.syntax else exc.problem,
+                        file=src, line=exc.line) from None
     problems: list[str] = []
     if not isinstance(doc, dict):
         raise CaseError("expected a mapping of keys at the top level", file=src)
