@@ -140,7 +140,7 @@ class Recorder:
             if arr.ndim == 2:
                 data[col] = arr.reshape(-1)
                 continue
-            flat = arr.reshape(n * b, -1)
+            flat = arr.reshape(n * b, arr.shape[-1])     # -1 cannot be inferred at n = 0
             for j, unit in enumerate(self.columns[name]):
                 key = unit if name == "buses" else f"{col}_{unit}"
                 data[key] = flat[:, j]
