@@ -34,6 +34,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--units-off", action="store_true",
                     help="take every generator unit out of service (the case as published)")
     args = ap.parse_args(argv)
+    for flag, value, ok in (("--base-mva", args.base_mva, lambda v: v is None or v > 0),
+                            ("--load-scale", args.load_scale, lambda v: v >= 0)):
+        if value is not None and not (np.isfinite(value) and ok(value)):
+            need = "> 0" if flag == "--base-mva" else ">= 0"
+            print(f"error: {flag}: must be a finite number {need}, got {value:g}",
+                  file=sys.stderr)
+            return 2
     try:
         net = load_case(args.case) if args.base_mva is None else load_case(
             args.case, base_mva=args.base_mva)

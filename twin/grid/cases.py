@@ -119,6 +119,14 @@ def network_from_matpower(mpc: MatpowerCase, *, base_mva: float | None = None,
         raise CaseError(f"negative branch rating RATE_A = {rate[neg[0]]:g}", file=src,
                         table="branch", row=int(neg[0]) + 1)
     rate = np.where(rate == 0, np.inf, rate)  # MATPOWER: 0 means unlimited
+    for col, what in ((2, "BR_R"), (3, "BR_X")):
+        bad = np.flatnonzero(~(branch[:, col] >= 0))
+        if bad.size:
+            raise CaseError(f"{what} = {branch[bad[0], col]:g}: a branch's resistance and "
+                            "reactance must be finite and >= 0", file=src, table="branch",
+                            row=int(bad[0]) + 1)
+    if base_mva is not None and not (np.isfinite(base_mva) and base_mva > 0):
+        raise CaseError(f"base_mva must be a positive number of MVA, got {base_mva:g}", file=src)
     tap = np.where(branch[:, 8] == 0, 1.0, branch[:, 8])
     scale = 1.0 if base_mva is None else base_mva / mpc.base_mva
     base = mpc.base_mva if base_mva is None else float(base_mva)
@@ -126,11 +134,18 @@ def network_from_matpower(mpc: MatpowerCase, *, base_mva: float | None = None,
     # generators: the one at the slack is the grid infeed; the others become units
     names, buses, rows = [], [], []
     slack_vm = float(bus[slack, 7])
+    slack_row = None
     for r, row in enumerate(gen, start=1):
         b = bus_of(row[0], "gen", r, "generator bus")
         if row[7] <= 0:
             continue
         if b == slack:
+            if slack_row is not None:
+                raise CaseError(f"a second in-service generator at the slack bus (row "
+                                f"{slack_row} is there already): its voltage setpoint would "
+                                "override the first's; the slack bus holds one generator, the "
+                                "grid infeed", file=src, table="gen", row=r)
+            slack_row = r
             slack_vm = float(row[5])
             continue
         names.append(f"G{r}")

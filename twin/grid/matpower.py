@@ -32,6 +32,8 @@ BRANCH_COLUMNS = ("F_BUS", "T_BUS", "BR_R", "BR_X", "BR_B", "RATE_A", "RATE_B", 
                   "TAP", "SHIFT", "BR_STATUS", "ANGMIN", "ANGMAX")
 GEN_COLUMNS = ("GEN_BUS", "PG", "QG", "QMAX", "QMIN", "VG", "MBASE", "GEN_STATUS",
                "PMAX", "PMIN")
+MAX_BYTES = 4 << 20
+"""Largest case file read (4 MiB: read in about a second; the radial cases are below 100 kB)."""
 _MIN_COLUMNS = {"bus": 13, "branch": 11, "gen": 10, "gencost": 4}
 _BUS_TYPE_NAMES = {"PQ": 1, "PV": 2, "REF": 3, "NONE": 4}
 _INDEX = {name: i for cols in (BUS_COLUMNS, BRANCH_COLUMNS, GEN_COLUMNS)
@@ -61,9 +63,16 @@ def read_matpower(path: str | Path) -> MatpowerCase:
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8", errors="replace")
+        with open(path, "rb") as f:
+            data = f.read(MAX_BYTES + 1)
     except OSError as exc:
-        raise CaseError(f"cannot read case file: {exc.strerror}", file=str(path)) from None
+        raise CaseError(f"cannot read case file: {exc.strerror or exc}", file=str(path)) from None
+    if len(data) > MAX_BYTES:
+        raise CaseError(f"the case file is larger than {MAX_BYTES >> 20} MiB; twin reads case "
+                        "files up to that size (the radial cases are below 100 kB)",
+                        file=str(path))
+    # bytes that are not UTF-8 can only sit in comments and names twin skips: replaced
+    text = data.decode("utf-8", errors="replace")
     return parse_matpower(text, name=path.stem, path=str(path))
 
 
