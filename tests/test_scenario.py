@@ -48,7 +48,9 @@ outputs: {tables: [metrics, voltages]}
     # the references are checked too, though other values have the wrong type
     assert "controller.name: unknown controller 'nominl' (did you mean 'nominal'?)" in msg
     assert "faults[0].generator: no generator 'T9' in ieee33" in msg
-    assert len(err.value.problems) == 8
+    # and the ranges in the same pass: no second round of problems once the types are fixed
+    assert "outputs.tables[1]: unknown table 'voltages'" in msg
+    assert len(err.value.problems) == 9
     # once the types are right, the cross-checks against the network and registry run
     bad.write_text("""
 network: ieee33

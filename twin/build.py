@@ -122,8 +122,13 @@ def build(scenario: Scenario, *, seeds: Sequence[int] | None = None,
     try:
         ctrl = resolve_controller(name)(net, **params)
         ctrl.bind(HourModel.from_scenario(scenario, net))
-    except (ValueError, TypeError) as exc:
+    except ValueError as exc:
         problems.append(f"controller: {exc}")
+    except TypeError as exc:
+        # a parameter of a type the constructor cannot use ('<' not supported ...): name the
+        # parameters, since the constructor's message does not
+        given = ", ".join(f"{k}={v!r}" for k, v in params.items())[:200] or "none"
+        problems.append(f"controller.params: {name} cannot use its parameters ({given}): {exc}")
     th = scenario.thermal
     comps["thermal"] = make("thermal", lambda: ThermalUnits(
         "thermal", gens.p_min_mw[idx["thermal"]], gens.p_max_mw[idx["thermal"]],

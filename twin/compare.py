@@ -33,7 +33,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from twin.control import ControllerNameError, resolve_controller
+from twin.checks import check_controller
+from twin.control import ControllerNameError
+from twin.results import ResultsError, ResultsFolder
 from twin.errors import TwinError
 from twin.run import RunError, _replace_file, _write_json, _meta, evaluate_protocol
 from twin.scenario import ControllerSpec, Scenario, ScenarioError, load_scenario
@@ -47,24 +49,50 @@ COLUMNS = ("controller", "time_per_step_s", "score", "score_std", "alpha_vol_per
 
 def compare(scenario: Scenario, controllers: list[ControllerSpec], out_dir: str | Path, *,
             resume: bool = False, progress: bool = True, plot: bool = True,
-            log=lambda s: None) -> pd.DataFrame:
-    """Evaluate each controller on the scenario's evaluation episodes; write and return the table."""
+            log=lambda s: None, where: str | None = None) -> pd.DataFrame:
+    """Evaluate each controller on the scenario's evaluation episodes; write and return the table.
+
+    ``where`` names where the controllers came from in messages (``--controllers``).
+    """
     out = Path(out_dir)
-    for spec in controllers:           # every name is checked before anything runs
-        resolve_controller(spec.name)
+    check_controllers(controllers, where, scenario.source or None)
     keys = [_key(s) for s in controllers]
     twice = sorted({k for k in keys if keys.count(k) > 1})
     if twice:
         raise ScenarioError([f"controller {k!r} is named twice" for k in twice])
-    out.mkdir(parents=True, exist_ok=True)
+    with ResultsFolder(out):
+        return _compare(scenario, controllers, out, resume, progress, plot, log)
+
+
+def check_controllers(controllers: list[ControllerSpec], where: str | None = None,
+                      source: str | None = None) -> None:
+    """Every controller's name, packages and parameters, before anything runs: one message.
+
+    ``where``: the key path or flag they came from (default ``comparison.controllers``).
+    """
+    problems: list[str] = []
+    for i, spec in enumerate(controllers):
+        path = f"{where}[{i}]" if where else f"comparison.controllers[{i}]"
+        check_controller(spec.name, spec.params, path, problems)
+    if problems:
+        raise ScenarioError(problems, source)
+
+
+def _compare(scenario: Scenario, controllers: list[ControllerSpec], out: Path, resume: bool,
+             progress: bool, plot: bool, log) -> pd.DataFrame:
     meta = {"scenario": _meta(scenario)}
     meta["scenario"].pop("comparison", None)
     meta["scenario"].pop("controller", None)
     meta["scenario"].pop("description", None)          # words, not what is evaluated
     done: dict[str, dict] = {}
     path = out / "comparison.json"
+    old = None
     if resume and path.exists():
-        old = json.loads(path.read_text(encoding="utf-8"))
+        try:
+            old = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            log(f"{path}: unreadable ({exc}); starting afresh")
+    if isinstance(old, dict):
         old_meta = old.get("meta") or {}
         if isinstance(old_meta.get("scenario"), dict):
             old_meta["scenario"].pop("description", None)
@@ -180,20 +208,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-plots", action="store_true", help="write no PNG")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
     args = ap.parse_args(argv)
+    cli = {"evaluation.episodes": ("--episodes", args.episodes),
+           "evaluation.episode_hours": ("--episode-hours", args.episode_hours)}
     try:
-        scenario = load_scenario(args.scenario)
-        ev = scenario.evaluation
-        changes = {k: v for k, v in (("episodes", args.episodes),
-                                     ("episode_hours", args.episode_hours)) if v is not None}
-        if changes:
-            from dataclasses import replace
-            if any(v < 1 for v in changes.values()):
-                raise ScenarioError([f"--{k.replace('_', '-')}: must be >= 1, got {v}"
-                                     for k, v in changes.items() if v < 1])
-            scenario = scenario.replace(evaluation=replace(ev, **changes))
+        scenario = load_scenario(args.scenario, cli=cli)
+        where = None
         if args.controllers:
             specs = [ControllerSpec(name=n.strip()) for n in args.controllers.split(",")
                      if n.strip()]
+            where = "--controllers"
         else:
             specs = list(scenario.comparison.controllers)
         if not specs:
@@ -202,13 +225,17 @@ def main(argv: list[str] | None = None) -> int:
         out = Path(args.out) if args.out else (Path("results") / (scenario.name or Path(
             args.scenario).stem) / "comparison")
         table = compare(scenario, specs, out, resume=args.resume, progress=not args.quiet,
-                        plot=not args.no_plots, log=lambda s: print(s, file=sys.stderr))
-    except (ScenarioError, ControllerNameError) as exc:
+                        plot=not args.no_plots, log=lambda s: print(s, file=sys.stderr),
+                        where=where)
+    except (ScenarioError, ControllerNameError, ResultsError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except RunError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print("\ninterrupted; --resume keeps the controllers already written", file=sys.stderr)
+        return 130
     print(markdown(table), end="")
     print(f"-> {out}")
     return 0

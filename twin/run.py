@@ -13,9 +13,15 @@ Writes into the results folder (``--out``, default ``results/<scenario name>``):
 
 Every file is written to a temporary name and moved into place. A
 checkpoint is saved every ``outputs.checkpoint_every_h`` hours; ``--resume``
-continues an interrupted run from it, and the result equals an
-uninterrupted run. Exit status: 0 done, 1 the run failed (what was computed
-is kept), 2 the scenario is invalid (nothing is written).
+continues an interrupted run from it (or from the one before, where the
+newest is damaged), and the result equals an uninterrupted run.
+
+twin writes only inside the results folder and removes only what it
+created there (:mod:`twin.results`): the folder is locked while a run
+writes into it, and checked writable before the first hour. Exit status:
+0 done, 1 the run failed (what was computed is kept), 2 the scenario or the
+command line is invalid, or the results folder cannot be used (nothing is
+computed), 130 interrupted.
 """
 
 from __future__ import annotations
@@ -32,12 +38,13 @@ import numpy as np
 
 from twin import metrics as twin_metrics
 from twin.build import Twin, build, episode_plan
-from twin.checkpoint import load_state, save_state
+from twin.checkpoint import CheckpointError, load_state, remove_checkpoints, save_state
 from twin.control import resolve_controller
 from twin.components.base import ComponentError
 from twin.errors import TwinError
 from twin.recorder import Recorder
-from twin.scenario import Scenario, ScenarioError, load_scenario
+from twin.results import ResultsError, ResultsFolder
+from twin.scenario import Scenario, ScenarioError, load_scenario, notes
 
 PACKAGES = ("twin", "numpy", "scipy", "numba", "simpy", "pandas", "pyyaml", "pyarrow",
             "matplotlib")
@@ -55,51 +62,64 @@ def run_scenario(scenario: Scenario, out_dir: str | Path, *, resume: bool = Fals
     twin = build(scenario)
     ckpt_dir = out / "checkpoint"
     twin.setup()
-    try:
-        rec = Recorder(twin, scenario.outputs.tables, scenario.hours, max_bytes=2 ** 30)
-    except ValueError:
-        if scenario.scenarios == 1:
-            raise
-        log(f"{scenario.scenarios} scenarios: recording the metrics table only (the per-bus and "
-            "per-unit tables of every scenario would take more than 1 GiB)")
-        rec = Recorder(twin, ("metrics",), scenario.hours)
-    if resume:
-        _restore(twin, rec, scenario, ckpt_dir)
-        log(f"resuming {scenario.name or scenario.source} at hour {rec.filled} of "
-            f"{scenario.hours}")
-    out.mkdir(parents=True, exist_ok=True)
-    every = scenario.outputs.checkpoint_every_h or scenario.hours
-    bar = _progress(progress, scenario, rec.filled)
-    observers = [rec] + ([lambda t, o: bar.update(1)] if bar is not None else [])
-    t_start = time.perf_counter()
-    try:
-        while rec.filled < scenario.hours:
-            chunk = min(every - rec.filled % every, scenario.hours - rec.filled)
-            twin.run(chunk, observers)
-            if rec.filled < scenario.hours and scenario.outputs.checkpoint_every_h:
-                _checkpoint(twin, rec, scenario, ckpt_dir)
-    except ComponentError as exc:
-        _write_tables(rec, out, scenario)
-        raise RunError(f"{exc}; the {rec.filled} hours before it are in {out}, and "
-                       f"--resume continues from the last checkpoint") from exc
-    finally:
-        if bar is not None:
-            bar.close()
-    wall = time.perf_counter() - t_start
-    tables = _write_tables(rec, out, scenario)
-    summary = _summary(twin, rec, scenario, wall)
-    if evaluate:
-        summary["evaluation"] = evaluate_protocol(scenario, progress=progress)
-    _write_json(out / "summary.json", summary)
-    _write_events(out / "events.csv", twin)
-    if (scenario.outputs.plots if plots is None else plots):
-        from twin import plots as twin_plots
-        twin_plots.write_all(_mask_diverged(tables), out,
-                             title=scenario.name or Path(scenario.source).stem)
-    if ckpt_dir.exists():
-        import shutil
-        shutil.rmtree(ckpt_dir)
+    rec = _recorder(twin, scenario, log)
+    folders = tuple(ckpt_dir.name + s for s in ("", ".old", ".tmp"))
+    # the folder is created, checked writable and locked before the first hour is computed
+    for note in notes(scenario):
+        log(f"note: {note}")
+    with ResultsFolder(out, checkpoints=folders):
+        if resume:
+            _restore(twin, rec, scenario, ckpt_dir, log)
+            log(f"resuming {scenario.name or scenario.source} at hour {rec.filled} of "
+                f"{scenario.hours}")
+        every = scenario.outputs.checkpoint_every_h or scenario.hours
+        bar = _progress(progress, scenario, rec.filled)
+        observers = [rec] + ([lambda t, o: bar.update(1)] if bar is not None else [])
+        t_start = time.perf_counter()
+        try:
+            while rec.filled < scenario.hours:
+                chunk = min(every - rec.filled % every, scenario.hours - rec.filled)
+                twin.run(chunk, observers)
+                if rec.filled < scenario.hours and scenario.outputs.checkpoint_every_h:
+                    _checkpoint(twin, rec, scenario, ckpt_dir)
+        except ComponentError as exc:
+            _write_tables(rec, out, scenario)
+            raise RunError(f"{exc}; the {rec.filled} hours before it are in {out}, and "
+                           f"--resume continues from the last checkpoint") from exc
+        finally:
+            if bar is not None:
+                bar.close()
+        wall = time.perf_counter() - t_start
+        tables = _write_tables(rec, out, scenario)
+        summary = _summary(twin, rec, scenario, wall)
+        if notes(scenario):
+            summary["notes"] = notes(scenario)
+        if evaluate:
+            summary["evaluation"] = evaluate_protocol(scenario, progress=progress)
+        _write_json(out / "summary.json", summary)
+        _write_events(out / "events.csv", twin)
+        if (scenario.outputs.plots if plots is None else plots):
+            from twin import plots as twin_plots
+            twin_plots.write_all(_mask_diverged(tables), out,
+                                 title=scenario.name or Path(scenario.source).stem)
+        remove_checkpoints(ckpt_dir)
     return summary
+
+
+def _recorder(twin: Twin, scenario: Scenario, log) -> Recorder:
+    """The run's recorder; too large a recording is a problem of the scenario, found before hour 0."""
+    try:
+        return Recorder(twin, scenario.outputs.tables, scenario.hours, max_bytes=2 ** 30)
+    except ValueError as exc:
+        if scenario.scenarios == 1:
+            raise ScenarioError([f"hours: {exc}"], scenario.source or None) from None
+    log(f"{scenario.scenarios} scenarios: recording the metrics table only (the per-bus and "
+        "per-unit tables of every scenario would take more than 1 GiB)")
+    try:
+        return Recorder(twin, ("metrics",), scenario.hours)
+    except ValueError as exc:
+        raise ScenarioError([f"scenarios: {exc}; fewer scenarios or hours"],
+                            scenario.source or None) from None
 
 
 def evaluate_protocol(scenario: Scenario, *, controller: str | None = None,
@@ -183,22 +203,66 @@ def _meta(scenario: Scenario) -> dict:
     return d
 
 
+def _resume_meta(scenario: Scenario) -> dict:
+    """What a checkpoint must share with the run that resumes it: the scenario and the tables."""
+    return {**_meta(scenario), "outputs": {"tables": list(scenario.outputs.tables)}}
+
+
 def _checkpoint(twin: Twin, rec: Recorder, scenario: Scenario, directory: Path) -> None:
-    save_state(directory, {"meta": json.dumps(_meta(scenario), sort_keys=True, default=str),
+    save_state(directory, {"meta": json.dumps(_resume_meta(scenario), sort_keys=True,
+                                              default=str),
                            "scheduler": twin.scheduler.get_state(),
-                           "recorder": rec.get_state()})
+                           "recorder": rec.get_state()}, keep_previous=True)
 
 
-def _restore(twin: Twin, rec: Recorder, scenario: Scenario, directory: Path) -> None:
+def _restore(twin: Twin, rec: Recorder, scenario: Scenario, directory: Path, log=print) -> None:
     try:
-        state = load_state(directory)
+        state = load_state(directory, log=log)
     except FileNotFoundError:
         raise RunError(f"--resume: no checkpoint in {directory}; run without --resume") from None
-    if state["meta"] != json.dumps(_meta(scenario), sort_keys=True, default=str):
-        raise RunError(f"--resume: the checkpoint in {directory} belongs to a different "
-                       "scenario (or other options); run without --resume to start over")
-    twin.scheduler.set_state(state["scheduler"])
-    rec.set_state(state["recorder"])
+    except CheckpointError as exc:
+        raise RunError(f"--resume: {exc}; run without --resume to start over") from None
+    want = json.loads(json.dumps(_resume_meta(scenario), sort_keys=True, default=str))
+    try:
+        have = json.loads(state["meta"])
+    except (KeyError, TypeError, ValueError):
+        have = None
+    if have != want:
+        diff = _differences(have, want) if isinstance(have, dict) else ["(no options saved)"]
+        raise RunError(f"--resume: the checkpoint in {directory} was written with other "
+                       f"options: {'; '.join(diff[:10])}"
+                       + (f"; and {len(diff) - 10} more" if len(diff) > 10 else "")
+                       + "; run with the same options, or without --resume to start over")
+    try:
+        twin.scheduler.set_state(state["scheduler"])
+        rec.set_state(state["recorder"])
+    except (KeyError, ValueError, TypeError, IndexError) as exc:
+        raise RunError(f"--resume: the checkpoint in {directory} does not fit this run "
+                       f"({type(exc).__name__}: {exc}); run without --resume to start over") \
+            from None
+
+
+def _differences(have, want, path: str = "") -> list[str]:
+    """Key paths where two plain-data trees differ, with both values."""
+    if isinstance(have, dict) and isinstance(want, dict):
+        out = []
+        for k in sorted(set(have) | set(want), key=str):
+            where = f"{path}.{k}" if path else str(k)
+            if k not in have:
+                out.append(f"{where}: not in the checkpoint, {_brief(want[k])} now")
+            elif k not in want:
+                out.append(f"{where}: {_brief(have[k])} in the checkpoint, not set now")
+            else:
+                out += _differences(have[k], want[k], where)
+        return out
+    if have == want:
+        return []
+    return [f"{path}: {_brief(have)} in the checkpoint, {_brief(want)} now"]
+
+
+def _brief(value) -> str:
+    text = json.dumps(value, default=str)
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def _replace_file(path: Path, write) -> None:
@@ -317,11 +381,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-plots", action="store_true", help="write no PNG plots")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
-    overrides = {"hours": args.hours, "seed": args.seed, "scenarios": args.scenarios}
-    if args.controller:
-        overrides["controller"] = {"name": args.controller}
+    cli = {"hours": ("--hours", args.hours), "seed": ("--seed", args.seed),
+           "scenarios": ("--scenarios", args.scenarios),
+           "controller.name": ("--controller", args.controller)}
+    out = None
     try:
-        scenario = load_scenario(args.scenario, **overrides)
+        scenario = load_scenario(args.scenario, cli=cli)
         out = Path(args.out) if args.out else Path("results") / (scenario.name
                                                                   or Path(args.scenario).stem)
         # run_scenario builds the twin (every configuration problem) before writing anything
@@ -329,16 +394,16 @@ def main(argv: list[str] | None = None) -> int:
                                evaluate=not args.no_eval,
                                plots=False if args.no_plots else None,
                                log=lambda s: print(s, file=sys.stderr))
-    except ScenarioError as exc:
+    except (ScenarioError, ResultsError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except RunError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        ckpt = out / "checkpoint"
-        where = (f"--resume continues from the checkpoint in {ckpt}" if ckpt.exists()
-                 else "no checkpoint was saved yet")
+        ckpt = out / "checkpoint" if out is not None else None
+        where = (f"--resume continues from the checkpoint in {ckpt}"
+                 if ckpt is not None and ckpt.exists() else "no checkpoint was saved yet")
         print(f"\ninterrupted; {where}", file=sys.stderr)
         return 130
     run = summary["run"]

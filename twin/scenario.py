@@ -28,15 +28,16 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import inspect
+import math
+import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Mapping
 
-import yaml
-
 from twin.errors import TwinError
+from twin.safeyaml import YamlError, load_yaml
 
 
 class ScenarioError(TwinError, ValueError):
@@ -51,10 +52,66 @@ class ScenarioError(TwinError, ValueError):
                          + "\n".join(f"  - {p}" for p in self.problems))
 
 
-def _doc(text: str, default: Any = dataclasses.MISSING, **kw) -> Any:
+def _doc(text: str, default: Any = dataclasses.MISSING, check=None, **kw) -> Any:
+    """A field with its docstring and, optionally, its range check (value -> problem or None)."""
+    meta = {"doc": text, "check": check}
     if default is dataclasses.MISSING and "default_factory" not in kw:
-        return field(metadata={"doc": text}, **kw)
-    return field(default=default, metadata={"doc": text}, **kw)
+        return field(metadata=meta, **kw)
+    return field(default=default, metadata=meta, **kw)
+
+
+def _at_least(low):
+    return lambda v: None if v >= low else f"must be >= {low}, got {v}"
+
+
+def _within(low, high):
+    return lambda v: None if low <= v <= high else f"must be in {low}..{high}, got {v}"
+
+
+def _above(low, high=None):
+    def check(v):
+        if v > low and (high is None or v <= high):
+            return None
+        return f"must be in ({low}, {high}], got {v}" if high is not None \
+            else f"must be > {low}, got {v}"
+    return check
+
+
+def _one_of(*choices):
+    return lambda v: None if v in choices else \
+        f"must be {', '.join(choices[:-1])} or {choices[-1]}, got {_show(v)}"
+
+
+NAME_MAX = 64
+_PLAIN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*")
+
+
+def _plain_name(v: str):
+    """A scenario name becomes a folder name: a plain name, never a path."""
+    if v == "":
+        return None
+    if len(v) > NAME_MAX:
+        return f"at most {NAME_MAX} characters, got {len(v)}"
+    if not _PLAIN_NAME.fullmatch(v) or ".." in v:
+        return (f"must be a plain name (letters, digits, '_', '-', '.', '+'; no path "
+                f"separators or '..'), got {_show(v)}; the results folder is chosen with --out")
+    return None
+
+
+def _show(value: Any, n: int = 80) -> str:
+    """A value as a message shows it: its repr, cut to ``n`` characters."""
+    text = repr(value)
+    return text if len(text) <= n else text[:n - 3] + "..."
+
+
+MAX_HOURS = 10 * 8760
+"""Hours one run may simulate: ten years."""
+TABLES = ("metrics", "buses", "generators", "renewables", "branches")
+
+
+def _each_of(items, known) -> list[str]:
+    return [f"[{i}]: unknown table {_show(t)}; known: {', '.join(known)}"
+            for i, t in enumerate(items) if t not in known]
 
 
 @dataclass(frozen=True)
@@ -74,9 +131,10 @@ class ControllerSpec:
 
 @dataclass(frozen=True)
 class ThermalSpec:
-    ramp_fraction: float = _doc("ramp limit per hour, fraction of rated power (Sec. II-C)", 0.25)
-    min_up_h: int = _doc("minimum up time, hours", 4)
-    min_down_h: int = _doc("minimum down time, hours", 4)
+    ramp_fraction: float = _doc("ramp limit per hour, fraction of rated power (Sec. II-C)", 0.25,
+                                _above(0, 1))
+    min_up_h: int = _doc("minimum up time, hours", 4, _at_least(1))
+    min_down_h: int = _doc("minimum down time, hours", 4, _at_least(1))
     cost_a: float = _doc("quadratic cost coefficient a, $/MW^2h (Eq. thermal_gen_cost)", 0.0175)
     cost_b: float = _doc("linear cost coefficient b, $/MWh", 1.75)
     cost_c: float = _doc("constant cost coefficient c, $/h", 0.0)
@@ -85,8 +143,9 @@ class ThermalSpec:
 
 @dataclass(frozen=True)
 class CostSpec:
-    reserve: float = _doc("c^r of wind and PV (Eqs. wind_reserve_cost, solar_reserve_cost)", 1.5)
-    penalty: float = _doc("c^p of wind and PV (Eqs. wind/solar penalty cost)", 3.0)
+    reserve: float = _doc("c^r of wind and PV (Eqs. wind_reserve_cost, solar_reserve_cost)", 1.5,
+                         _at_least(0))
+    penalty: float = _doc("c^p of wind and PV (Eqs. wind/solar penalty cost)", 3.0, _at_least(0))
 
 
 @dataclass(frozen=True)
@@ -99,9 +158,9 @@ class RewardSpec:
 
 @dataclass(frozen=True)
 class PowerFlowSpec:
-    method: str = _doc("auto, radial or newton", "auto")
-    tol_mva: float = _doc("largest allowed bus mismatch, MVA", 1e-8)
-    max_iter: int = _doc("Newton iterations at most", 20)
+    method: str = _doc("auto, radial or newton", "auto", _one_of("auto", "radial", "newton"))
+    tol_mva: float = _doc("largest allowed bus mismatch, MVA", 1e-8, _above(0))
+    max_iter: int = _doc("Newton iterations at most", 20, _within(1, 1000))
     enforce_q_limits: bool = _doc("hold units at their q limits (PV->PQ) instead of penalising",
                                   False)
 
@@ -109,15 +168,18 @@ class PowerFlowSpec:
 @dataclass(frozen=True)
 class FaultSpec:
     generator: str = _doc("name of the failing unit (system file)")
-    start_h: int = _doc("hour of the run at which it fails (0 = first hour)")
-    duration_h: int = _doc("hours until it is repaired", 1)
+    start_h: int = _doc("hour of the run at which it fails (0 = first hour)",
+                        check=_at_least(0))
+    duration_h: int = _doc("hours until it is repaired", 1, _at_least(1))
 
 
 @dataclass(frozen=True)
 class EvaluationSpec:
-    episodes: int = _doc("N_eval, episodes from random start hours (Sec. IV-A-2)", 100)
-    episode_hours: int = _doc("T_end, hours per episode", 100)
-    seed: int = _doc("seed of the start hours and of the episodes' weather", 0)
+    episodes: int = _doc("N_eval, episodes from random start hours (Sec. IV-A-2)", 100,
+                         _within(1, 100_000))
+    episode_hours: int = _doc("T_end, hours per episode", 100, _within(1, 8760))
+    seed: int = _doc("seed of the start hours and of the episodes' weather", 0,
+                     _within(0, 2 ** 63 - 1))
 
 
 @dataclass(frozen=True)
@@ -131,10 +193,11 @@ class ComparisonSpec:
 class OutputSpec:
     tables: tuple[str, ...] = _doc("hourly tables to write: metrics, buses, generators, "
                                    "renewables, branches",
-                                   ("metrics", "buses", "generators", "renewables"))
-    format: str = _doc("parquet or csv", "parquet")
+                                   ("metrics", "buses", "generators", "renewables"),
+                                   lambda v: _each_of(v, TABLES))
+    format: str = _doc("parquet or csv", "parquet", _one_of("parquet", "csv"))
     plots: bool = _doc("write the PNG plots", True)
-    checkpoint_every_h: int = _doc("hours between checkpoints (0: none)", 1000)
+    checkpoint_every_h: int = _doc("hours between checkpoints (0: none)", 1000, _at_least(0))
 
 
 @dataclass(frozen=True)
@@ -142,12 +205,14 @@ class Scenario:
     """A validated scenario; see the module docstring for the file format."""
 
     network: str = _doc("system name (ieee33, ieee69, ieee118) or system YAML path")
-    name: str = _doc("used for the results folder", "")
+    name: str = _doc("a plain name; the default results folder is results/<name>", "",
+                     _plain_name)
     description: str = _doc("free text", "")
-    start_hour: int = _doc("hour of the year of the first step (0 = 1 January 00:00)", 0)
-    hours: int = _doc("hours to simulate", 8760)
-    seed: int = _doc("seed of scenario 0; scenario b uses seed + b", 0)
-    scenarios: int = _doc("B, weather-and-load years stepped together", 1)
+    start_hour: int = _doc("hour of the year of the first step (0 = 1 January 00:00)", 0,
+                           _within(0, 8759))
+    hours: int = _doc("hours to simulate", 8760, _within(1, MAX_HOURS))
+    seed: int = _doc("seed of scenario 0; scenario b uses seed + b", 0, _within(0, 2 ** 63 - 1))
+    scenarios: int = _doc("B, weather-and-load years stepped together", 1, _within(1, 10_000))
     controller: ControllerSpec = field(default_factory=ControllerSpec)
     load: ModelSpec = field(default_factory=lambda: ModelSpec("rts79"))
     wind: ModelSpec = field(default_factory=lambda: ModelSpec("weibull"))
@@ -198,56 +263,104 @@ def model_class(section: str, model: str):
     return getattr(importlib.import_module(module), cls)
 
 
-def load_scenario(path: str | Path, **overrides: Any) -> Scenario:
-    """Read and validate a scenario file; ``overrides`` replace top-level keys (CLI options)."""
+def load_scenario(path: str | Path, *, cli: Mapping[str, tuple[str, Any]] | None = None,
+                  **overrides: Any) -> Scenario:
+    """Read and validate a scenario file.
+
+    ``overrides`` replace top-level keys. ``cli`` gives command-line values as
+    ``{key path: (flag, value)}`` (``{"evaluation.episode_hours": ("--episode-hours", 24)}``);
+    a problem with such a value is reported against its flag, not the file. A
+    ``controller.name`` from the command line keeps the file's controller
+    parameters where it names the same controller (they belong to it) and drops them otherwise.
+    """
     path = Path(path)
     if not path.is_file():
         raise ScenarioError([f"scenario file not found: {path}"])
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        raise ScenarioError([f"not valid YAML{where}: {getattr(exc, 'problem', exc)}"],
-                            str(path)) from None
+        data = load_yaml(path)
+    except YamlError as exc:
+        where = f" at line {exc.line}, column {exc.column}" if exc.line else ""
+        raise ScenarioError([f"not valid YAML{where}: {exc.problem}" if exc.syntax
+                             else f"{exc.problem}{where}"], str(path)) from None
     if data is None:
         data = {}
     if not isinstance(data, dict):
         raise ScenarioError([f"top level: expected a mapping of keys, got {type(data).__name__}"],
                             str(path))
     data = {**data, **{k: v for k, v in overrides.items() if v is not None}}
-    return parse_scenario(data, base_dir=path.parent, source=str(path))
+    flags = {}
+    for key, (flag, value) in (cli or {}).items():
+        if value is not None:
+            _set_path(data, key, value)
+            flags[key] = flag
+    return parse_scenario(data, base_dir=path.parent, source=str(path), flags=flags)
 
 
-def parse_scenario(data: Mapping, *, base_dir: Path | None = None, source: str = "") -> Scenario:
-    """Validate a scenario given as a mapping; every problem is collected, then raised together."""
+def _set_path(data: dict, key: str, value: Any) -> None:
+    head, _, rest = key.partition(".")
+    if not rest:
+        data[head] = value
+        return
+    inner = data.get(head)
+    if isinstance(inner, str) and head == "controller":
+        inner = {"name": inner}
+    inner = dict(inner) if isinstance(inner, dict) else {}
+    if key == "controller.name" and inner.get("name", "nominal") != value:
+        inner.pop("params", None)        # the file's parameters are another controller's
+    _set_path(inner, rest, value)
+    data[head] = inner
+
+
+def parse_scenario(data: Mapping, *, base_dir: Path | None = None, source: str = "",
+                   flags: Mapping[str, str] | None = None) -> Scenario:
+    """Validate a scenario given as a mapping; every problem is collected, then raised together.
+
+    One pass: the types and ranges of every key, the references (controller and
+    its parameters, network, the units faults name) and the components'
+    own checks all run, each on what is valid of the rest, and every problem
+    is reported with its key path (a command-line value's with its flag).
+    """
     problems: list[str] = []
+    bad: set[str] = set()                   # top-level keys with a problem
     data = dict(data)
     sections = {}
     for key in ("load", "wind", "solar"):
         if key in data:
+            n = len(problems)
             sections[key] = _model_spec(key, data.pop(key), problems)
+            if len(problems) > n or sections[key] is None:
+                bad.add(key)
     if "controller" in data and isinstance(data["controller"], str):
         data["controller"] = {"name": data["controller"]}
     comp = data.get("comparison")
     if isinstance(comp, dict) and isinstance(comp.get("controllers"), list):
         data["comparison"] = {**comp, "controllers": [
             {"name": c} if isinstance(c, str) else c for c in comp["controllers"]]}
-    values = _build(Scenario, data, "", problems, skip={"source"})
-    values.update(sections)
-    scenario = None
-    if values.get("network") is not None:
+    values = _build(Scenario, data, "", problems, skip={"source"}, bad=bad)
+    values.update({k: v for k, v in sections.items() if v is not None})
+    if isinstance(values.get("network"), str) and "network" not in bad:
+        n = len(problems)
         values["network"] = _resolve_network(values["network"], base_dir, problems)
-    if not problems:
-        scenario = Scenario(**values, source=source)
-        _check_values(scenario, problems)
-    else:
-        # the references are checked even where some value has the wrong type, so that
-        # one message lists every problem
-        _check_references(values, problems)
+        if len(problems) > n:
+            bad.add("network")
+    _resolve_checkpoint(values, base_dir)
+    from twin.checks import check_references
+    check_references(values, bad, problems)
     if problems:
-        raise ScenarioError(problems, source or None)
-    return scenario
+        raise ScenarioError(_blame(problems, flags or {}), source or None)
+    return Scenario(**values, source=source)
+
+
+def _blame(problems: list[str], flags: Mapping[str, str]) -> list[str]:
+    """Problems of command-line values name the flag (``--hours: must be ...``)."""
+    out = []
+    for p in problems:
+        for key, flag in flags.items():
+            if p.startswith(key) and p[len(key):len(key) + 1] in (":", ".", "["):
+                p = f"{flag}{p[len(key):]}"
+                break
+        out.append(p)
+    return out
 
 
 def _model_spec(section: str, raw: Any, problems: list[str]) -> ModelSpec | None:
@@ -259,31 +372,54 @@ def _model_spec(section: str, raw: Any, problems: list[str]) -> ModelSpec | None
     raw = dict(raw)
     models = COMPONENT_MODELS[section]
     model = raw.pop("model", next(iter(models)))
-    if model not in models:
-        problems.append(f"{section}.model: unknown model {model!r}; known: {', '.join(models)}")
+    if not isinstance(model, str) or model not in models:
+        problems.append(f"{section}.model: unknown model {_show(model)}; known: "
+                        f"{', '.join(models)}")
         return None
-    sig = inspect.signature(model_class(section, model).__init__)
-    kinds = (inspect.Parameter.KEYWORD_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
-    allowed = {n: p for n, p in sig.parameters.items()
-               if n != "self" and n not in _BUILDER_ARGS and p.kind in kinds}
-    for key, value in raw.items():
-        if key not in allowed:
-            problems.append(_unknown(f"{section}.{key}", key, allowed))
-            continue
-        default = allowed[key].default
-        if default is not inspect.Parameter.empty and default is not None:
-            _check_like(f"{section}.{key}", value, default, problems)
+    check_keywords(section, model_class(section, model), raw, problems, skip=_BUILDER_ARGS)
     return ModelSpec(model, MappingProxyType(raw))
+
+
+def check_keywords(path: str, cls: type, params: Mapping, problems: list[str],
+                   skip=frozenset()) -> None:
+    """``params`` against the keyword arguments of ``cls``: known names, the type of each default.
+
+    A constructor with ``**kwargs`` hands them on to its base class, whose arguments count too.
+    A default whose annotation allows several types (``int | str``) is not type-checked.
+    """
+    kinds = (inspect.Parameter.KEYWORD_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
+    allowed: dict[str, inspect.Parameter] = {}
+    for klass in cls.__mro__:
+        init = vars(klass).get("__init__")
+        if init is None or klass is object:
+            continue
+        sig = inspect.signature(init)
+        allowed.update({n: p for n, p in sig.parameters.items() if n != "self"
+                        and n not in skip and p.kind in kinds and n not in allowed})
+        if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in sig.parameters.values()):
+            break
+    for key, value in params.items():
+        where = f"{path}.{key}"
+        if key not in allowed:
+            problems.append(_unknown(where, str(key), allowed))
+            continue
+        p = allowed[key]
+        simple = not isinstance(p.annotation, str) or not any(c in p.annotation for c in "|[")
+        if p.default is not inspect.Parameter.empty and p.default is not None and simple:
+            _check_like(where, value, p.default, problems)
 
 
 def _check_like(path: str, value: Any, default: Any, problems: list[str]) -> None:
     """A parameter must have the type of its default (a number may be a list, one per unit)."""
+    def number(x):
+        return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
     if isinstance(default, bool):
         ok = isinstance(value, bool)
         want = "true or false"
-    elif isinstance(default, (int, float)):
-        def number(x):
-            return isinstance(x, (int, float)) and not isinstance(x, bool)
+    elif isinstance(default, int):
+        ok = isinstance(value, int) and not isinstance(value, bool)
+        want = "an integer"
+    elif isinstance(default, float):
         ok = number(value) or (isinstance(value, list) and value and all(map(number, value)))
         want = "a number or a list of numbers"
     elif isinstance(default, str):
@@ -291,7 +427,7 @@ def _check_like(path: str, value: Any, default: Any, problems: list[str]) -> Non
     else:
         return
     if not ok:
-        problems.append(f"{path}: expected {want}, got {value!r}")
+        problems.append(f"{path}: expected {want}, got {_show(value)}")
 
 
 def _unknown(path: str, key: str, known) -> str:
@@ -300,10 +436,16 @@ def _unknown(path: str, key: str, known) -> str:
     return f"{path}: unknown key{hint}; known: {', '.join(sorted(known))}"
 
 
-def _build(cls, raw: Any, path: str, problems: list[str], skip=frozenset()) -> dict:
-    """Field values of dataclass ``cls`` from ``raw``, checking keys and types."""
+def _build(cls, raw: Any, path: str, problems: list[str], skip=frozenset(),
+           bad: set[str] | None = None) -> dict:
+    """Field values of dataclass ``cls`` from ``raw``: keys, types and each field's range.
+
+    ``bad`` collects the keys that had a problem (their values are not to be used further).
+    """
+    bad = set() if bad is None else bad
     if not isinstance(raw, dict):
         problems.append(f"{path or 'top level'}: expected a mapping, got {type(raw).__name__}")
+        bad.add("")
         return {}
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in skip}
@@ -312,50 +454,63 @@ def _build(cls, raw: Any, path: str, problems: list[str], skip=frozenset()) -> d
         where = f"{path}.{key}" if path else str(key)
         if key not in fields:
             problems.append(_unknown(where, str(key), fields))
+            bad.add(str(key))
             continue
+        n = len(problems)
         out[key] = _convert(hints[key], value, where, problems)
+        check = fields[key].metadata.get("check")
+        if len(problems) == n and check is not None:
+            msgs = check(out[key]) or []
+            for msg in [msgs] if isinstance(msgs, str) else msgs:
+                problems.append(f"{where}{msg}" if msg.startswith("[") else f"{where}: {msg}")
+        if len(problems) > n:
+            bad.add(key)
     for name, f in fields.items():
         if name not in out and f.default is dataclasses.MISSING \
                 and f.default_factory is dataclasses.MISSING:
             problems.append(f"{path + '.' if path else ''}{name}: required key is missing")
+            bad.add(name)
     return out
 
 
 def _convert(hint, value, where: str, problems: list[str]):
     origin = typing.get_origin(hint)
     if dataclasses.is_dataclass(hint):
-        values = _build(hint, value if value is not None else {}, where, problems)
-        try:
-            return hint(**values)
-        except TypeError:
+        inner: set[str] = set()
+        values = _build(hint, value if value is not None else {}, where, problems, bad=inner)
+        if inner:
             return None
+        return hint(**values)
     if origin is tuple:
         (item,) = typing.get_args(hint)[:1]
         if not isinstance(value, list):
-            problems.append(f"{where}: expected a list, got {value!r}")
+            problems.append(f"{where}: expected a list, got {_show(value)}")
             return ()
         return tuple(_convert(item, v, f"{where}[{i}]", problems) for i, v in enumerate(value))
     if origin in (Mapping, dict) or hint is Mapping:
         if not isinstance(value, dict):
-            problems.append(f"{where}: expected a mapping, got {value!r}")
+            problems.append(f"{where}: expected a mapping, got {_show(value)}")
             return MappingProxyType({})
         return MappingProxyType(dict(value))
     if hint is bool:
         if not isinstance(value, bool):
-            problems.append(f"{where}: expected true or false, got {value!r}")
+            problems.append(f"{where}: expected true or false, got {_show(value)}")
         return value
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            problems.append(f"{where}: expected an integer, got {value!r}")
+            problems.append(f"{where}: expected an integer, got {_show(value)}")
         return value
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            problems.append(f"{where}: expected a number, got {value!r}")
+            problems.append(f"{where}: expected a number, got {_show(value)}")
+            return value
+        if not math.isfinite(value):
+            problems.append(f"{where}: expected a finite number, got {_show(value)}")
             return value
         return float(value)
     if hint is str:
         if not isinstance(value, str):
-            problems.append(f"{where}: expected a string, got {value!r}")
+            problems.append(f"{where}: expected a string, got {_show(value)}")
         return value
     return value
 
@@ -367,76 +522,42 @@ def _resolve_network(value: str, base_dir: Path | None, problems: list[str]) -> 
     p = Path(value)
     if not p.is_absolute() and base_dir is not None:
         p = base_dir / p
-    if not p.is_file():
-        problems.append(f"network: {value!r} is neither a shipped system "
-                        f"({', '.join(SHIPPED_SYSTEMS)}) nor an existing file ({p})")
+    try:
+        found = p.is_file()
+    except (OSError, ValueError):              # a name too long, a NUL byte
+        found = False
+    if not found:
+        problems.append(f"network: {_show(value)} is neither a shipped system "
+                        f"({', '.join(SHIPPED_SYSTEMS)}) nor an existing file ({_show(str(p))})")
         return value
     return str(p)
 
 
-def _check_values(s: Scenario, problems: list[str]) -> None:
-    """Ranges and cross-references that need the whole scenario (the network is read here)."""
-    def need(ok: bool, msg: str) -> None:
-        if not ok:
-            problems.append(msg)
-    need(0 <= s.start_hour < 8760, f"start_hour: must be in 0..8759, got {s.start_hour}")
-    need(s.hours >= 1, f"hours: must be >= 1, got {s.hours}")
-    need(s.scenarios >= 1, f"scenarios: must be >= 1, got {s.scenarios}")
-    need(s.seed >= 0, f"seed: must be >= 0, got {s.seed}")
-    need(0 < s.thermal.ramp_fraction <= 1, "thermal.ramp_fraction: must be in (0, 1], got "
-         f"{s.thermal.ramp_fraction}")
-    need(s.thermal.min_up_h >= 1, f"thermal.min_up_h: must be >= 1, got {s.thermal.min_up_h}")
-    need(s.thermal.min_down_h >= 1, "thermal.min_down_h: must be >= 1, got "
-         f"{s.thermal.min_down_h}")
-    need(s.costs.reserve >= 0 and s.costs.penalty >= 0, "costs: coefficients must be >= 0")
-    need(s.power_flow.method in ("auto", "radial", "newton"),
-         f"power_flow.method: must be auto, radial or newton, got {s.power_flow.method!r}")
-    need(s.power_flow.tol_mva > 0, f"power_flow.tol_mva: must be > 0, got {s.power_flow.tol_mva}")
-    need(s.power_flow.max_iter >= 1, "power_flow.max_iter: must be >= 1")
-    need(s.evaluation.episodes >= 1, "evaluation.episodes: must be >= 1")
-    need(1 <= s.evaluation.episode_hours <= 8760, "evaluation.episode_hours: must be in 1..8760")
-    tables = {"metrics", "buses", "generators", "renewables", "branches"}
-    for i, t in enumerate(s.outputs.tables):
-        need(t in tables, f"outputs.tables[{i}]: unknown table {t!r}; known: "
-             f"{', '.join(sorted(tables))}")
-    need(s.outputs.format in ("parquet", "csv"),
-         f"outputs.format: must be parquet or csv, got {s.outputs.format!r}")
-    need(s.outputs.checkpoint_every_h >= 0, "outputs.checkpoint_every_h: must be >= 0")
-    for i, f in enumerate(s.faults):
-        need(0 <= f.start_h, f"faults[{i}].start_h: must be >= 0, got {f.start_h}")
-        need(f.duration_h >= 1, f"faults[{i}].duration_h: must be >= 1, got {f.duration_h}")
-    _check_references({"network": s.network, "controller": s.controller, "faults": s.faults,
-                       "comparison": s.comparison}, problems)
+def _resolve_checkpoint(values: dict, base_dir: Path | None) -> None:
+    """A controller's ``checkpoint`` path is read against the scenario's folder, as ``network`` is.
+
+    A bare name (``ieee118``, a shipped policy) stays as it is.
+    """
+    ctrl = values.get("controller")
+    if base_dir is None or not isinstance(ctrl, ControllerSpec):
+        return
+    ckpt = ctrl.params.get("checkpoint")
+    if not isinstance(ckpt, str) or not ckpt or Path(ckpt).is_absolute():
+        return
+    if Path(ckpt).suffix or "/" in ckpt or "\\" in ckpt:
+        params = {**ctrl.params, "checkpoint": str(base_dir / ckpt)}
+        values["controller"] = dataclasses.replace(ctrl, params=MappingProxyType(params))
 
 
-def _check_references(values: Mapping, problems: list[str]) -> None:
-    """The controller's name, the network file, and the units the faults name."""
-    from twin.control import ControllerNameError, resolve_controller
-    named = [("controller.name", values.get("controller"))]
-    comp = values.get("comparison")
-    if isinstance(comp, ComparisonSpec):
-        named += [(f"comparison.controllers[{i}].name", c)
-                  for i, c in enumerate(comp.controllers)]
-    for where, ctrl in named:
-        if isinstance(ctrl, ControllerSpec) and isinstance(ctrl.name, str):
-            try:
-                resolve_controller(ctrl.name)
-            except ControllerNameError as exc:
-                problems.append(f"{where}: {exc}")
-    network = values.get("network")
-    if not isinstance(network, str) or any(p.startswith("network:") for p in problems):
-        return
-    try:
-        from twin.grid import load_case
-        net = load_case(network)
-    except (TwinError, OSError, ValueError) as exc:
-        problems.append(f"network: {exc}")
-        return
-    names = list(net.gens.name)
-    for i, f in enumerate(values.get("faults") or ()):
-        if isinstance(f, FaultSpec) and isinstance(f.generator, str) \
-                and f.generator not in names:
-            near = difflib.get_close_matches(f.generator, names, n=1)
-            hint = f" (did you mean {near[0]!r}?)" if near else ""
-            problems.append(f"faults[{i}].generator: no generator {f.generator!r} in "
-                            f"{network}{hint}; generators: {', '.join(names)}")
+def notes(scenario: Scenario) -> list[str]:
+    """What is valid but will not happen as written: said before a run starts, kept in its summary.
+
+    A fault that starts after the run ends (a run shortened with ``--hours``, say)
+    does not happen; running it is right, saying nothing is not.
+    """
+    out = []
+    for i, f in enumerate(scenario.faults):
+        if f.start_h >= scenario.hours:
+            out.append(f"faults[{i}]: {f.generator} fails at {f.start_h} h, after the run ends "
+                       f"(hours: {scenario.hours}); this fault does not happen")
+    return out
