@@ -80,9 +80,15 @@ def parse_yaml(text: str, *, source: str | None = None) -> Any:
     """Parse YAML text into plain data (dicts, lists, scalars) within the limits above."""
     if len(text) > MAX_BYTES:
         raise YamlError(f"the YAML text is longer than {MAX_BYTES // 1024} KiB", file=source)
-    loader = _Loader(text)
+    loader = None
     try:
+        loader = _Loader(text)
         return loader.get_single_data()
+    except yaml.reader.ReaderError as exc:
+        line = text.count("\n", 0, exc.position) + 1
+        column = exc.position - (text.rfind("\n", 0, exc.position) + 1) + 1
+        raise YamlError(f"control character #x{exc.character:04x} is not allowed in YAML",
+                        file=source, line=line, column=column, syntax=True) from None
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
         problem = exc.problem or exc.context or "malformed"
@@ -94,7 +100,8 @@ def parse_yaml(text: str, *, source: str | None = None) -> Any:
         # e.g. an integer of more digits than Python converts
         raise YamlError(str(exc), file=source, syntax=True) from None
     finally:
-        loader.dispose()
+        if loader is not None:
+            loader.dispose()
 
 
 class _Loader(yaml.SafeLoader):

@@ -79,8 +79,9 @@ def network_from_matpower(mpc: MatpowerCase, *, base_mva: float | None = None,
     src = mpc.path
     bus, branch, gen = mpc.bus, mpc.branch, mpc.gen
     bus_id = bus[:, 0]
-    if np.any(bus_id != np.round(bus_id)) or np.any(bus_id < 1):
-        row = int(np.flatnonzero((bus_id != np.round(bus_id)) | (bus_id < 1))[0]) + 1
+    wrong = ~np.isfinite(bus_id) | (bus_id != np.round(bus_id)) | (bus_id < 1) | (bus_id > 2 ** 31)
+    if np.any(wrong):
+        row = int(np.flatnonzero(wrong)[0]) + 1
         raise CaseError("bus number must be a positive integer", file=src, table="bus", row=row)
     index: dict[int, int] = {}
     for row, b in enumerate(bus_id.astype(int), start=1):
@@ -103,7 +104,7 @@ def network_from_matpower(mpc: MatpowerCase, *, base_mva: float | None = None,
         raise CaseError("baseKV must be positive", file=src, table="bus", row=int(bad[0]) + 1)
 
     def bus_of(value: float, table: str, row: int, what: str) -> int:
-        b = int(value)
+        b = int(value) if np.isfinite(value) else None
         if b != value or b not in index:
             raise CaseError(f"{what} {value:g} is not a bus of this case", file=src,
                             table=table, row=row)

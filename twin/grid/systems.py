@@ -71,7 +71,10 @@ def load_system(system: str | Path) -> Network:
         raise CaseError(_joined(problems), file=src)
 
     case = doc["case"]
-    cp = Path(str(case))
+    if not isinstance(case, str) or not case.strip():
+        raise CaseError(_joined(problems + [f"case: must be a case name or the path of a .m "
+                                            f"file, got {case!r:.80}"]), file=src)
+    cp = Path(case)
     if cp.suffix == ".m" and not cp.is_absolute():
         cp = path.parent / cp
     try:
