@@ -420,3 +420,40 @@ def test_resume_with_changed_options_names_the_keys(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "outputs.tables:" in err and "seed: 0 in the checkpoint, 4 now" in err
     assert "KeyError" not in err
+
+
+# -- a case file is data, wherever it is named from --------------------------------------------
+VARIANTS = {
+    "chain_on_table": "mpc.bus(:, PD) = mpc.bus(:, PD).T.__class__;",
+    "fullwidth_name": "x = ().__ｃlass__;",          # NFKC-normalised to __class__ by Python
+    "import_call": "x = __import__('os');",
+    "eval_name": "x = eval(1);",
+    "getattr_name": "x = getattr(pi, 'real');",
+    "starred": "x = abs(*[1]);",
+    "fstring": "x = f'{pi}';",
+    "conditional": "x = 1 if pi else 2;",
+    "compare_chain": "x = (1 < 2) + pi;",
+    "power_of_attribute": "x = 2 ^ pi.real;",
+}
+
+
+@pytest.mark.parametrize("kind", sorted(VARIANTS))
+def test_more_hostile_conversion_statements_are_refused(tmp_path, kind):
+    (tmp_path / "v.m").write_text(CASE33 + "\n" + VARIANTS[kind] + "\n")
+    with pytest.raises(CaseError, match=r"v\.m, line \d+"):
+        load_case(tmp_path / "v.m")
+
+
+def test_a_hostile_case_behind_a_rejected_scenario_runs_nothing(tmp_path):
+    mark = tmp_path / "pwned"
+    chain = ["sc = ().__class__.__base__.__subclasses__();", "k = 0;",
+             f"x = sc[k].__init__.__globals__['system']('touch {mark}');"]
+    (tmp_path / "evil.m").write_text(CASE33 + "\n" + "\n".join(chain) + "\n")
+    (tmp_path / "sys.yaml").write_text("system: evil\ncase: evil.m\n")
+    p = scenario_file(tmp_path, "network: sys.yaml\nhours: nope\ncontroller: nominl\n")
+    msgs = problems_of(p)
+    assert any(m.startswith("network: ") and "evil.m" in m for m in msgs)
+    assert any(m.startswith("hours: ") for m in msgs) and len(msgs) == 3
+    from twin.grid.__main__ import main
+    assert main([str(tmp_path / "evil.m")]) == 2
+    assert not mark.exists()
