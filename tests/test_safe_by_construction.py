@@ -110,7 +110,7 @@ def test_memory_and_time_stay_bounded_for_hostile_files_under_10_mb(tmp_path):
         assert len(text.encode()) < 10_000_000
         (tmp_path / name).write_text(text)
     script = """
-import json, resource, sys, time
+import json, sys, time
 from twin.errors import TwinError
 from twin.grid import load_case
 from twin.scenario import load_scenario
@@ -123,7 +123,10 @@ for name in sys.argv[1:]:
     except TwinError as exc:
         what = type(exc).__name__ + ": " + str(exc)[:200]
     out[name] = [time.perf_counter() - t0, what]
-out["maxrss_kb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+# the peak resident memory of this process: VmHWM (ru_maxrss would carry over the pytest
+# parent's across fork and exec)
+status = open("/proc/self/status").read()
+out["maxrss_kb"] = int(status.split("VmHWM:")[1].split()[0])
 print(json.dumps(out))
 """
     res = subprocess.run([sys.executable, "-c", script, *files], cwd=tmp_path, text=True,
@@ -131,6 +134,7 @@ print(json.dumps(out))
                          env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout)
+    print(json.dumps(out, indent=1))                    # the measurement, for -s
     assert out.pop("maxrss_kb") < 1_000_000            # peak resident memory < 1 GB
     for name, (seconds, what) in out.items():
         assert seconds < 5.0, (name, seconds, what)

@@ -97,7 +97,7 @@ def parse_matpower(text: str, *, name: str = "case", path: str = "<string>") -> 
             pass  # column-index definitions: known to the reader already
         else:
             if "mpc." in stmt and any(t not in tables for t in ("bus", "branch")):
-                raise CaseError(f"statement before the bus and branch tables: {stmt!r}",
+                raise CaseError(f"statement before the bus and branch tables: {_brief(stmt)}",
                                 file=path, line=line)
             evaluator.execute(stmt, line)
             conversions.append(stmt)
@@ -235,7 +235,7 @@ class _Evaluator:
     def scalar(self, expr: str, line: int) -> float:
         value = self._eval(expr, line)
         if np.ndim(value) != 0:
-            raise CaseError(f"expected a number, got {expr!r}", file=self.path, line=line)
+            raise CaseError(f"expected a number, got {_brief(expr)}", file=self.path, line=line)
         return float(value)
 
     def execute(self, stmt: str, line: int) -> None:
@@ -250,7 +250,7 @@ class _Evaluator:
             try:
                 target[:, cols] = np.broadcast_to(value, target[:, cols].shape)
             except ValueError:
-                raise CaseError(f"shape mismatch in {stmt!r}", file=self.path,
+                raise CaseError(f"shape mismatch in {_brief(stmt)}", file=self.path,
                                 line=line) from None
             return
         m = re.fullmatch(r"([A-Za-z_]\w*)\s*=\s*(.+)", stmt, flags=re.S)
@@ -258,7 +258,7 @@ class _Evaluator:
             self.vars[m.group(1)] = self._eval(m.group(2), line)
             return
         raise CaseError(f"unsupported MATLAB statement (twin reads only the conversion "
-                        f"statements MATPOWER's radial cases use): {stmt!r}",
+                        f"statements MATPOWER's radial cases use): {_brief(stmt)}",
                         file=self.path, line=line)
 
     def _columns(self, table: str, src: str, line: int) -> list[int]:
@@ -317,22 +317,22 @@ class _Evaluator:
         py = re.sub(r"mpc\.baseMVA\b", lambda _: bind(self.scalars.get("baseMVA", math.nan)), py)
         py = py.replace(".^", "^").replace(".*", "*").replace("./", "/").replace("^", "**")
         if "mpc." in py:
-            raise CaseError(f"unsupported expression {expr!r}: only mpc.baseMVA and "
+            raise CaseError(f"unsupported expression {_brief(expr)}: only mpc.baseMVA and "
                             f"mpc.TABLE(rows, COLS) may be referenced", file=self.path, line=line)
         names = {**self.vars, **_INDEX, **_BUS_TYPE_NAMES, "pi": math.pi, "Inf": math.inf,
                  "inf": math.inf, **refs}
         try:
             tree = ast.parse(py.strip(), mode="eval")
         except (SyntaxError, ValueError, RecursionError, MemoryError):
-            raise CaseError(f"cannot parse expression {expr!r}", file=self.path,
+            raise CaseError(f"cannot parse expression {_brief(expr)}", file=self.path,
                             line=line) from None
         try:
             with np.errstate(all="ignore"):
                 return _Walk(names, self._FUNCS, expr).value(tree.body, 0)
         except _Refused as exc:
-            raise CaseError(f"{exc} in {expr!r}", file=self.path, line=line) from None
+            raise CaseError(f"{exc} in {_brief(expr)}", file=self.path, line=line) from None
         except (ArithmeticError, ValueError, TypeError) as exc:
-            raise CaseError(f"cannot evaluate {expr!r}: {exc}", file=self.path,
+            raise CaseError(f"cannot evaluate {_brief(expr)}: {exc}", file=self.path,
                             line=line) from None
 
 
@@ -383,6 +383,12 @@ class _Walk:
             return self.funcs[node.func.id](arg)
         raise _Refused(f"unsupported {_describe(node)} (only numbers, names, + - * / ^, "
                        f"parentheses and {'/'.join(self.funcs)} are allowed)")
+
+
+def _brief(text: str, n: int = 100) -> str:
+    """A statement as a message quotes it: cut to ``n`` characters (the line number finds the rest)."""
+    text = " ".join(text.split())
+    return repr(text if len(text) <= n else text[:n - 3] + "...")
 
 
 def _describe(node: ast.AST) -> str:
