@@ -1,5 +1,8 @@
-"""The checks of a scenario that need more than its own text: controllers, the network, components.
+"""The checks of a scenario: of one value, of keyword arguments, and of what it refers to.
 
+The one-value checks (``at_least``, ``within``, ``plain_name``, ...) are named
+in the field declarations of :mod:`twin.scenario`; :func:`check_keywords`
+checks a component's or controller's parameters against its constructor.
 :func:`twin.scenario.parse_scenario` checks keys, types and ranges, then
 calls :func:`check_references` with what it found valid, so that one
 message lists every problem (STYLE principle 5):
@@ -21,11 +24,121 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import inspect
+import math
 import re
 from typing import Any, Mapping
 
 from twin.errors import TwinError
 
+
+# -- checks of one value, named in the scenario's field declarations ---------------------------
+def at_least(low):
+    return lambda v: None if v >= low else f"must be >= {low}, got {v}"
+
+
+def within(low, high):
+    return lambda v: None if low <= v <= high else f"must be in {low}..{high}, got {v}"
+
+
+def above(low, high=None):
+    def check(v):
+        if v > low and (high is None or v <= high):
+            return None
+        return f"must be in ({low}, {high}], got {v}" if high is not None \
+            else f"must be > {low}, got {v}"
+    return check
+
+
+def one_of(*choices):
+    return lambda v: None if v in choices else \
+        f"must be {', '.join(choices[:-1])} or {choices[-1]}, got {show(v)}"
+
+
+NAME_MAX = 64
+_PLAIN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*")
+
+
+def plain_name(v: str):
+    """A scenario name becomes a folder name: a plain name, never a path."""
+    if v == "":
+        return None
+    if len(v) > NAME_MAX:
+        return f"must be at most {NAME_MAX} characters, got {len(v)}"
+    if not _PLAIN_NAME.fullmatch(v) or ".." in v:
+        return (f"must be a plain name (letters, digits, '_', '-', '.', '+'; no path "
+                f"separators or '..'), got {show(v)}; the results folder is chosen with --out")
+    return None
+
+
+def show(value: Any, n: int = 80) -> str:
+    """A value as a message shows it: its repr, cut to ``n`` characters."""
+    text = repr(value)
+    return text if len(text) <= n else text[:n - 3] + "..."
+
+
+def each_of(items, known) -> list[str]:
+    return [f"[{i}]: unknown table {show(t)}; known: {', '.join(known)}"
+            for i, t in enumerate(items) if t not in known]
+
+
+def check_keywords(path: str, cls: type, params: Mapping, problems: list[str],
+                   skip=frozenset()) -> None:
+    """``params`` against the keyword arguments of ``cls``: known names, the type of each default.
+
+    A constructor with ``**kwargs`` hands them on to its base class, whose arguments count too.
+    A default whose annotation allows several types (``int | str``) is not type-checked.
+    """
+    kinds = (inspect.Parameter.KEYWORD_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
+    allowed: dict[str, inspect.Parameter] = {}
+    for klass in cls.__mro__:
+        init = vars(klass).get("__init__")
+        if init is None or klass is object:
+            continue
+        sig = inspect.signature(init)
+        allowed.update({n: p for n, p in sig.parameters.items() if n != "self"
+                        and n not in skip and p.kind in kinds and n not in allowed})
+        if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in sig.parameters.values()):
+            break
+    for key, value in params.items():
+        where = f"{path}.{key}"
+        if key not in allowed:
+            problems.append(unknown_key(where, str(key), allowed))
+            continue
+        p = allowed[key]
+        simple = not isinstance(p.annotation, str) or not any(c in p.annotation for c in "|[")
+        if p.default is not inspect.Parameter.empty and p.default is not None and simple:
+            check_like(where, value, p.default, problems)
+
+
+def check_like(path: str, value: Any, default: Any, problems: list[str]) -> None:
+    """A parameter must have the type of its default (a number may be a list, one per unit)."""
+    def number(x):
+        return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+    if isinstance(default, bool):
+        ok = isinstance(value, bool)
+        want = "true or false"
+    elif isinstance(default, int):
+        ok = isinstance(value, int) and not isinstance(value, bool)
+        want = "an integer"
+    elif isinstance(default, float):
+        ok = number(value) or (isinstance(value, list) and value and all(map(number, value)))
+        want = "a number or a list of numbers"
+    elif isinstance(default, str):
+        ok, want = isinstance(value, str), "a string"
+    else:
+        return
+    if not ok:
+        problems.append(f"{path}: expected {want}, got {show(value)}")
+
+
+def unknown_key(path: str, key: str, known) -> str:
+    near = difflib.get_close_matches(key, list(known), n=1)
+    hint = f" (did you mean {near[0]!r}?)" if near else ""
+    return f"{path}: unknown key{hint}; known: {', '.join(sorted(known))}"
+
+
+# -- checks of references -------------------------------------------------------------------
 _MODULE_CLASS = re.compile(r"[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*:[A-Za-z_]\w*")
 
 
@@ -37,13 +150,11 @@ def check_controller(name: Any, params: Mapping, where: str, problems: list[str]
     ``controller.params.n_pop: ...``.
     """
     from twin.control import ControllerNameError, ControllerUnavailable, resolve_controller
-    from twin.scenario import _show, check_keywords
-
     if not isinstance(name, str):
-        problems.append(f"{where}.name: expected a string, got {_show(name)}")
+        problems.append(f"{where}.name: expected a string, got {show(name)}")
         return None
     if ":" in name and not _MODULE_CLASS.fullmatch(name):
-        problems.append(f"{where}.name: {_show(name)} is not 'module:Class' (a dotted module "
+        problems.append(f"{where}.name: {show(name)} is not 'module:Class' (a dotted module "
                         "name, a colon, a class name)")
         return None
     try:
@@ -52,7 +163,7 @@ def check_controller(name: Any, params: Mapping, where: str, problems: list[str]
         problems.append(f"{where}.name: {exc}")
         return None
     except Exception as exc:             # a user's module that fails while it is imported
-        problems.append(f"{where}.name: importing {_show(name)} failed: "
+        problems.append(f"{where}.name: importing {show(name)} failed: "
                         f"{type(exc).__name__}: {exc}")
         return None
     check_keywords(f"{where}.params", cls, params, problems, skip={"net"})
@@ -61,7 +172,7 @@ def check_controller(name: Any, params: Mapping, where: str, problems: list[str]
 
 def check_references(values: dict, bad: set[str], problems: list[str]) -> None:
     """The controller, the network, the faults' units, then the components' own checks."""
-    from twin.scenario import ControllerSpec, FaultSpec, Scenario, _show
+    from twin.scenario import ControllerSpec, FaultSpec, Scenario
 
     ctrl = values.get("controller", ControllerSpec())
     if "controller" not in bad and isinstance(ctrl, ControllerSpec):
@@ -83,7 +194,7 @@ def check_references(values: dict, bad: set[str], problems: list[str]) -> None:
         if isinstance(f, FaultSpec) and f.generator not in names:
             near = difflib.get_close_matches(str(f.generator), names, n=1)
             hint = f" (did you mean {near[0]!r}?)" if near else ""
-            problems.append(f"faults[{i}].generator: no generator {_show(f.generator)} in "
+            problems.append(f"faults[{i}].generator: no generator {show(f.generator)} in "
                             f"{network}{hint}; generators: {', '.join(names)}")
             bad.add("faults")
     if not problems:

@@ -26,16 +26,15 @@ accepts, checked here by name and by type.
 from __future__ import annotations
 
 import dataclasses
-import difflib
-import inspect
 import math
-import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Mapping
 
+from twin.checks import (above, check_references, at_least, check_keywords, each_of, one_of, plain_name, show,
+                         unknown_key, within)
 from twin.errors import TwinError
 from twin.safeyaml import YamlError, load_yaml
 
@@ -60,58 +59,9 @@ def _doc(text: str, default: Any = dataclasses.MISSING, check=None, **kw) -> Any
     return field(default=default, metadata=meta, **kw)
 
 
-def _at_least(low):
-    return lambda v: None if v >= low else f"must be >= {low}, got {v}"
-
-
-def _within(low, high):
-    return lambda v: None if low <= v <= high else f"must be in {low}..{high}, got {v}"
-
-
-def _above(low, high=None):
-    def check(v):
-        if v > low and (high is None or v <= high):
-            return None
-        return f"must be in ({low}, {high}], got {v}" if high is not None \
-            else f"must be > {low}, got {v}"
-    return check
-
-
-def _one_of(*choices):
-    return lambda v: None if v in choices else \
-        f"must be {', '.join(choices[:-1])} or {choices[-1]}, got {_show(v)}"
-
-
-NAME_MAX = 64
-_PLAIN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*")
-
-
-def _plain_name(v: str):
-    """A scenario name becomes a folder name: a plain name, never a path."""
-    if v == "":
-        return None
-    if len(v) > NAME_MAX:
-        return f"at most {NAME_MAX} characters, got {len(v)}"
-    if not _PLAIN_NAME.fullmatch(v) or ".." in v:
-        return (f"must be a plain name (letters, digits, '_', '-', '.', '+'; no path "
-                f"separators or '..'), got {_show(v)}; the results folder is chosen with --out")
-    return None
-
-
-def _show(value: Any, n: int = 80) -> str:
-    """A value as a message shows it: its repr, cut to ``n`` characters."""
-    text = repr(value)
-    return text if len(text) <= n else text[:n - 3] + "..."
-
-
 MAX_HOURS = 10 * 8760
 """Hours one run may simulate: ten years."""
 TABLES = ("metrics", "buses", "generators", "renewables", "branches")
-
-
-def _each_of(items, known) -> list[str]:
-    return [f"[{i}]: unknown table {_show(t)}; known: {', '.join(known)}"
-            for i, t in enumerate(items) if t not in known]
 
 
 @dataclass(frozen=True)
@@ -132,9 +82,9 @@ class ControllerSpec:
 @dataclass(frozen=True)
 class ThermalSpec:
     ramp_fraction: float = _doc("ramp limit per hour, fraction of rated power (Sec. II-C)", 0.25,
-                                _above(0, 1))
-    min_up_h: int = _doc("minimum up time, hours", 4, _at_least(1))
-    min_down_h: int = _doc("minimum down time, hours", 4, _at_least(1))
+                                above(0, 1))
+    min_up_h: int = _doc("minimum up time, hours", 4, at_least(1))
+    min_down_h: int = _doc("minimum down time, hours", 4, at_least(1))
     cost_a: float = _doc("quadratic cost coefficient a, $/MW^2h (Eq. thermal_gen_cost)", 0.0175)
     cost_b: float = _doc("linear cost coefficient b, $/MWh", 1.75)
     cost_c: float = _doc("constant cost coefficient c, $/h", 0.0)
@@ -144,8 +94,8 @@ class ThermalSpec:
 @dataclass(frozen=True)
 class CostSpec:
     reserve: float = _doc("c^r of wind and PV (Eqs. wind_reserve_cost, solar_reserve_cost)", 1.5,
-                         _at_least(0))
-    penalty: float = _doc("c^p of wind and PV (Eqs. wind/solar penalty cost)", 3.0, _at_least(0))
+                         at_least(0))
+    penalty: float = _doc("c^p of wind and PV (Eqs. wind/solar penalty cost)", 3.0, at_least(0))
 
 
 @dataclass(frozen=True)
@@ -158,9 +108,9 @@ class RewardSpec:
 
 @dataclass(frozen=True)
 class PowerFlowSpec:
-    method: str = _doc("auto, radial or newton", "auto", _one_of("auto", "radial", "newton"))
-    tol_mva: float = _doc("largest allowed bus mismatch, MVA", 1e-8, _above(0))
-    max_iter: int = _doc("Newton iterations at most", 20, _within(1, 1000))
+    method: str = _doc("auto, radial or newton", "auto", one_of("auto", "radial", "newton"))
+    tol_mva: float = _doc("largest allowed bus mismatch, MVA", 1e-8, above(0))
+    max_iter: int = _doc("Newton iterations at most", 20, within(1, 1000))
     enforce_q_limits: bool = _doc("hold units at their q limits (PV->PQ) instead of penalising",
                                   False)
 
@@ -169,17 +119,17 @@ class PowerFlowSpec:
 class FaultSpec:
     generator: str = _doc("name of the failing unit (system file)")
     start_h: int = _doc("hour of the run at which it fails (0 = first hour)",
-                        check=_at_least(0))
-    duration_h: int = _doc("hours until it is repaired", 1, _at_least(1))
+                        check=at_least(0))
+    duration_h: int = _doc("hours until it is repaired", 1, at_least(1))
 
 
 @dataclass(frozen=True)
 class EvaluationSpec:
     episodes: int = _doc("N_eval, episodes from random start hours (Sec. IV-A-2)", 100,
-                         _within(1, 100_000))
-    episode_hours: int = _doc("T_end, hours per episode", 100, _within(1, 8760))
+                         within(1, 100_000))
+    episode_hours: int = _doc("T_end, hours per episode", 100, within(1, 8760))
     seed: int = _doc("seed of the start hours and of the episodes' weather", 0,
-                     _within(0, 2 ** 63 - 1))
+                     within(0, 2 ** 63 - 1))
 
 
 @dataclass(frozen=True)
@@ -194,10 +144,10 @@ class OutputSpec:
     tables: tuple[str, ...] = _doc("hourly tables to write: metrics, buses, generators, "
                                    "renewables, branches",
                                    ("metrics", "buses", "generators", "renewables"),
-                                   lambda v: _each_of(v, TABLES))
-    format: str = _doc("parquet or csv", "parquet", _one_of("parquet", "csv"))
+                                   lambda v: each_of(v, TABLES))
+    format: str = _doc("parquet or csv", "parquet", one_of("parquet", "csv"))
     plots: bool = _doc("write the PNG plots", True)
-    checkpoint_every_h: int = _doc("hours between checkpoints (0: none)", 1000, _at_least(0))
+    checkpoint_every_h: int = _doc("hours between checkpoints (0: none)", 1000, at_least(0))
 
 
 @dataclass(frozen=True)
@@ -206,13 +156,13 @@ class Scenario:
 
     network: str = _doc("system name (ieee33, ieee69, ieee118) or system YAML path")
     name: str = _doc("a plain name; the default results folder is results/<name>", "",
-                     _plain_name)
+                     plain_name)
     description: str = _doc("free text", "")
     start_hour: int = _doc("hour of the year of the first step (0 = 1 January 00:00)", 0,
-                           _within(0, 8759))
-    hours: int = _doc("hours to simulate", 8760, _within(1, MAX_HOURS))
-    seed: int = _doc("seed of scenario 0; scenario b uses seed + b", 0, _within(0, 2 ** 63 - 1))
-    scenarios: int = _doc("B, weather-and-load years stepped together", 1, _within(1, 10_000))
+                           within(0, 8759))
+    hours: int = _doc("hours to simulate", 8760, within(1, MAX_HOURS))
+    seed: int = _doc("seed of scenario 0; scenario b uses seed + b", 0, within(0, 2 ** 63 - 1))
+    scenarios: int = _doc("B, weather-and-load years stepped together", 1, within(1, 10_000))
     controller: ControllerSpec = field(default_factory=ControllerSpec)
     load: ModelSpec = field(default_factory=lambda: ModelSpec("rts79"))
     wind: ModelSpec = field(default_factory=lambda: ModelSpec("weibull"))
@@ -344,7 +294,6 @@ def parse_scenario(data: Mapping, *, base_dir: Path | None = None, source: str =
         if len(problems) > n:
             bad.add("network")
     _resolve_checkpoint(values, base_dir)
-    from twin.checks import check_references
     check_references(values, bad, problems)
     if problems:
         raise ScenarioError(_blame(problems, flags or {}), source or None)
@@ -373,67 +322,11 @@ def _model_spec(section: str, raw: Any, problems: list[str]) -> ModelSpec | None
     models = COMPONENT_MODELS[section]
     model = raw.pop("model", next(iter(models)))
     if not isinstance(model, str) or model not in models:
-        problems.append(f"{section}.model: unknown model {_show(model)}; known: "
+        problems.append(f"{section}.model: unknown model {show(model)}; known: "
                         f"{', '.join(models)}")
         return None
     check_keywords(section, model_class(section, model), raw, problems, skip=_BUILDER_ARGS)
     return ModelSpec(model, MappingProxyType(raw))
-
-
-def check_keywords(path: str, cls: type, params: Mapping, problems: list[str],
-                   skip=frozenset()) -> None:
-    """``params`` against the keyword arguments of ``cls``: known names, the type of each default.
-
-    A constructor with ``**kwargs`` hands them on to its base class, whose arguments count too.
-    A default whose annotation allows several types (``int | str``) is not type-checked.
-    """
-    kinds = (inspect.Parameter.KEYWORD_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
-    allowed: dict[str, inspect.Parameter] = {}
-    for klass in cls.__mro__:
-        init = vars(klass).get("__init__")
-        if init is None or klass is object:
-            continue
-        sig = inspect.signature(init)
-        allowed.update({n: p for n, p in sig.parameters.items() if n != "self"
-                        and n not in skip and p.kind in kinds and n not in allowed})
-        if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in sig.parameters.values()):
-            break
-    for key, value in params.items():
-        where = f"{path}.{key}"
-        if key not in allowed:
-            problems.append(_unknown(where, str(key), allowed))
-            continue
-        p = allowed[key]
-        simple = not isinstance(p.annotation, str) or not any(c in p.annotation for c in "|[")
-        if p.default is not inspect.Parameter.empty and p.default is not None and simple:
-            _check_like(where, value, p.default, problems)
-
-
-def _check_like(path: str, value: Any, default: Any, problems: list[str]) -> None:
-    """A parameter must have the type of its default (a number may be a list, one per unit)."""
-    def number(x):
-        return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-    if isinstance(default, bool):
-        ok = isinstance(value, bool)
-        want = "true or false"
-    elif isinstance(default, int):
-        ok = isinstance(value, int) and not isinstance(value, bool)
-        want = "an integer"
-    elif isinstance(default, float):
-        ok = number(value) or (isinstance(value, list) and value and all(map(number, value)))
-        want = "a number or a list of numbers"
-    elif isinstance(default, str):
-        ok, want = isinstance(value, str), "a string"
-    else:
-        return
-    if not ok:
-        problems.append(f"{path}: expected {want}, got {_show(value)}")
-
-
-def _unknown(path: str, key: str, known) -> str:
-    near = difflib.get_close_matches(key, list(known), n=1)
-    hint = f" (did you mean {near[0]!r}?)" if near else ""
-    return f"{path}: unknown key{hint}; known: {', '.join(sorted(known))}"
 
 
 def _build(cls, raw: Any, path: str, problems: list[str], skip=frozenset(),
@@ -453,7 +346,7 @@ def _build(cls, raw: Any, path: str, problems: list[str], skip=frozenset(),
     for key, value in raw.items():
         where = f"{path}.{key}" if path else str(key)
         if key not in fields:
-            problems.append(_unknown(where, str(key), fields))
+            problems.append(unknown_key(where, str(key), fields))
             bad.add(str(key))
             continue
         n = len(problems)
@@ -484,33 +377,33 @@ def _convert(hint, value, where: str, problems: list[str]):
     if origin is tuple:
         (item,) = typing.get_args(hint)[:1]
         if not isinstance(value, list):
-            problems.append(f"{where}: expected a list, got {_show(value)}")
+            problems.append(f"{where}: expected a list, got {show(value)}")
             return ()
         return tuple(_convert(item, v, f"{where}[{i}]", problems) for i, v in enumerate(value))
     if origin in (Mapping, dict) or hint is Mapping:
         if not isinstance(value, dict):
-            problems.append(f"{where}: expected a mapping, got {_show(value)}")
+            problems.append(f"{where}: expected a mapping, got {show(value)}")
             return MappingProxyType({})
         return MappingProxyType(dict(value))
     if hint is bool:
         if not isinstance(value, bool):
-            problems.append(f"{where}: expected true or false, got {_show(value)}")
+            problems.append(f"{where}: expected true or false, got {show(value)}")
         return value
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            problems.append(f"{where}: expected an integer, got {_show(value)}")
+            problems.append(f"{where}: expected an integer, got {show(value)}")
         return value
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            problems.append(f"{where}: expected a number, got {_show(value)}")
+            problems.append(f"{where}: expected a number, got {show(value)}")
             return value
         if not math.isfinite(value):
-            problems.append(f"{where}: expected a finite number, got {_show(value)}")
+            problems.append(f"{where}: expected a finite number, got {show(value)}")
             return value
         return float(value)
     if hint is str:
         if not isinstance(value, str):
-            problems.append(f"{where}: expected a string, got {_show(value)}")
+            problems.append(f"{where}: expected a string, got {show(value)}")
         return value
     return value
 
@@ -527,8 +420,8 @@ def _resolve_network(value: str, base_dir: Path | None, problems: list[str]) -> 
     except (OSError, ValueError):              # a name too long, a NUL byte
         found = False
     if not found:
-        problems.append(f"network: {_show(value)} is neither a shipped system "
-                        f"({', '.join(SHIPPED_SYSTEMS)}) nor an existing file ({_show(str(p))})")
+        problems.append(f"network: {show(value)} is neither a shipped system "
+                        f"({', '.join(SHIPPED_SYSTEMS)}) nor an existing file ({show(str(p))})")
         return value
     return str(p)
 
