@@ -225,6 +225,21 @@ def test_an_unusable_results_folder_is_found_before_computing(tmp_path, capsys):
     assert "a file of that name is in the way" in capsys.readouterr().err
     assert run_quiet(p, tmp_path / "file" / "sub") == 2
     assert "cannot create the results folder" in capsys.readouterr().err
+    # a folder the process may not write into (as root, chmod cannot show it: the refusal
+    # is simulated where the lock file is created)
+    import twin.results
+
+    def refused(path, *a, **k):
+        raise PermissionError(13, "Permission denied", str(path))
+    real_open = twin.results.os.open
+    twin.results.os.open = refused
+    try:
+        assert run_quiet(p, tmp_path / "denied") == 2
+    finally:
+        twin.results.os.open = real_open
+    assert "results folder" in (err := capsys.readouterr().err) and "not writable: Permission " \
+           "denied" in err
+    assert not (tmp_path / "denied" / "metrics.csv").exists()
     if os.geteuid() != 0:                       # root writes into read-only folders
         ro = tmp_path / "ro"
         ro.mkdir()
@@ -265,6 +280,9 @@ def test_a_controller_checkpoint_path_is_read_against_the_scenario(tmp_path):
     assert str(tmp_path / "policies" / "mine.safetensors") in str(err.value)
     sc = load_scenario(SCENARIOS / "year_118.yaml")
     assert sc.controller.params["checkpoint"] == "ieee118"          # a shipped name stays
+    # --controller ddpg on a ddpg scenario keeps its checkpoint (it used the shipped policy)
+    again = load_scenario(p, cli={"controller.name": ("--controller", "ddpg")})
+    assert again.controller.params["checkpoint"] == str(tmp_path / "policies/mine.safetensors")
 
 
 def test_case_files_that_ran_with_wrong_physics_are_refused(tmp_path):
