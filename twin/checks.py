@@ -27,22 +27,26 @@ import difflib
 import inspect
 import math
 import re
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 from twin.errors import TwinError
 
 
 # -- checks of one value, named in the scenario's field declarations ---------------------------
-def at_least(low):
+Check = Callable[[Any], "str | list[str] | None"]
+"""A value's check: None where it is fine, else what is wrong (one problem or several)."""
+
+
+def at_least(low: float) -> Check:
     return lambda v: None if v >= low else f"must be >= {low}, got {v}"
 
 
-def within(low, high):
+def within(low: float, high: float) -> Check:
     return lambda v: None if low <= v <= high else f"must be in {low}..{high}, got {v}"
 
 
-def above(low, high=None):
-    def check(v):
+def above(low: float, high: float | None = None) -> Check:
+    def check(v) -> str | None:
         if v > low and (high is None or v <= high):
             return None
         return f"must be in ({low}, {high}], got {v}" if high is not None \
@@ -50,7 +54,7 @@ def above(low, high=None):
     return check
 
 
-def one_of(*choices):
+def one_of(*choices: str) -> Check:
     return lambda v: None if v in choices else \
         f"must be {', '.join(choices[:-1])} or {choices[-1]}, got {show(v)}"
 
@@ -59,7 +63,7 @@ NAME_MAX = 64
 _PLAIN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*")
 
 
-def plain_name(v: str):
+def plain_name(v: str) -> str | None:
     """A scenario name becomes a folder name: a plain name, never a path."""
     if v == "":
         return None
@@ -77,7 +81,7 @@ def show(value: Any, n: int = 80) -> str:
     return text if len(text) <= n else text[:n - 3] + "..."
 
 
-def each_of(items, known) -> list[str]:
+def each_of(items, known: tuple[str, ...]) -> list[str]:
     return [f"[{i}]: unknown table {show(t)}; known: {', '.join(known)}"
             for i, t in enumerate(items) if t not in known]
 

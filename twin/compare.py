@@ -19,8 +19,11 @@ Writes into the results folder (``--out``, default
   and the messages it left (hours it could not serve).
 
 The results are written after each controller; ``--resume`` skips the
-controllers already evaluated on the same scenario and episodes. Exit status:
-0 done, 1 a controller failed (the rows before are kept), 2 invalid input.
+controllers already evaluated on the same scenario and episodes. Every
+controller's name, packages and parameters are checked before the first
+episode, and the results folder is locked while it is written (:mod:`twin.results`).
+Exit status: 0 done, 1 a controller failed (the rows before are kept), 2
+invalid input or a results folder in use, 130 interrupted.
 """
 
 from __future__ import annotations
