@@ -79,8 +79,9 @@ def network_from_matpower(mpc: MatpowerCase, *, base_mva: float | None = None,
     src = mpc.path
     bus, branch, gen = mpc.bus, mpc.branch, mpc.gen
     bus_id = bus[:, 0]
-    if np.any(bus_id != np.round(bus_id)) or np.any(bus_id < 1):
-        row = int(np.flatnonzero((bus_id != np.round(bus_id)) | (bus_id < 1))[0]) + 1
+    wrong = ~np.isfinite(bus_id) | (bus_id != np.round(bus_id)) | (bus_id < 1) | (bus_id > 2 ** 31)
+    if np.any(wrong):
+        row = int(np.flatnonzero(wrong)[0]) + 1
         raise CaseError("bus number must be a positive integer", file=src, table="bus", row=row)
     index: dict[int, int] = {}
     for row, b in enumerate(bus_id.astype(int), start=1):
@@ -103,7 +104,7 @@ def network_from_matpower(mpc: MatpowerCase, *, base_mva: float | None = None,
         raise CaseError("baseKV must be positive", file=src, table="bus", row=int(bad[0]) + 1)
 
     def bus_of(value: float, table: str, row: int, what: str) -> int:
-        b = int(value)
+        b = int(value) if np.isfinite(value) else None
         if b != value or b not in index:
             raise CaseError(f"{what} {value:g} is not a bus of this case", file=src,
                             table=table, row=row)
@@ -119,6 +120,14 @@ def network_from_matpower(mpc: MatpowerCase, *, base_mva: float | None = None,
         raise CaseError(f"negative branch rating RATE_A = {rate[neg[0]]:g}", file=src,
                         table="branch", row=int(neg[0]) + 1)
     rate = np.where(rate == 0, np.inf, rate)  # MATPOWER: 0 means unlimited
+    for col, what in ((2, "BR_R"), (3, "BR_X")):
+        bad = np.flatnonzero(~(branch[:, col] >= 0))
+        if bad.size:
+            raise CaseError(f"{what} = {branch[bad[0], col]:g}: a branch's resistance and "
+                            "reactance must be finite and >= 0", file=src, table="branch",
+                            row=int(bad[0]) + 1)
+    if base_mva is not None and not (np.isfinite(base_mva) and base_mva > 0):
+        raise CaseError(f"base_mva must be a positive number of MVA, got {base_mva:g}", file=src)
     tap = np.where(branch[:, 8] == 0, 1.0, branch[:, 8])
     scale = 1.0 if base_mva is None else base_mva / mpc.base_mva
     base = mpc.base_mva if base_mva is None else float(base_mva)
@@ -126,11 +135,18 @@ def network_from_matpower(mpc: MatpowerCase, *, base_mva: float | None = None,
     # generators: the one at the slack is the grid infeed; the others become units
     names, buses, rows = [], [], []
     slack_vm = float(bus[slack, 7])
+    slack_row = None
     for r, row in enumerate(gen, start=1):
         b = bus_of(row[0], "gen", r, "generator bus")
         if row[7] <= 0:
             continue
         if b == slack:
+            if slack_row is not None:
+                raise CaseError(f"a second in-service generator at the slack bus (row "
+                                f"{slack_row} is there already): its voltage setpoint would "
+                                "override the first's; the slack bus holds one generator, the "
+                                "grid infeed", file=src, table="gen", row=r)
+            slack_row = r
             slack_vm = float(row[5])
             continue
         names.append(f"G{r}")
