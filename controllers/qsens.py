@@ -52,7 +52,8 @@ class ReactiveSensitivityController(Controller):
         Weight of ``sum (V - 1)^2 / N_L`` against the distance of each unit's q from 0
         in units of its window (weight ``q_weight``); default 1.0.
     q_weight : float
-        Default 1e-4: q is nearly free, a tie-breaker toward using less of it.
+        Default 1e-5: q is nearly free, a tie-breaker toward using less of it (1e-4 left
+        alpha_vol 1.3-1.5 times higher on 33-118 buses at the same SCORE; 1e-3 twice).
     rho : float
         Weight of the squared excess over the tightened limits, in units of the margins
         (default 100).
@@ -73,7 +74,7 @@ class ReactiveSensitivityController(Controller):
     alias = "qsens"
 
     def __init__(self, net, *, vm_margin_pu: float = 0.005, rating_margin: float = 0.03,
-                 q_margin: float = 0.05, vm_weight: float = 1.0, q_weight: float = 1e-4,
+                 q_margin: float = 0.05, vm_weight: float = 1.0, q_weight: float = 1e-5,
                  rho: float = 100.0, curtail_weight: float = 1.0, iterations: int = 16,
                  passes: int = 2, reserve_margin: float = 0.1) -> None:
         super().__init__(net)
