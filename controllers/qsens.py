@@ -25,13 +25,11 @@ scenario's action does not depend on the others in the batch, bit for bit.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from controllers.nominal import NominalController
 from twin.control import Action, Controller, Observation
-from twin.sensitivity import Limits, optimise, sensitivities
+from twin.sensitivity import Limits, check_params, optimise, sensitivities
 
 __all__ = ["ReactiveSensitivityController"]
 
@@ -79,33 +77,13 @@ class ReactiveSensitivityController(Controller):
                  passes: int = 2, reserve_margin: float = 0.1) -> None:
         super().__init__(net)
 
-        def need(ok: bool, name: str, what: str, value) -> None:
-            if not ok:
-                raise ValueError(f"qsens: {name} must be {what}, got {value!r}")
-
-        def number(x) -> bool:
-            return (isinstance(x, (int, float, np.integer, np.floating))
-                    and not isinstance(x, (bool, np.bool_)) and math.isfinite(x))
-
-        def whole(x) -> bool:
-            return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
-
-        need(number(vm_margin_pu) and 0 <= vm_margin_pu < 0.05, "vm_margin_pu",
-             "a number in [0, 0.05)", vm_margin_pu)
-        need(number(rating_margin) and 0 <= rating_margin < 0.5, "rating_margin",
-             "a number in [0, 0.5)", rating_margin)
-        need(number(q_margin) and 0 <= q_margin < 0.5, "q_margin", "a number in [0, 0.5)",
-             q_margin)
-        need(number(vm_weight) and vm_weight >= 0, "vm_weight", "a number >= 0", vm_weight)
-        need(number(q_weight) and q_weight > 0, "q_weight", "a number > 0", q_weight)
-        need(number(rho) and rho > 0, "rho", "a number > 0", rho)
-        need(number(curtail_weight) and curtail_weight >= 0, "curtail_weight",
-             "a number >= 0", curtail_weight)
-        need(whole(iterations) and 1 <= iterations <= 100, "iterations",
-             "an integer in 1..100", iterations)
-        need(whole(passes) and 1 <= passes <= 5, "passes", "an integer in 1..5", passes)
-        need(number(reserve_margin) and reserve_margin >= 0, "reserve_margin",
-             "a number >= 0", reserve_margin)
+        check_params("qsens", [
+            ("vm_margin_pu", vm_margin_pu, 0.0, 0.05), ("rating_margin", rating_margin, 0.0, 0.5),
+            ("q_margin", q_margin, 0.0, 0.5), ("vm_weight", vm_weight, 0.0, None),
+            ("q_weight", q_weight, (0.0,), None), ("rho", rho, (0.0,), None),
+            ("curtail_weight", curtail_weight, 0.0, None),
+            ("iterations", iterations, range(1, 101)), ("passes", passes, range(1, 6)),
+            ("reserve_margin", reserve_margin, 0.0, None)])
         if not net.topology.is_radial:
             raise ValueError(f"qsens: LinDistFlow sensitivities need a radial feeder; "
                              f"{net.name} has {len(net.topology.loops)} loop(s) of in-service "

@@ -42,8 +42,8 @@ from twin.reactive import QSetpoints, q_window, v_setpoints
 if TYPE_CHECKING:
     from twin.hour import HourModel
 
-__all__ = ["Sensitivities", "sensitivities", "Limits", "Correction", "correct", "rowmat",
-           "observation_rows", "state_of"]
+__all__ = ["Sensitivities", "sensitivities", "Limits", "Correction", "correct", "optimise",
+           "rowmat", "observation_rows", "state_of", "check_params"]
 
 
 def rowmat(x: np.ndarray, m: np.ndarray) -> np.ndarray:
@@ -165,16 +165,13 @@ class Limits:
     q_margin: float = 0.05
     """Each unit's q inside its window shrunk by this share of its width at each end."""
     accept: float = 0.5
-    """An action inside the limits by this share of each margin is left as it is."""
+    """An action inside the limits by this share of each margin (in [0, 1)) is left as it is."""
 
     def check(self, where: str = "correct") -> None:
-        for name, hi in (("vm_margin_pu", 0.05), ("rating_margin", 0.5), ("q_margin", 0.5)):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and not isinstance(v, bool)
-                    and 0.0 <= v < hi):
-                raise ValueError(f"{where}: {name} must be a number in [0, {hi}), got {v!r}")
-        if not (isinstance(self.accept, (int, float)) and 0.0 <= self.accept <= 1.0):
-            raise ValueError(f"{where}: accept must be a number in [0, 1], got {self.accept!r}")
+        check_params(where, [("vm_margin_pu", self.vm_margin_pu, 0.0, 0.05),
+                             ("rating_margin", self.rating_margin, 0.0, 0.5),
+                             ("q_margin", self.q_margin, 0.0, 0.5),
+                             ("accept", self.accept, 0.0, 1.0)])
 
 
 @dataclass(frozen=True, eq=False)
@@ -532,25 +529,36 @@ def correct(model: "HourModel", obs: Observation, p_mw: np.ndarray, q_mvar: np.n
     """
     limits = limits or Limits()
     limits.check("correct")
-    _check_solver(iterations, passes, rho, w_curtail, "correct")
+    check_params("correct", [("iterations", iterations, range(1, 101)),
+                             ("passes", passes, range(1, 6)), ("rho", rho, (0.0,), None),
+                             ("w_curtail", w_curtail, 0.0, None)])
     return optimise(model, obs, p_mw, q_mvar, commit, limits, w_vm=0.0, w_anchor=1.0,
                     q_ref_mvar=None, curtail=curtail, w_curtail=w_curtail, rho=rho,
                     iterations=iterations, passes=passes, only_outside=True)
 
 
-def _check_solver(iterations, passes, rho, w_curtail, where: str) -> None:
-    def whole(x):
-        return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
-
-    def number(x):
-        return (isinstance(x, (int, float, np.integer, np.floating))
-                and not isinstance(x, (bool, np.bool_)) and np.isfinite(x))
-
-    for name, v, ok, what in (
-            ("iterations", iterations, whole(iterations) and 1 <= iterations <= 100,
-             "an integer in 1..100"),
-            ("passes", passes, whole(passes) and 1 <= passes <= 5, "an integer in 1..5"),
-            ("rho", rho, number(rho) and rho > 0, "a number > 0"),
-            ("w_curtail", w_curtail, number(w_curtail) and w_curtail >= 0, "a number >= 0")):
+def check_params(where: str, rules) -> None:
+    """One ``ValueError`` naming every bad parameter: ``rules`` are ``(name, value, lo, hi)``
+    for a number in [lo, hi) (``hi=None``: >= lo; ``lo`` as ``(x,)``: > x) or
+    ``(name, value, range)`` for an integer in the range."""
+    bad = []
+    for rule in rules:
+        name, value = rule[:2]
+        if len(rule) == 3:
+            r = rule[2]
+            ok = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_)) \
+                and value in r
+            what = f"an integer in {r.start}..{r.stop - 1}"
+        else:
+            lo, hi = rule[2:]
+            strict = isinstance(lo, tuple)
+            lo = lo[0] if strict else lo
+            ok = (isinstance(value, (int, float, np.integer, np.floating))
+                  and not isinstance(value, (bool, np.bool_)) and bool(np.isfinite(value))
+                  and (value > lo if strict else value >= lo) and (hi is None or value < hi))
+            what = (f"a number {'>' if strict else '>='} {lo:g}" if hi is None
+                    else f"a number in {'(' if strict else '['}{lo:g}, {hi:g})")
         if not ok:
-            raise ValueError(f"{where}: {name} must be {what}, got {v!r}")
+            bad.append(f"{name} must be {what}, got {value!r}")
+    if bad:
+        raise ValueError(f"{where}: " + "; ".join(bad))
