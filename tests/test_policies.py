@@ -1,5 +1,5 @@
-"""The DDPG policies that ship in twin/data/policies: present, loadable, recorded, and (33 buses)
-better than ``nominal`` under the evaluation protocol."""
+"""The learning controller's policies that ship in twin/data/policies: present, loadable,
+recorded, and (118 buses) within 1 % of ``lqp`` under the evaluation protocol."""
 
 from __future__ import annotations
 
@@ -32,28 +32,30 @@ def test_a_policy_ships_for_each_system_with_its_training_record(name):
     meta = policy.meta
     assert meta["network"] == name
     assert meta["command"].startswith("python -m twin.train scenarios/year_")
-    assert isinstance(meta["seed"], int) and meta["episodes"] >= 1
-    assert meta["eval_reward"] > 0 and "eval_nominal_reward" in meta
+    assert isinstance(meta["seed"], int) and meta["stages"][0] == "clone"
+    assert meta["action_mode"] == "q" and policy.hour is not None      # q actions, Z_t read
+    assert meta["clone"]["teacher"] == "qsens" and meta["clone"]["val_mse"] < 0.05
     record = (path.parent / f"{name}.md").read_text(encoding="utf-8")
     assert meta["command"] in record and "wall time" in record
-    log = (path.parent / f"{name}_train_log.csv").read_text().splitlines()
-    assert log[0].startswith("episode,reward,") and len(log) - 1 >= meta["episodes"]
-    assert (path.parent / f"{name}_train_reward.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    log = (path.parent / f"{name}_clone_log.csv").read_text().splitlines()
+    assert log[0].startswith("epoch,train_mse,val_mse") and len(log) - 1 == meta["clone"]["epochs"]
+    assert (path.parent / f"{name}_clone_loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_shipped_33_bus_policy_beats_nominal_on_score_and_alpha_vol():
-    """On 5 evaluation episodes of 100 h (the scenario's evaluation seed, 7); twin.compare's 20
-    and the protocol's 100 are in the policy's record, ieee33.md."""
+def test_shipped_118_bus_policy_is_within_one_percent_of_lqp():
+    """On 5 evaluation episodes of 100 h (the scenario's evaluation seed, 7): SCORE within 1 %
+    of lqp's, at most 2 % of the hours with a violated constraint; twin.compare's 20 and the
+    protocol's 100 episodes are in the policy's record, ieee118.md."""
     from twin.run import evaluate_protocol
 
-    sc = load_scenario(SCENARIOS / "year_33.yaml")
+    sc = load_scenario(SCENARIOS / "year_118.yaml")
     sc = sc.replace(evaluation=dataclasses.replace(sc.evaluation, episodes=5))
-    nominal = evaluate_protocol(sc, controller="nominal")
+    lqp = evaluate_protocol(sc, controller="lqp")
     learned = evaluate_protocol(sc, controller="ddpg")
     assert learned["non_converged_hours"] == 0
-    assert learned["score"] > nominal["score"], (learned["score"], nominal["score"])
-    assert learned["alpha_vol_percent"] < nominal["alpha_vol_percent"], (
-        learned["alpha_vol_percent"], nominal["alpha_vol_percent"])
+    assert learned["score"] > 0.99 * lqp["score"], (learned["score"], lqp["score"])
+    violated = 100 * learned["episode_hours_with_violations"] / (5 * sc.evaluation.episode_hours)
+    assert violated <= 2.0, violated
 
 
 def test_a_policy_is_named_or_given_by_path(tmp_path, monkeypatch):
