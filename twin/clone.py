@@ -39,7 +39,8 @@ from twin.build import build
 from twin.components.base import HOURS_PER_YEAR
 from twin.control import Action
 from twin.env import ExternalController, check_action_mode, history_lookback, window_offsets
-from twin.features import HOUR_QUANTILES, hour_features, node_features
+from twin.features import (HOUR_QUANTILES, hour_feature_size, hour_features,
+                           node_feature_size, node_features)
 from twin.scenario import Scenario
 
 __all__ = ["CloneData", "CloneOptions", "collect", "fit", "clone_policy"]
@@ -135,13 +136,8 @@ def collect(scenario: Scenario, *, teacher: str = "qsens", rows: int = 16, hours
     stage = twin.components["controller"]
     mapping = ExternalController(net, action_mode=action_mode)
     b, n, g = int(rows), net.n_bus, net.n_gen
-    x0 = node_features(net, vm_pu=np.ones((b, n)), va_rad=np.zeros((b, n)),
-                       p_load_mw=np.zeros((b, n)), q_load_mvar=np.zeros((b, n)),
-                       branch_p_mw=np.zeros((b, net.n_branch)),
-                       branch_q_mvar=np.zeros((b, net.n_branch)))
-    f = x0.shape[-1]
-    history = np.zeros((b, span, n, f), dtype=np.float32)
-    hour_arr: np.ndarray | None = None
+    history = np.zeros((b, span, n, node_feature_size(net)), dtype=np.float32)
+    hour_arr = np.zeros((b, int(hours), n, hour_feature_size(HOUR_QUANTILES)), dtype=np.float32)
     target = np.full((b, int(hours), 2 * g), np.nan, dtype=np.float32)
     reward = np.zeros((b, int(hours)), dtype=np.float32)
     violated = np.zeros((b, int(hours)), dtype=np.int16)
@@ -156,12 +152,8 @@ def collect(scenario: Scenario, *, teacher: str = "qsens", rows: int = 16, hours
             branch_q_mvar=grid["branch_q_mvar"])
         j = k - (lookback + 1)
         if j >= 0:
-            nonlocal hour_arr
             obs = stage.last_observation
-            z = hour_features(net, obs, HOUR_QUANTILES)
-            if hour_arr is None:
-                hour_arr = np.zeros((b, int(hours)) + z.shape[1:], dtype=np.float32)
-            hour_arr[:, j] = z
+            hour_arr[:, j] = hour_features(net, obs, HOUR_QUANTILES)
             p = np.asarray(grid["gen_p_mw"], float)
             done = Action(p_mw=p, vm_pu=np.asarray(grid["vm_pu"])[:, net.gens.bus])
             a = mapping.normalise(obs, done, q_mvar=grid["gen_q_mvar"])
