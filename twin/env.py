@@ -70,6 +70,7 @@ from twin.components.base import HOURS_PER_YEAR
 from twin.control import Action, Controller, Observation
 from twin.features import hour_feature_size, hour_features, node_feature_size, node_features
 from twin.reactive import q_window, v_setpoints
+from twin.sensitivity import correct
 from twin.scenario import Scenario, load_scenario
 
 __all__ = ["TwinEnv", "TwinVectorEnv", "ExternalController", "ACTION_MODES", "history_lookback",
@@ -170,16 +171,14 @@ class ExternalController(Controller):
         if self.action_mode == "v":
             v = gens.vm_min_pu + u_2 * (gens.vm_max_pu - gens.vm_min_pu)
             return Action(p_mw=p, vm_pu=v, commit=commit)
-        p_out, _ = self.model.unit_output(obs, p, commit)
+        p_out, on = self.model.unit_output(obs, p, commit)
         lo, hi = q_window(self.net, p_out)
         q = lo + u_2 * (hi - lo)
         if self.correction is not None:
-            from twin.sensitivity import correct
-
             fixed = correct(self.model, obs, p, q, commit, limits=self.correction)
             self.last_q_mvar = fixed.q_mvar
             return Action(p_mw=fixed.p_mw, vm_pu=fixed.vm_pu, commit=commit)
-        held = v_setpoints(self.model, obs, p, q, commit)
+        held = v_setpoints(self.model, obs, p, q, commit, units=(p_out, on))
         self.last_q_mvar = held.q_mvar
         return Action(p_mw=p, vm_pu=held.vm_pu, commit=commit)
 

@@ -412,7 +412,7 @@ def optimise(model: "HourModel", obs: Observation, p_mw: np.ndarray, q_mvar: np.
     a = limits.accept if only_outside else 1.0
     q_in = np.where(on, np.clip(np.asarray(q_mvar, float), lo + a * limits.q_margin * width,
                                 hi - a * limits.q_margin * width), 0.0)
-    qs = v_setpoints(model, obs, p_out, q_in, commit)
+    qs = v_setpoints(model, obs, p_out, q_in, commit, units=(p_out, on))
     n_pf = p_out.shape[0]
     st = state_of(sens, qs.result)
     ok = inside(sens, st, limits, limits.accept)

@@ -170,6 +170,7 @@ from twin.control import Action, Controller, Observation
 from twin.env import ExternalController, history_lookback, window_offsets
 from twin.errors import TwinError
 from twin.features import hour_features, node_feature_size, node_features
+from twin.sensitivity import Limits
 
 __all__ = ["DDPGConfig", "DDPGAgent", "Normaliser", "Policy", "CheckpointError",
            "save_checkpoint", "load_checkpoint", "DDPGController", "shipped_policies",
@@ -1102,8 +1103,6 @@ class DDPGController(Controller):
             raise CheckpointError(self.checkpoint, "the correction step works on q actions; "
                                                    "this policy sets v (action_mode 'v')")
         self.correction = correction
-        from twin.sensitivity import Limits
-
         self.mapping = ExternalController(net, reserve_margin=reserve_margin, action_mode=trained,
                                           correction=Limits() if correction else None)
         self.flat_keep = np.flatnonzero(self.policy.keep.ravel())
