@@ -109,3 +109,16 @@ def test_fine_tuning_starts_from_the_cloned_policy_and_resumes(scenario, tmp_pat
     summary = train(scenario, out=tmp_path / "ft", resume=True, progress=False,
                     options=TrainOptions(**{**train_opts, "episodes": 2}), log=lambda *a: None)
     assert summary["episodes"] == 2
+
+
+def test_a_wrong_teacher_or_a_policy_of_another_network_is_named(tmp_path, capsys):
+    from twin.train import main
+
+    assert main(["scenarios/year_33.yaml", "--clone", "qsns", "--out", str(tmp_path / "a"),
+                 "--quiet"]) == 2
+    assert "--clone: unknown controller 'qsns' (did you mean 'qsens'?)" in capsys.readouterr().err
+    assert main(["scenarios/year_69.yaml", "--init", "twin/data/policies/ieee33.safetensors",
+                 "--episodes", "1", "--eval-every", "0", "--out", str(tmp_path / "b"),
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "ieee33.safetensors: trained on network 'ieee33'" in err and "not 'ieee69'" in err

@@ -278,6 +278,12 @@ def clone_policy(scenario: Scenario, out, options: CloneOptions, *, seed: int = 
     from controllers.ddpg.hourstate import HourNormaliser
 
     options.check()
+    from twin.control import resolve_controller
+
+    try:
+        resolve_controller(options.teacher)
+    except ValueError as exc:
+        raise ValueError(f"--clone: {exc}") from None
     out = Path(out)
     args = dict(ddpg or {})
     args.setdefault("reward_scale", 1.0)

@@ -286,6 +286,8 @@ def train(scenario: Scenario | str | os.PathLike, *, out: str | os.PathLike | No
             "action_mode": trained}})
     mode = str(opts.ddpg.get("action_mode", DDPGConfig.action_mode))
     env = TwinEnv(scenario, episode_hours=opts.episode_hours, action_mode=mode)
+    if start is not None:
+        load_checkpoint(opts.init, net=env.net)            # names the file and the mismatch
     eval_env = reference = None
     if opts.eval_every:
         eval_env = TwinVectorEnv(scenario, opts.eval_episodes, episode_hours=opts.episode_hours,
