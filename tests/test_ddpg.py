@@ -662,3 +662,29 @@ def test_controller_decides_as_the_policy_on_the_environments_windows(trained):
     with torch.no_grad():
         want = ctrl.policy(*raw).numpy()
     np.testing.assert_allclose(ctrl.last_action, want, rtol=0, atol=1e-6)
+
+
+def test_snap_sets_renewable_p_near_a_bound_to_it_and_leaves_the_rest():
+    from controllers.ddpg.agent import snap_bounds
+
+    a = np.array([[0.95, 0.79, -0.85, 0.99, 0.95, -0.99],
+                  [0.81, 0.80, -0.80, 0.0, 1.0, 0.5]])
+    units = np.array([0, 1, 2])                           # renewable units of n_gen = 3
+    got = snap_bounds(a.copy(), units[:2], 0.2)
+    np.testing.assert_array_equal(got[:, :2], [[1.0, 0.79], [1.0, 1.0]])
+    np.testing.assert_array_equal(got[:, 2:], a[:, 2:])   # thermal p and every q entry as given
+    got = snap_bounds(a.copy(), units, 0.2)
+    assert got[0, 2] == -1.0 and got[1, 2] == -1.0        # the lower bound alike
+    np.testing.assert_array_equal(snap_bounds(a.copy(), units, 0.0), a)
+
+
+def test_snap_is_checked_and_reaches_only_renewable_units(trained):
+    from controllers.ddpg.agent import DDPGController
+
+    _, path = trained
+    net = load_case("ieee33")
+    with pytest.raises(ValueError, match=r"snap must be a number in \[0, 1\), got 1.5"):
+        DDPGController(net, checkpoint=path, snap=1.5)
+    ctrl = DDPGController(net, checkpoint=path)
+    kinds = np.asarray(net.gens.kind)[ctrl._renewable]
+    assert ctrl._renewable.size == 10 and set(kinds) == {"wind", "pv"}

@@ -1039,6 +1039,30 @@ def load_checkpoint(path: str | os.PathLike, *, net=None,
 
 
 # -- the controller ----------------------------------------------------------------------------
+SNAP = 0.2
+"""Default of the ``ddpg`` parameter ``snap``: renewable units' p entries within this of -1
+or 1 are set to it (measured, README "The learning controller")."""
+
+
+def snap_bounds(a: np.ndarray, units: np.ndarray, snap: float) -> np.ndarray:
+    """The tanh action ``a`` (B, 2 n_gen) with the p entries of ``units`` (indices) within
+    ``snap`` of a bound set to that bound.
+
+    A tanh output reaches +-1 only in the limit, so a policy that learned "all the
+    available power" (what the teacher gives its renewable units nearly every hour)
+    answers 0.9 or so and the unit curtails part of its power: on the shipped
+    policies alpha_RER was 99.5-99.8 % against the teacher's 99.8-99.98 %. Thermal
+    units' p and every q entry keep their value: their windows' bounds are ramp and
+    capability limits the teacher stays inside, so a value near one is a decision,
+    not a rounding of one.
+    """
+    if snap <= 0.0 or units.size == 0:
+        return a
+    p = a[:, units]
+    a[:, units] = np.where(p >= 1.0 - snap, 1.0, np.where(p <= snap - 1.0, -1.0, p))
+    return a
+
+
 class DDPGController(Controller):
     """The ``ddpg`` controller: a trained policy (``checkpoint``, a :func:`save_checkpoint` file,
     or the name of a shipped one; by default the one shipped for the network, if any).
@@ -1057,7 +1081,9 @@ class DDPGController(Controller):
 
     A policy that reads the hour gets Z_t of this observation. The action mode is
     the policy's (``action_mode``, if given, must match it: a policy of the other mode
-    is refused naming the file). A q policy's action goes through the correction step
+    is refused naming the file). Renewable units' p entries within ``snap`` of a bound are
+    set to it (:func:`snap_bounds`; 0 leaves the tanh output as it is). A q policy's action goes
+    through the correction step
     (``correction``, on by default for q: :func:`twin.sensitivity.correct`, a few
     iterations on LinDistFlow sensitivities and one power flow that pull it back inside
     the limits with margins, leaving an action already inside them as it is).
@@ -1068,8 +1094,12 @@ class DDPGController(Controller):
     def __init__(self, net, *, checkpoint: str | os.PathLike | None = None,
                  reserve_margin: float = 0.1, threads: int | str | None = "auto",
                  trace: bool = True, action_mode: str | None = None,
-                 correction: bool | None = None) -> None:
+                 correction: bool | None = None, snap: float = SNAP) -> None:
         super().__init__(net)
+        if not (isinstance(snap, (int, float)) and 0.0 <= snap < 1.0):
+            raise ValueError(f"ddpg: snap must be a number in [0, 1), got {snap!r}")
+        self.snap = float(snap)
+        self._renewable = np.flatnonzero(np.isin(np.asarray(net.gens.kind), ("wind", "pv")))
         if not (threads in (None, "auto") or (isinstance(threads, int) and threads >= 1)):
             raise ValueError(f"ddpg: threads must be 'auto', None or an int >= 1, got {threads!r}")
         self.threads = threads
@@ -1111,7 +1141,8 @@ class DDPGController(Controller):
         self._offsets_all = np.concatenate(self.offsets)
         self._grain_sizes = [int(o.size) for o in self.offsets]
         self.last_action: np.ndarray | None = None
-        """(B, 2 n_gen) tanh action of the last hour, for diagnostics."""
+        """(B, 2 n_gen) tanh action of the last hour as the policy gave it (before
+        :func:`snap_bounds`), for diagnostics."""
         self._hist: np.ndarray | None = None
         self._filled = 0
         self._load: tuple[np.ndarray, np.ndarray] | None = None
@@ -1157,7 +1188,7 @@ class DDPGController(Controller):
             windows[0] = torch.cat([windows[0], hour(torch.from_numpy(z))], dim=-1)
         a = self._forward(windows).numpy().astype(np.float64)
         self.last_action = a
-        self.mapping.pending = a
+        self.mapping.pending = snap_bounds(a.copy(), self._renewable, self.snap)
         return self.mapping.act(obs)
 
     def _set_threads(self, batch: int) -> None:
