@@ -38,6 +38,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from powerflow import CpuWatch, machine  # noqa: E402  (the same machine report and CPU watch)
+from yardstick import yardstick_line  # noqa: E402  (the machine's speed, beside every figure)
 
 from twin.build import build  # noqa: E402
 from twin.recorder import Recorder  # noqa: E402
@@ -76,6 +77,7 @@ def main(argv=None) -> int:
     systems = [s.strip() for s in args.systems.split(",")]
     ctrls = [c.strip() for c in args.controllers.split(",")]
     print(f"machine: {machine()}")
+    print(yardstick_line("before"))
     print(f"{args.hours} h from hour {args.start} of year_<n>.yaml, B = 1; controller stage "
           "wall time per step, median (max)\n")
     head = (f"{'system':>7} {'controller':>10} {'twin s/step':>12} {'max':>8} "
@@ -98,6 +100,7 @@ def main(argv=None) -> int:
                   f"{(f'{target:g}' if target else '-'):>8} {r['reward']:>11.2f} "
                   f"{r['violated_h']:>10} {r['messages']:>8}", flush=True)
     print(f"\n{watch.text()}")
+    print(yardstick_line("after"))
     return 0
 
 

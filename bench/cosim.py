@@ -68,6 +68,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from powerflow import CpuWatch, machine  # noqa: E402  (the same machine report and CPU watch)
+from yardstick import yardstick_line  # noqa: E402  (the machine's speed, beside every figure)
 
 from twin.build import build  # noqa: E402
 from twin.components.base import HOURS_PER_YEAR  # noqa: E402
@@ -376,6 +377,7 @@ def main(argv=None) -> int:
     t_start = time.perf_counter()
     print("twin co-simulation benchmark" + (" (quick)" if args.quick else ""))
     print(f"machine: {machine()}")
+    print(yardstick_line("before"))
     print(f"versions: {versions()}")
     t_warm = warm_up(tags, batch)
     print(f"numba warmed up first ({WARMUP_H} h runs of every system, and of ieee118 at "
@@ -412,6 +414,7 @@ def main(argv=None) -> int:
     targets = print_targets(year_118, batch_run.wall_s * scale, label, pp_res)
     total = time.perf_counter() - t_start
     print(f"\ntotal wall time {total:.1f} s; {watch_all.text()}")
+    print(yardstick_line("after"))
 
     if args.json:
         data = {"quick": args.quick, "repeats": repeats, "machine": machine(),

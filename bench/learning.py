@@ -54,6 +54,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from powerflow import CpuWatch, machine  # noqa: E402
+from yardstick import yardstick_line  # noqa: E402  (the machine's speed, beside every figure)
 
 PAPER_EPISODE_S = {"33": 30.0, "69": 74.0, "118": 102.0}
 """Seconds per 128-step training episode, the paper (TITAN RTX)."""
@@ -230,7 +231,8 @@ def main(argv=None) -> int:
                     help="also time python -m twin.run scenarios/year_118.yaml")
     args = ap.parse_args(argv)
     systems = [s.strip() for s in args.systems.split(",")]
-    print(f"machine: {machine()}\n")
+    print(f"machine: {machine()}")
+    print(yardstick_line("before") + "\n")
     watch = CpuWatch()
     print("training, 128-step episode with one update per step (s)")
     print(f"{'system':>7} {'twin':>8} {'paper':>7} {'paper/twin':>10} {'target':>7} "
@@ -271,6 +273,7 @@ def main(argv=None) -> int:
         print(f"\nmain job, python -m twin.run scenarios/year_118.yaml: {wall:.1f} s "
               f"(target {TARGET_MAIN_JOB_S:g} s)")
     print(f"\n{watch.text()}")
+    print(yardstick_line("after"))
     return 0
 
 

@@ -71,6 +71,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from twin.grid import load_case, solve, solve_batch  # noqa: E402
+from yardstick import yardstick_line  # noqa: E402  (the machine's speed, beside every figure)
 
 BATCH_SIZES = (1, 64, 1024, 8760)
 TOL_MVA = 1e-8       # twin's and pandapower's mismatch tolerance (MVA)
@@ -668,6 +669,7 @@ def main(argv=None) -> int:
     t_start = time.perf_counter()
     print("twin power-flow benchmark" + (" (quick)" if args.quick else ""))
     print(f"machine: {machine()}")
+    print(yardstick_line("before"))
     print(f"versions: {versions()}")
     print(f"repeats: single solves {cfg.single}, batch B=1/64: {cfg.batch_repeats(64)}, "
           f"B=1024: {cfg.batch_repeats(1024)}, B=8760: {cfg.batch_repeats(8760)}, "
@@ -695,6 +697,7 @@ def main(argv=None) -> int:
             print_targets(ref)
         print(f"  ({time.perf_counter() - t_sys:.1f} s)")
     print(f"\ntotal wall time {time.perf_counter() - t_start:.1f} s; {watch_all.text()}")
+    print(yardstick_line("after"))
     return 0
 
 
