@@ -54,7 +54,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from powerflow import CpuWatch, machine  # noqa: E402
-from yardstick import yardstick_line  # noqa: E402  (the machine's speed, beside every figure)
+from yardstick import REFERENCE_MS, yardstick_line, yardstick_ms  # noqa: E402  (the machine's speed)
 
 PAPER_EPISODE_S = {"33": 30.0, "69": 74.0, "118": 102.0}
 """Seconds per 128-step training episode, the paper (TITAN RTX)."""
@@ -269,9 +269,15 @@ def main(argv=None) -> int:
             r = clone_stage(s, args.clone, args.clone_rows, args.clone_hours)
             print(f"{s:>7} {r['collect_per_h']:>29.4f} {r['fit_per_1000']:>24.1f}", flush=True)
     if args.main_job:
+        before = yardstick_ms()
         wall = main_job()
-        print(f"\nmain job, python -m twin.run scenarios/year_118.yaml: {wall:.1f} s "
-              f"(target {TARGET_MAIN_JOB_S:g} s)")
+        after = yardstick_ms()
+        text = f"\nmain job, python -m twin.run scenarios/year_118.yaml: {wall:.1f} s"
+        if before is not None and after is not None:
+            mid = (before + after) / 2
+            text += (f", yardstick {before:.1f} / {after:.1f} ms before / after: "
+                     f"{wall * REFERENCE_MS / mid:.1f} s at the reference speed")
+        print(f"{text} (target {TARGET_MAIN_JOB_S:g} s at the reference speed)")
     print(f"\n{watch.text()}")
     print(yardstick_line("after"))
     return 0
