@@ -70,7 +70,7 @@ def _fd_point(tw, elastic):
     prob = ctrl.nlp(obs, 0, elastic=elastic)
     rng = np.random.default_rng(7)
     x = prob.start(obs, 0, None) + 0.01 * rng.standard_normal(prob.n_x)
-    x[prob.o_z] = 0.05                     # z > 0 inside its bound
+    x[prob.var.z.start] = 0.05             # z > 0 inside its bound
     return prob, x, rng.standard_normal(prob.n_g)
 
 
@@ -226,7 +226,7 @@ def test_units_sharing_a_bus_get_the_twins_reactive_split(cyipopt, day33):
         prob = tw.controller._nlps[(tw.components["controller"].last_observation
                                     .p_quantiles_mw.shape[-1], False)]
         x = tw.controller._warm[0]["x"]
-        q_u = prob.alpha + prob.beta * x[prob.o_q:prob.o_t][prob.gb_of]
+        q_u = prob.hour.alpha + prob.hour.beta * x[prob.var.q.slice][prob.structure.gb_of]
         np.testing.assert_allclose(q_u, out["grid"]["gen_q_mvar"][0], atol=1e-6)
         assert out["metrics"]["n_violated"][0] == 0
         seen.append(out["grid"]["gen_q_mvar"][0][[w1, s1]])
