@@ -321,6 +321,14 @@ class Scheduler:
 
     def set_state(self, state: dict) -> None:
         """Restore :meth:`get_state` (after :meth:`setup` with the same scenarios)."""
+        # a state saved by a twin whose components published fewer outputs (an older version)
+        # would fail an hour later on a missing input: refuse it here, naming what is missing
+        missing = [f"{n}.{port}" for n in self.order
+                   for port in sorted(self.components[n].output_names
+                                      - set(state["outputs"].get(n, {})))]
+        if missing:
+            raise SchedulerError(f"the saved state lacks the outputs {', '.join(missing)} "
+                                 "(saved by another version of twin?)")
         self.now_h = float(state["now_h"])
         self._ext = {n: {k: np.array(v) for k, v in p.items()}
                      for n, p in state["external"].items()}
