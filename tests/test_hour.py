@@ -41,10 +41,9 @@ def test_candidates_score_what_the_run_records(recorded):
             got = model.evaluate(obs, ctrl["gen_p_mw"][b:b + 1], ctrl["gen_vm_pu"][b:b + 1],
                                  ctrl["commit_request"][b], scenario=b)
             for k in OUTPUTS:
-                # the run warm-starts from its complex voltages, the model from the observed
-                # magnitudes and angles: the same solution within the power flow's tolerance
-                np.testing.assert_allclose(got[k][0], met[k][b], rtol=1e-9, atol=1e-9,
-                                           err_msg=f"{k} at {t_h} h")
+                # bit for bit: the model's power flow starts where the grid's does (hours that
+                # do not converge, and wild actions: tests/test_plant.py)
+                np.testing.assert_array_equal(got[k][0], met[k][b], err_msg=f"{k} at {t_h} h")
     # the outage and the repair hour are among them: the unit rules were predicted too
     assert {10.0, 16.0} <= {t for t, *_ in hours}
 

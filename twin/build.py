@@ -28,6 +28,7 @@ from twin.components.thermal import ThermalUnits
 from twin.control import Controller, ControllerStage, resolve_controller
 from twin.grid import Network, load_case
 from twin.hour import HourModel
+from twin.plant import GRADED_GRID_PORTS
 from twin.scenario import Scenario, ScenarioError, model_class
 from twin.scheduler import Connection, InputEvent, Scheduler
 
@@ -184,7 +185,8 @@ def _wiring() -> list[Connection]:
                                ("can_shut_down", "can_shut_down"),
                                ("can_start_up", "can_start_up")):
         cons.append(C("thermal", src_port, "controller", dst_port, delayed=True))
-    for port in ("vm_pu", "va_rad", "branch_p_mw", "branch_q_mvar", "gen_q_mvar"):
+    for port in ("vm_pu", "va_rad", "branch_p_mw", "branch_q_mvar", "gen_q_mvar",
+                 "v_start_re_pu", "v_start_im_pu"):
         cons.append(C("grid", port, "controller", port, delayed=True))
     cons += [C("controller", "p_request_mw", "thermal", "p_request_mw"),
              C("controller", "commit_request", "thermal", "commit_request"),
@@ -194,8 +196,7 @@ def _wiring() -> list[Connection]:
              C("thermal", "on", "grid", "thermal_on"),
              C("thermal", "cost_per_h", "metrics", "thermal_cost_per_h"),
              C("controller", "p_avail_mw", "metrics", "p_avail_mw")]
-    for port in ("vm_pu", "converged", "vm_violation", "gen_q_violation", "branch_overload",
-                 "gen_p_mw", "p_loss_mw", "slack_p_mw", "balance_error_mw"):
+    for port in GRADED_GRID_PORTS:        # what the hour model grades too
         cons.append(C("grid", port, "metrics", port))
     return cons
 

@@ -32,6 +32,8 @@ import numpy as np
 from twin.components.base import Component, Port
 from twin.errors import TwinError
 from twin.grid import Network
+from twin.hour import HourModel
+from twin.plant import bound_setpoints, join_start, thermal_request
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,6 +68,9 @@ class Observation:
     branch_q_mvar: np.ndarray
     gen_available: np.ndarray
     """(B, n_gen) False for a failed unit."""
+    v_start_pu: np.ndarray
+    """(B, n_bus) complex voltages this hour's power flow starts from: last hour's solution,
+    or a flat start after an hour that did not converge (:func:`twin.plant.next_start`)."""
     gen_q_mvar: np.ndarray | None = None
     """(B, n_gen) last hour's reactive output of every unit (None where the stage is not wired
     to the grid's output)."""
@@ -103,7 +108,6 @@ class Controller:
     def model(self):
         """The :class:`twin.hour.HourModel` of the scenario (bound by the build; Table defaults otherwise)."""
         if self._model is None:
-            from twin.hour import HourModel
             self._model = HourModel(self.net)
         return self._model
 
@@ -182,18 +186,6 @@ def resolve_controller(name: str) -> type[Controller]:
     return obj
 
 
-def bound_setpoints(net: Network, p_lo_mw, p_hi_mw, p_mw, vm_pu) -> tuple[np.ndarray, np.ndarray]:
-    """Setpoints held inside the hour's bounds: p in [p_lo, p_hi], v in each unit's voltage limits.
-
-    What the stage does to every action, and what :class:`twin.hour.HourModel`
-    does to candidates, so that a candidate scores what the run would record.
-    """
-    gens = net.gens
-    p_c = np.minimum(np.maximum(p_mw, p_lo_mw), p_hi_mw)
-    v_c = np.minimum(np.maximum(vm_pu, gens.vm_min_pu), gens.vm_max_pu)
-    return p_c, v_c
-
-
 # -- the stage -----------------------------------------------------------------------------
 _G, _T = ("gen",), ("thermal",)
 
@@ -217,6 +209,8 @@ class ControllerStage(Component):
         Port("branch_p_mw", "MW", "input", ("branch",), "last hour"),
         Port("branch_q_mvar", "MVAr", "input", ("branch",), "last hour"),
         Port("gen_q_mvar", "MVAr", "input", _G, "last hour's reactive output"),
+        Port("v_start_re_pu", "p.u.", "input", ("bus",), "where this hour's power flow starts"),
+        Port("v_start_im_pu", "p.u.", "input", ("bus",)),
         Port("gen_p_mw", "MW", "output", _G, "active setpoints, inside the hour's bounds"),
         Port("gen_vm_pu", "p.u.", "output", _G), Port("p_avail_mw", "MW", "output", _G),
         Port("p_request_mw", "MW", "output", _T, "thermal setpoints"),
@@ -273,7 +267,9 @@ class ControllerStage(Component):
             thermal_p_mw=inp["thermal_p_mw"], can_shut_down=inp["can_shut_down"],
             can_start_up=inp["can_start_up"], vm_pu=inp["vm_pu"], va_rad=inp["va_rad"],
             branch_p_mw=inp["branch_p_mw"], branch_q_mvar=inp["branch_q_mvar"],
-            gen_available=avail_gen, gen_q_mvar=inp.get("gen_q_mvar"))
+            gen_available=avail_gen,
+            v_start_pu=join_start(inp["v_start_re_pu"], inp["v_start_im_pu"]),
+            gen_q_mvar=inp.get("gen_q_mvar"))
 
     def _step(self, t_h: float, dt_h: float) -> None:
         obs = self.observe(t_h)
@@ -299,10 +295,8 @@ class ControllerStage(Component):
         th = self.idx["thermal"]
         commit = (np.asarray(obs.thermal_on, bool) if act.commit is None
                   else np.asarray(act.commit, bool))
-        # a thermal request is a setpoint for the unit: shutting down is asked by commit=False
-        request = np.where(commit, np.asarray(p, float)[:, th], 0.0) if th.size else p[:, th]
         self._out = {"gen_p_mw": p_c, "gen_vm_pu": v_c, "p_avail_mw": obs.p_avail_mw,
-                     "p_request_mw": np.clip(request, 0.0, gens.p_max_mw[th]),
+                     "p_request_mw": thermal_request(p[:, th], commit, gens.p_max_mw[th]),
                      "commit_request": np.broadcast_to(commit, (b, th.size)).copy(),
                      "n_clipped": clipped.astype(np.int64)}
 

@@ -1,23 +1,27 @@
 """One hour of the twin for candidate setpoints: what the optimizing controllers search with.
 
 :class:`HourModel` answers "what would this hour score if the units were given
-these setpoints?" for a whole population of candidates at once. It runs the
-pieces the scheduler steps, in the same order and with the same options:
+these setpoints?" for a whole population of candidates at once. It calls the
+functions the components step with (:mod:`twin.plant`), in the same order and
+with the same options:
 
-1. the controller stage's bounds (:func:`twin.control.bound_setpoints`);
+1. the controller stage's bounds and thermal request
+   (:func:`twin.plant.bound_setpoints`, :func:`twin.plant.thermal_request`);
 2. the thermal unit rules (:func:`twin.components.thermal.thermal_response`),
    from the window and flags the units published last hour;
-3. the batched AC power flow with the scenario's ``power_flow`` options,
-   warm-started from last hour's voltages;
-4. the metrics component's grading (:meth:`twin.components.reward.HourlyMetrics.grade`):
-   the reward of Eq. (reward_func) with its -10 penalties and the hour's term
-   of Eq. (optimization_obj).
+3. the units' dispatch and the batched AC power flow with the scenario's
+   ``power_flow`` options (:func:`twin.plant.dispatch`, :func:`twin.plant.solve_hour`),
+   from the voltages the grid published as this hour's start (the observation's
+   ``v_start_pu``, the rule of :func:`twin.plant.next_start`);
+4. the metrics component's grading (:meth:`twin.components.reward.HourlyMetrics.grade`)
+   of the grid's outputs it reads: the reward of Eq. (reward_func) with its -10
+   penalties and the hour's term of Eq. (optimization_obj).
 
-So a candidate scores exactly what the run then records for it (the tests
-check this), and no controller carries a second copy of the physics or of the
-reward. The model also carries the objective's weights and cost
-coefficients, for the controllers that build their own optimization problem
-(``ip``, ``lqp``).
+So a candidate scores exactly what the run then records for it, bit for bit,
+converged or not (``tests/test_plant.py``), and no controller carries a second
+copy of the physics or of the reward. The model also carries the objective's
+weights and cost coefficients, for the controllers that build their own
+optimization problem (``ip``, ``lqp``).
 """
 
 from __future__ import annotations
@@ -29,10 +33,13 @@ import numpy as np
 from twin import metrics
 from twin.components.reward import HourlyMetrics
 from twin.components.thermal import thermal_response
-from twin.control import Observation, bound_setpoints
-from twin.grid import Network, solve_batch
+from twin.grid import Network
+from twin.plant import (GRADED_GRID_PORTS, POWER_FLOW_DEFAULTS, bound_setpoints, dispatch,
+                        grid_outputs, solve_hour, thermal_request)
 
 if TYPE_CHECKING:
+    # annotations only: the controller protocol builds on this model (twin.control imports it)
+    from twin.control import Observation
     from twin.scenario import Scenario
 
 __all__ = ["HourModel"]
@@ -65,8 +72,7 @@ class HourModel:
         self.cost_b = np.broadcast_to(np.asarray(cost_b, float), (n_t,)).copy()
         self.cost_c = np.broadcast_to(np.asarray(cost_c, float), (n_t,)).copy()
         self.load_bus = self.metrics.load_bus
-        self.pf_options = {"method": "auto", "tol_mva": 1e-8, "max_iter": 20,
-                           "enforce_q_limits": False, **(pf_options or {})}
+        self.pf_options = {**POWER_FLOW_DEFAULTS, **(pf_options or {})}
         self.n_evaluations = 0
         """Candidates evaluated so far (each is one AC power flow)."""
         self._cache = None
@@ -140,30 +146,25 @@ class HourModel:
             def row(a):
                 return np.asarray(a)[s]
         p, v = bound_setpoints(net, row(obs.p_lo_mw), row(obs.p_hi_mw), p_mw, vm_pu)
-        p, in_service, c_th = self._units(obs, s, p, row(obs.gen_available), commit)
-        fixed = self._fixed_rows(obs, scenario if np.ndim(scenario) == 0 else s)
-        v0 = fixed["v0"]
-        if v0.shape[0] != n_p:
-            v0 = np.broadcast_to(v0, (n_p, net.n_bus))
-        res = solve_batch(net, p_load_mw=row(obs.p_load_mw), q_load_mvar=row(obs.q_load_mvar),
-                          gen_p_mw=p, gen_vm_pu=v, gen_in_service=in_service, v_init=v0,
-                          **(self.pf_options if max_iter is None
-                             else {**self.pf_options,
-                                   "max_iter": min(max_iter, self.pf_options["max_iter"])}))
+        gen_p, in_service, c_th = self._units(obs, s, p, row(obs.gen_available), commit)
+        options = (self.pf_options if max_iter is None
+                   else {**self.pf_options, "max_iter": min(max_iter, self.pf_options["max_iter"])})
+        res = solve_hour(net, p_load_mw=row(obs.p_load_mw), q_load_mvar=row(obs.q_load_mvar),
+                         gen_p_mw=gen_p, gen_vm_pu=v, gen_in_service=in_service,
+                         v_start=row(obs.v_start_pu), options=options)
         self.n_evaluations += n_p
-        q_w, q_s = fixed["quant_wind"], fixed["quant_pv"]
+        quant = self._quantiles(obs, scenario if np.ndim(scenario) == 0 else s)
+        q_w, q_s = quant["wind"], quant["pv"]
         if q_w.shape[0] != n_p:
             q_w = np.broadcast_to(q_w, (n_p,) + q_w.shape[1:])
             q_s = np.broadcast_to(q_s, (n_p,) + q_s.shape[1:])
+        grid = grid_outputs(res, GRADED_GRID_PORTS)
         graded = self.metrics.grade({
-            "vm_pu": res.vm_pu, "converged": res.converged, "vm_violation": res.vm_violation,
-            "gen_q_violation": res.gen_q_violation, "branch_overload": res.branch_overload,
-            "gen_p_mw": res.gen_p_mw, "p_avail_mw": row(obs.p_avail_mw),
-            "wind_p_quantiles_mw": q_w, "solar_p_quantiles_mw": q_s, "thermal_cost_per_h": c_th,
-            "p_load_mw": row(obs.p_load_mw), "p_loss_mw": res.p_loss_mw,
-            "slack_p_mw": res.slack_p_mw, "balance_error_mw": res.balance_error_mw})
-        graded.update(converged=res.converged, vm_pu=res.vm_pu, gen_p_mw=res.gen_p_mw,
-                      gen_q_mvar=res.gen_q_mvar)
+            **grid, "p_avail_mw": row(obs.p_avail_mw), "wind_p_quantiles_mw": q_w,
+            "solar_p_quantiles_mw": q_s, "thermal_cost_per_h": c_th,
+            "p_load_mw": row(obs.p_load_mw)})
+        graded.update(converged=grid["converged"], vm_pu=grid["vm_pu"],
+                      gen_p_mw=grid["gen_p_mw"], gen_q_mvar=res.gen_q_mvar)
         return graded
 
     def unit_output(self, obs: Observation, p_mw: np.ndarray, commit: np.ndarray | None = None
@@ -178,38 +179,36 @@ class HourModel:
         return p, in_service
 
     def warm_start(self, obs: Observation) -> np.ndarray:
-        """(B, n_bus) the power flow's start for every observation row (see :meth:`_fixed_rows`)."""
-        return self._fixed_rows(obs, np.arange(np.shape(obs.vm_pu)[0]))["v0"]
+        """(B, n_bus) where every observation row's power flow starts this hour: the start the
+        grid published (:func:`twin.plant.next_start`)."""
+        return np.asarray(obs.v_start_pu)
 
     def _units(self, obs, s, p, available, commit):
-        """Bounded requests ``p`` to output: the thermal rules, in-service flags and fuel cost."""
+        """Bounded setpoints ``p`` to what the power flow takes: every unit's output and
+        service flag (:func:`twin.plant.dispatch`), and the thermal fuel cost."""
         th = self.index["thermal"]
-        in_service = np.array(available, dtype=bool)
         c_th = np.zeros((p.shape[0], th.size))
-        if th.size:
-            p_th, on_th = self.thermal_output(obs, s, p[:, th], commit)
-            p[:, th] = p_th
-            in_service[:, th] &= on_th
-            c_th = metrics.thermal_cost(p_th, self.cost_a, self.cost_b, self.cost_c, on=on_th)
-        return p, in_service, c_th
+        if not th.size:
+            return dispatch(p, None, None, available, th) + (c_th,)
+        on = np.asarray(obs.thermal_on, bool)[s]
+        keep = on if commit is None else np.broadcast_to(np.asarray(commit, bool), on.shape)
+        request = thermal_request(p[:, th], keep, self.net.gens.p_max_mw[th])
+        p_th, on_th = self.thermal_output(obs, s, request, keep)
+        c_th = metrics.thermal_cost(p_th, self.cost_a, self.cost_b, self.cost_c, on=on_th)
+        gen_p, in_service = dispatch(p, p_th, on_th, available, th)
+        return gen_p, in_service, c_th
 
-    def _fixed_rows(self, obs: Observation, rows) -> dict[str, np.ndarray]:
-        """What every candidate of these observation rows shares: the power flow's warm start
-        (last hour's voltages; flat where they are not a usable start) and the renewables'
-        forecast points. Derived once per observation and scenario: an optimizer asks for
-        the same hour a hundred times."""
+    def _quantiles(self, obs: Observation, rows) -> dict[str, np.ndarray]:
+        """The renewables' forecast points of these observation rows, split by kind: what
+        every candidate of a row shares. Derived once per observation and scenario: an
+        optimizer asks for the same hour a hundred times."""
         key = rows if np.ndim(rows) == 0 else None
         hit = self._cache
         if key is not None and hit is not None and hit[0] is obs and hit[1] == key:
             return hit[2]
         sel = slice(int(rows), int(rows) + 1) if key is not None else np.asarray(rows)
-        vm0 = np.asarray(obs.vm_pu)[sel]
-        v0 = vm0 * np.exp(1j * np.asarray(obs.va_rad)[sel])
-        good = np.all(np.isfinite(v0), axis=1) & np.all((vm0 > 0.5) & (vm0 < 1.5), axis=1)
         quant = np.asarray(obs.p_quantiles_mw)[sel]
-        out = {"v0": np.where(good[:, None], v0, 1.0 + 0j),
-               "quant_wind": quant[:, self.index["wind"]],
-               "quant_pv": quant[:, self.index["pv"]]}
+        out = {"wind": quant[:, self.index["wind"]], "pv": quant[:, self.index["pv"]]}
         if key is not None:
             self._cache = (obs, key, out)
         return out

@@ -8,7 +8,10 @@ cons_reactive_power_balance). A diverging hour is a recorded result
 (``converged`` False, its last iterate), never an exception.
 
 Each scenario's power flow starts from its own last converged voltages (a warm
-start, part of the saved state), from a flat start after a failure.
+start, part of the saved state), from a flat start after a failure
+(:func:`twin.plant.next_start`, the one rule); the start of the coming hour is
+published (``v_start_re_pu``, ``v_start_im_pu``), so that the optimizers' hour
+model starts its candidates' power flows where the grid will start.
 """
 
 from __future__ import annotations
@@ -18,7 +21,9 @@ from typing import Mapping
 import numpy as np
 
 from twin.components.base import Component, Port
-from twin.grid import Network, solve_batch
+from twin.grid import Network
+from twin.plant import (GRID_RESULTS, POWER_FLOW_DEFAULTS, dispatch, flat_start, grid_outputs,
+                        next_start, solve_hour, split_start)
 
 _G = ("gen",)
 _N = ("bus",)
@@ -50,11 +55,17 @@ class GridPowerFlow(Component):
         Port("branch_q_mvar", "MVAr", "output", _L, "reactive flow at the from end"),
         Port("branch_loading_percent", "%", "output", _L),
         Port("branch_overload", "1", "output", _L),
+        Port("v_start_re_pu", "p.u.", "output", _N, "real part of the voltage the next hour "
+             "starts from"),
+        Port("v_start_im_pu", "p.u.", "output", _N, "imaginary part of it"),
     )
 
     def __init__(self, name: str, net: Network, *, thermal_index: np.ndarray,
-                 method: str = "auto", tol_mva: float = 1e-8, max_iter: int = 20,
-                 enforce_q_limits: bool = False, warm_start: bool = True) -> None:
+                 method: str = POWER_FLOW_DEFAULTS["method"],
+                 tol_mva: float = POWER_FLOW_DEFAULTS["tol_mva"],
+                 max_iter: int = POWER_FLOW_DEFAULTS["max_iter"],
+                 enforce_q_limits: bool = POWER_FLOW_DEFAULTS["enforce_q_limits"],
+                 warm_start: bool = True) -> None:
         super().__init__(name)
         self.net = net
         self.thermal_index = np.asarray(thermal_index, dtype=np.int64)
@@ -63,8 +74,7 @@ class GridPowerFlow(Component):
         self.warm_start = warm_start
 
     def _setup(self) -> None:
-        b, net = self.n_scenarios, self.net
-        self._v = np.ones((b, net.n_bus), dtype=complex)
+        self._v = flat_start(self.n_scenarios, self.net)
         self._publish_flat()
 
     def _publish_flat(self) -> None:
@@ -84,34 +94,24 @@ class GridPowerFlow(Component):
             "branch_q_mvar": np.zeros((b, net.n_branch)),
             "branch_loading_percent": np.zeros((b, net.n_branch)),
             "branch_overload": np.zeros((b, net.n_branch), dtype=bool),
+            **self._start_ports(),
         }
 
+    def _start_ports(self) -> dict[str, np.ndarray]:
+        re, im = split_start(self._v)
+        return {"v_start_re_pu": re, "v_start_im_pu": im}
+
     def _step(self, t_h: float, dt_h: float) -> None:
-        inp, net = self._in, self.net
-        gen_p = np.array(inp["gen_p_mw"], dtype=float)
-        on = np.array(inp.get("gen_available", True), dtype=bool)
-        on = np.broadcast_to(on, gen_p.shape).copy()
-        th = self.thermal_index
-        if th.size:
-            gen_p[:, th] = inp["thermal_p_mw"]
-            on[:, th] &= np.asarray(inp["thermal_on"], dtype=bool)
-        res = solve_batch(net, p_load_mw=inp["p_load_mw"], q_load_mvar=inp["q_load_mvar"],
-                          gen_p_mw=gen_p, gen_vm_pu=inp["gen_vm_pu"], gen_in_service=on,
-                          v_init=self._v if self.warm_start else None, **self.options)
-        ok = res.converged
-        if self.warm_start:
-            self._v = np.where(ok[:, None], res.v, 1.0 + 0j)
-        self._out = {
-            "vm_pu": res.vm_pu, "va_rad": res.va_rad, "converged": ok, "n_iter": res.n_iter,
-            "p_loss_mw": res.p_loss_mw, "q_loss_mvar": res.q_loss_mvar,
-            "slack_p_mw": res.slack_p_mw, "slack_q_mvar": res.slack_q_mvar,
-            "balance_error_mw": res.balance_error_mw, "gen_p_mw": res.gen_p_mw,
-            "gen_q_mvar": res.gen_q_mvar, "gen_in_service": on,
-            "gen_q_violation": res.gen_q_violation, "vm_violation": res.vm_violation,
-            "branch_p_mw": res.p_from_mw, "branch_q_mvar": res.q_from_mvar,
-            "branch_loading_percent": res.loading_percent,
-            "branch_overload": res.branch_overload,
-        }
+        inp = self._in
+        gen_p, on = dispatch(inp["gen_p_mw"], inp.get("thermal_p_mw"), inp.get("thermal_on"),
+                             inp.get("gen_available", True), self.thermal_index)
+        # warm_start False: every hour from a flat start, the same the solver takes without one
+        res = solve_hour(self.net, p_load_mw=inp["p_load_mw"], q_load_mvar=inp["q_load_mvar"],
+                         gen_p_mw=gen_p, gen_vm_pu=inp["gen_vm_pu"], gen_in_service=on,
+                         v_start=self._v, options=self.options)
+        self._v = next_start(res, self.warm_start)
+        self._out = {**grid_outputs(res, GRID_RESULTS), "gen_in_service": on,
+                     **self._start_ports()}
 
     def _get_state(self) -> dict:
         return {"v": self._v.copy()}

@@ -1,0 +1,142 @@
+"""The hour is defined once: the optimizers' hour model scores a run's actions exactly as the run
+recorded them, bit for bit, in hours that converged and hours that did not, through outages and
+repairs; after an hour that did not converge both start the power flow flat."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controllers.nominal import NominalController
+from twin.build import build
+from twin.components.reward import OUTPUTS
+from twin.control import Action
+from twin.plant import join_start
+from twin.scenario import ModelSpec, load_scenario
+from twin.scheduler import SchedulerError
+
+SCENARIOS = Path(__file__).parents[1] / "scenarios"
+OUTAGES = {10.0: "T1 fails", 16.0: "T1 is repaired", 20.0: "W2 fails", 23.0: "W2 is repaired"}
+"""short_33's faults: the hours the units go out and come back."""
+
+
+class Wild(NominalController):
+    """``nominal`` with every setpoint thrown outside the hour's bounds and the thermal
+    commitment drawn at random: the stage's bounds, the thermal request and the unit rules
+    (start-ups, shut-downs refused by the minimum up and down times) all have work to do."""
+
+    def reset(self, *, seeds):
+        super().reset(seeds=seeds)
+        self.actions = []
+
+    def act(self, obs):
+        base = super().act(obs)
+        rng = self.rngs[0]
+        shape = base.p_mw.shape
+        p = base.p_mw + rng.uniform(-0.5, 0.5, shape) * self.net.gens.p_max_mw
+        v = rng.uniform(0.9, 1.1, shape)
+        commit = rng.random((shape[0], self.thermal.size)) < 0.7
+        self.actions.append((p, v, commit))
+        return Action(p_mw=p, vm_pu=v, commit=commit)
+
+
+def _case(name: str):
+    sc = load_scenario(SCENARIOS / "short_33.yaml")
+    pf = sc.power_flow
+    return {
+        "as shipped": sc,
+        # 8x the case's load: the 33-bus feeder collapses in its peak hours (no solution)
+        "voltage collapse": sc.replace(load=ModelSpec("rts79", {"peak_scale": 8.0})),
+        "voltage collapse, newton": sc.replace(load=ModelSpec("rts79", {"peak_scale": 8.0}),
+                                               power_flow=dataclasses.replace(pf, method="newton")),
+        # a solution exists, but three sweeps reach 1e-12 MVA only from a good start
+        "iteration limit": sc.replace(power_flow=dataclasses.replace(pf, tol_mva=1e-12,
+                                                                     max_iter=3)),
+        "wild actions, voltage collapse": sc.replace(
+            load=ModelSpec("rts79", {"peak_scale": 8.0}),
+            controller=dataclasses.replace(sc.controller, name="tests.test_plant:Wild")),
+    }[name]
+
+
+def _run(name: str):
+    """48 hours of two scenarios: each hour's observation, action, and the metrics and grid."""
+    tw = build(_case(name), seeds=[3, 4])
+    tw.setup()
+    stage = tw.components["controller"]
+    hours = []
+    tw.run(48, [lambda t_h, out: hours.append(
+        (t_h, stage.last_observation, dict(out["controller"]), dict(out["metrics"]),
+         dict(out["grid"])))])
+    return tw, hours
+
+
+CASES = ["as shipped", "voltage collapse", "voltage collapse, newton", "iteration limit",
+         "wild actions, voltage collapse"]
+
+
+@pytest.mark.parametrize("name", CASES)
+def test_the_hour_model_scores_the_run_s_actions_as_recorded_bit_for_bit(name):
+    tw, hours = _run(name)
+    model = tw.controller.model
+    wild = getattr(tw.controller, "actions", None)
+    ok = np.array([grid["converged"] for *_, grid in hours])          # (hours, B)
+    if name != "as shipped":
+        # the case has what it is here for: hours that fail, and hours that converge right
+        # after one that failed (where the start rule matters)
+        assert (~ok).sum() >= 10 and (ok[1:] & ~ok[:-1]).sum() >= 2, ok.sum(axis=0)
+    seen = {t: label for t, label in tw.scheduler.event_log}
+    assert all(seen.get(t) == label for t, label in OUTAGES.items()), seen
+    for k, (t_h, obs, ctrl, met, grid) in enumerate(hours):
+        for b in range(2):
+            if wild is None:       # the stage's setpoints (inside the bounds already)
+                p, v, commit = (ctrl["gen_p_mw"][b:b + 1], ctrl["gen_vm_pu"][b:b + 1],
+                                ctrl["commit_request"][b])
+            else:                  # the controller's own, outside them
+                p, v, commit = (a[b:b + 1] for a in wild[k])
+            got = model.evaluate(obs, p, v, commit, scenario=b)
+            for key in OUTPUTS:
+                np.testing.assert_array_equal(got[key][0], met[key][b],
+                                              err_msg=f"{key} at {t_h} h, scenario {b}")
+            for key in ("converged", "vm_pu", "gen_p_mw", "gen_q_mvar"):
+                np.testing.assert_array_equal(got[key][0], grid[key][b],
+                                              err_msg=f"grid {key} at {t_h} h, scenario {b}")
+
+
+def test_after_an_hour_that_did_not_converge_the_power_flow_starts_flat():
+    tw, hours = _run("voltage collapse")
+    model = tw.controller.model
+    failed = after_failure = 0
+    for k, (t_h, obs, ctrl, met, grid) in enumerate(hours):
+        start = join_start(grid["v_start_re_pu"], grid["v_start_im_pu"])
+        for b in range(2):
+            if grid["converged"][b]:
+                # the solution itself (its magnitudes and angles are what the grid published)
+                np.testing.assert_array_equal(np.abs(start[b]), grid["vm_pu"][b])
+                np.testing.assert_array_equal(np.angle(start[b]), grid["va_rad"][b])
+            else:
+                failed += 1
+                assert np.all(start[b] == 1.0 + 0j), f"{t_h} h, scenario {b}"
+        if k + 1 < len(hours):
+            nxt = hours[k + 1][1]
+            # the next hour's controller and hour model start where the grid will
+            np.testing.assert_array_equal(nxt.v_start_pu, start)
+            np.testing.assert_array_equal(model.warm_start(nxt), start)
+            after_failure += int((~grid["converged"] & hours[k + 1][4]["converged"]).sum())
+    assert failed >= 10 and after_failure >= 2, (failed, after_failure)
+
+
+def test_a_state_without_the_grid_s_start_is_refused_by_name():
+    """A checkpoint written before the grid published its start would fail an hour after the
+    resume, on a missing input; it is refused when it is restored, naming what it lacks."""
+    tw = build(load_scenario(SCENARIOS / "short_33.yaml"))
+    tw.setup()
+    tw.run(2)
+    state = tw.scheduler.get_state()
+    for port in ("v_start_re_pu", "v_start_im_pu"):
+        del state["outputs"]["grid"][port]
+    with pytest.raises(SchedulerError, match=r"lacks the outputs grid\.v_start_im_pu, "
+                                             r"grid\.v_start_re_pu"):
+        tw.scheduler.set_state(state)
