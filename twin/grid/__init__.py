@@ -6,13 +6,13 @@
 >>> res.converged, round(float(res.vm_pu.min()), 3)   # doctest: +SKIP
 """
 
-from twin.grid.cases import SHIPPED_CASES, load_case
+from twin.grid.cases import SHIPPED_CASES
 from twin.grid.graph import (adjacency, chebyshev_polynomials, laplacian, normalized_laplacian,
                              scaled_laplacian)
 from twin.grid.network import Generators, Network, Topology
 from twin.grid.powerflow import solve, solve_batch
 from twin.grid.results import PowerFlowResult
-from twin.grid.systems import SHIPPED_SYSTEMS, load_system
+from twin.grid.systems import SHIPPED_SYSTEMS, load_case, load_system
 
 __all__ = [
     "SHIPPED_CASES", "SHIPPED_SYSTEMS", "Generators", "Network", "PowerFlowResult", "Topology",

@@ -1,8 +1,10 @@
 """Building a :class:`~twin.grid.network.Network` from a MATPOWER case file.
 
-``load_case("case33bw")`` takes the project's own copy (``twin/data/matpower``);
-any other radial MATPOWER file loads by path. Open branches (status 0, the tie
-lines of case33bw and case118zh) stay in the data, out of the solved topology.
+``load_matpower_case("case33bw")`` takes the project's own copy
+(``twin/data/matpower``); any other radial MATPOWER file loads by path. Open
+branches (status 0, the tie lines of case33bw and case118zh) stay in the data,
+out of the solved topology. :func:`twin.grid.load_case` loads any network by
+name or path: a case of this module or a system of :mod:`twin.grid.systems`.
 
 The case file's generator at the slack bus is the upstream grid (the slack);
 any other in-service generator of the file becomes a voltage-controlling unit
@@ -47,30 +49,14 @@ def case_path(case: str | Path) -> Path:
                     "or give the path of a MATPOWER .m file")
 
 
-def load_case(case: str | Path, *, base_mva: float | None = None) -> Network:
+def load_matpower_case(case: str | Path, *, base_mva: float | None = None) -> Network:
     """Load a MATPOWER case (shipped name or path) as a :class:`Network`.
 
     ``base_mva`` re-bases the per-unit impedances (the paper uses 100 MVA; the
     radial case files use 10): voltages are unchanged by a re-base.
-    A name of a modified test system (``ieee33``, ``ieee69``, ``ieee118``) or a
-    system ``.yaml`` file is passed on to :func:`twin.grid.systems.load_system`.
     """
-    p = Path(case)
-    if p.suffix in (".yaml", ".yml") or str(case) in _system_names():
-        from twin.grid.systems import load_system
-
-        if base_mva is not None:
-            raise ValueError(f"{case}: a system file sets its own base (base_mva in the "
-                             "file); base_mva= applies to MATPOWER cases only")
-        return load_system(case)
     mpc = read_matpower(case_path(case))
     return network_from_matpower(mpc, base_mva=base_mva)
-
-
-def _system_names() -> tuple[str, ...]:
-    from twin.grid.systems import SHIPPED_SYSTEMS
-
-    return SHIPPED_SYSTEMS
 
 
 def network_from_matpower(mpc: MatpowerCase, *, base_mva: float | None = None,

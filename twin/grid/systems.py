@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from twin.errors import CaseError
-from twin.grid.cases import case_path, data_dir, network_from_matpower
+from twin.grid.cases import case_path, data_dir, load_matpower_case, network_from_matpower
 from twin.grid.matpower import read_matpower
 from twin.grid.network import GENERATOR_KINDS, Generators, Network
 from twin.safeyaml import YamlError, load_yaml
@@ -49,6 +49,22 @@ def system_path(system: str | Path) -> Path:
     hint = f" (did you mean {near[0]!r}?)" if near else ""
     raise CaseError(f"unknown system {str(system)!r}{hint}; shipped systems: "
                     f"{', '.join(SHIPPED_SYSTEMS)}; or give the path of a system .yaml file")
+
+
+def load_case(case: str | Path, *, base_mva: float | None = None) -> Network:
+    """Load a network by name or path: a modified test system (``ieee33``, ``ieee69``,
+    ``ieee118``, or a system ``.yaml`` file, :func:`load_system`) or a MATPOWER case (a shipped
+    name such as ``case33bw``, or a ``.m`` file, :func:`twin.grid.cases.load_matpower_case`).
+
+    ``base_mva`` re-bases a MATPOWER case's per-unit impedances (the paper uses 100 MVA; the
+    radial case files use 10): voltages are unchanged by a re-base.
+    """
+    if Path(case).suffix in (".yaml", ".yml") or str(case) in SHIPPED_SYSTEMS:
+        if base_mva is not None:
+            raise ValueError(f"{case}: a system file sets its own base (base_mva in the "
+                             "file); base_mva= applies to MATPOWER cases only")
+        return load_system(case)
+    return load_matpower_case(case, base_mva=base_mva)
 
 
 def load_system(system: str | Path) -> Network:
