@@ -134,7 +134,7 @@ class Controller:
 
 # -- registry ------------------------------------------------------------------------------
 BUILTIN = {
-    "nominal": "controllers.nominal:NominalController",
+    "nominal": "twin.nominal:NominalController",
     "ip": "controllers.ip:InteriorPointController",
     "lqp": "controllers.lqp:LinDistFlowController",
     "qsens": "controllers.qsens:ReactiveSensitivityController",

@@ -22,7 +22,7 @@ per :meth:`TwinEnv.step`:
 
   Every action is thus feasible for the units; the grid decides the rest.
   Thermal commitment follows the rule every built-in controller uses
-  (:func:`controllers.nominal.commitment`).
+  (:func:`twin.nominal.commitment`).
 - **Observation**: the node feature matrix X_t of Eq. (node_feature_vec)
   (:mod:`twin.features`: |V|, angle, load P and Q, the P and Q of connected
   branches, padded to F') and its multi-grained history, Eqs.
@@ -64,11 +64,11 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from controllers.nominal import NominalController
 from twin.build import Twin, build
 from twin.components.base import HOURS_PER_YEAR
 from twin.control import Action, Controller, Observation
 from twin.features import hour_feature_size, hour_features, node_feature_size, node_features
+from twin.nominal import NominalController
 from twin.reactive import q_window, v_setpoints
 from twin.sensitivity import correct
 from twin.scenario import Scenario, load_scenario

@@ -1,0 +1,85 @@
+"""The ``nominal`` controller: what a grid does with no voltage optimisation at all.
+
+- Wind and PV units inject all their available power (no curtailment).
+- Thermal units follow the residual load (load minus available renewable
+  power), shared in proportion to their ratings, inside their ramp windows.
+  The largest units are kept committed, as many as it takes to cover the
+  residual; the others are asked to shut down (the thermal units enforce the
+  minimum up and down times and shut down only from their lower limit).
+- Every voltage setpoint is 1.0 p.u.
+
+The substation (slack) balances whatever is left, losses included. It is the
+baseline every optimizing controller is compared against. It lives in twin, not
+in the ``controllers`` package (which re-exports it), because the twin runs it
+itself: the learning environment's warm-up hours (:mod:`twin.env`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from twin.arrays import row_sum
+from twin.control import Action, Controller, Observation
+
+
+def residual_load(obs: Observation, renewable: np.ndarray) -> np.ndarray:
+    """(B,) load minus the available renewable power."""
+    return row_sum(obs.p_load_mw) - row_sum(obs.p_avail_mw[:, renewable])
+
+
+def commitment(obs: Observation, thermal: np.ndarray, residual_mw: np.ndarray,
+               reserve_margin: float = 0.1) -> np.ndarray:
+    """(B, N_T) thermal commitment: the largest available units until their ratings cover
+    ``residual_mw`` (1 + ``reserve_margin``); the others are asked to shut down.
+
+    The rule every built-in controller uses (they optimise dispatch and voltages
+    within it); all thermal units share the paper's cost curve, so the largest
+    go first. The thermal units enforce minimum up and down times themselves.
+    """
+    p_max = np.asarray(obs.p_avail_mw)[:, thermal]        # p_max when up, 0 when failed
+    rank = np.argsort(-p_max, axis=1, kind="stable")
+    cap = np.take_along_axis(p_max, rank, axis=1)
+    covered_before = np.cumsum(cap, axis=1) - cap
+    up = np.take_along_axis(np.asarray(obs.gen_available)[:, thermal], rank, axis=1)
+    want_ranked = up & (covered_before < np.asarray(residual_mw)[:, None]
+                        * (1.0 + reserve_margin))
+    commit = np.empty_like(want_ranked)
+    np.put_along_axis(commit, rank, want_ranked, axis=1)
+    return commit
+
+
+class NominalController(Controller):
+    """Renewables at their available power, thermal units on the residual load, all v = 1.0 p.u."""
+
+    alias = "nominal"
+
+    def __init__(self, net, *, vm_pu: float = 1.0, reserve_margin: float = 0.1) -> None:
+        super().__init__(net)
+        if not 0.5 < vm_pu < 1.5:
+            raise ValueError(f"nominal: vm_pu must be a p.u. voltage near 1, got {vm_pu}")
+        if reserve_margin < 0:
+            raise ValueError(f"nominal: reserve_margin must be >= 0, got {reserve_margin}")
+        self.vm_pu = float(vm_pu)
+        self.reserve_margin = float(reserve_margin)
+        gens = net.gens
+        th = self.thermal
+        self.p_max_th = gens.p_max_mw[th]
+        self.renewable = np.flatnonzero(self.kind != "thermal")
+
+    def act(self, obs: Observation) -> Action:
+        p = np.array(obs.p_hi_mw, dtype=float)            # renewables: all they have
+        vm = np.full(p.shape, self.vm_pu)
+        th = self.thermal
+        if not th.size:
+            return Action(p_mw=p, vm_pu=vm)
+        residual = residual_load(obs, self.renewable)
+        commit = commitment(obs, self.thermal, residual, self.reserve_margin)
+        # dispatch: the residual shared in proportion to the ratings of the committed units
+        on = np.asarray(obs.thermal_on, bool) & commit
+        share = np.where(on, self.p_max_th, 0.0)
+        total = row_sum(share)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            target = np.where(total[:, None] > 0,
+                              share / total[:, None] * np.maximum(residual, 0.0)[:, None], 0.0)
+        p[:, th] = np.clip(target, obs.p_lo_mw[:, th], obs.p_hi_mw[:, th])
+        return Action(p_mw=p, vm_pu=vm, commit=commit)
