@@ -3,7 +3,7 @@
 Everything that can be wrong with a scenario is found here or in
 :mod:`twin.scenario`, before the first hour (STYLE principle 2): each
 component's constructor checks its parameters, and the problems of all of
-them are raised together as one :class:`~twin.scenario.ScenarioError`.
+them are raised together as one :class:`~twin.schema.ScenarioError`.
 
 The wiring, in the order of each hour::
 
@@ -16,6 +16,7 @@ the failing unit's component and on the grid.
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -29,7 +30,7 @@ from twin.control import Controller, ControllerStage, resolve_controller
 from twin.grid import Network, load_case
 from twin.hour import HourModel
 from twin.plant import GRADED_GRID_PORTS
-from twin.scenario import Scenario, ScenarioError, model_class
+from twin.schema import COMPONENT_MODELS, Scenario, ScenarioError
 from twin.scheduler import Connection, InputEvent, Scheduler
 
 C = Connection
@@ -62,6 +63,13 @@ class Twin:
     def run(self, hours: int, observers=(), *, pause_before: str | None = None) -> bool:
         """Step ``hours`` (see :meth:`twin.scheduler.Scheduler.run`); True if it paused."""
         return self.scheduler.run(hours, observers, pause_before=pause_before)
+
+
+def model_class(section: str, model: str) -> type[Component]:
+    """The component class of ``model`` in a scenario's ``section`` (``load``, ``wind``, ``solar``):
+    the names are the schema's (:data:`twin.schema.COMPONENT_MODELS`), resolved here."""
+    module, _, cls = COMPONENT_MODELS[section][model].partition(":")
+    return getattr(importlib.import_module(module), cls)
 
 
 def scenario_seeds(scenario: Scenario, n: int | None = None) -> tuple[int, ...]:

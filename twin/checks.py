@@ -1,7 +1,7 @@
-"""The checks of a scenario: of one value, of keyword arguments, and of what it refers to.
+"""The checks of a scenario beyond its schema: keyword arguments, and what it refers to.
 
 The one-value checks (``at_least``, ``within``, ``plain_name``, ...) are named
-in the field declarations of :mod:`twin.scenario`; :func:`check_keywords`
+in the field declarations of :mod:`twin.schema`; :func:`check_keywords`
 checks a component's or controller's parameters against its constructor.
 :func:`twin.scenario.parse_scenario` checks keys, types and ranges, then
 calls :func:`check_references` with what it found valid, so that one
@@ -27,63 +27,13 @@ import difflib
 import inspect
 import math
 import re
-from typing import Any, Callable, Mapping
+from typing import Any, Mapping
 
+from twin.build import build
+from twin.control import ControllerNameError, ControllerUnavailable, resolve_controller
 from twin.errors import TwinError
-
-
-# -- checks of one value, named in the scenario's field declarations ---------------------------
-Check = Callable[[Any], "str | list[str] | None"]
-"""A value's check: None where it is fine, else what is wrong (one problem or several)."""
-
-
-def at_least(low: float) -> Check:
-    return lambda v: None if v >= low else f"must be >= {low}, got {v}"
-
-
-def within(low: float, high: float) -> Check:
-    return lambda v: None if low <= v <= high else f"must be in {low}..{high}, got {v}"
-
-
-def above(low: float, high: float | None = None) -> Check:
-    def check(v) -> str | None:
-        if v > low and (high is None or v <= high):
-            return None
-        return f"must be in ({low}, {high}], got {v}" if high is not None \
-            else f"must be > {low}, got {v}"
-    return check
-
-
-def one_of(*choices: str) -> Check:
-    return lambda v: None if v in choices else \
-        f"must be {', '.join(choices[:-1])} or {choices[-1]}, got {show(v)}"
-
-
-NAME_MAX = 64
-_PLAIN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*")
-
-
-def plain_name(v: str) -> str | None:
-    """A scenario name becomes a folder name: a plain name, never a path."""
-    if v == "":
-        return None
-    if len(v) > NAME_MAX:
-        return f"must be at most {NAME_MAX} characters, got {len(v)}"
-    if not _PLAIN_NAME.fullmatch(v) or ".." in v:
-        return (f"must be a plain name (letters, digits, '_', '-', '.', '+'; no path "
-                f"separators or '..'), got {show(v)}; the results folder is chosen with --out")
-    return None
-
-
-def show(value: Any, n: int = 80) -> str:
-    """A value as a message shows it: its repr, cut to ``n`` characters."""
-    text = repr(value)
-    return text if len(text) <= n else text[:n - 3] + "..."
-
-
-def each_of(items, known: tuple[str, ...]) -> list[str]:
-    return [f"[{i}]: unknown table {show(t)}; known: {', '.join(known)}"
-            for i, t in enumerate(items) if t not in known]
+from twin.grid import load_case
+from twin.schema import ControllerSpec, FaultSpec, Scenario, ScenarioError, show, unknown_key
 
 
 def check_keywords(path: str, cls: type, params: Mapping, problems: list[str],
@@ -135,13 +85,6 @@ def check_like(path: str, value: Any, default: Any, problems: list[str]) -> None
     if not ok:
         problems.append(f"{path}: expected {want}, got {show(value)}")
 
-
-def unknown_key(path: str, key: str, known) -> str:
-    near = difflib.get_close_matches(key, list(known), n=1)
-    hint = f" (did you mean {near[0]!r}?)" if near else ""
-    return f"{path}: unknown key{hint}; known: {', '.join(sorted(known))}"
-
-
 # -- checks of references -------------------------------------------------------------------
 _MODULE_CLASS = re.compile(r"[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*:[A-Za-z_]\w*")
 
@@ -153,7 +96,6 @@ def check_controller(name: Any, params: Mapping, where: str, problems: list[str]
     ``comparison.controllers[2]``): problems read ``controller.name: ...`` and
     ``controller.params.n_pop: ...``.
     """
-    from twin.control import ControllerNameError, ControllerUnavailable, resolve_controller
     if not isinstance(name, str):
         problems.append(f"{where}.name: expected a string, got {show(name)}")
         return None
@@ -176,8 +118,6 @@ def check_controller(name: Any, params: Mapping, where: str, problems: list[str]
 
 def check_references(values: dict, bad: set[str], problems: list[str]) -> None:
     """The controller, the network, the faults' units, then the components' own checks."""
-    from twin.scenario import ControllerSpec, FaultSpec, Scenario
-
     ctrl = values.get("controller", ControllerSpec())
     if "controller" not in bad and isinstance(ctrl, ControllerSpec):
         n = len(problems)
@@ -188,7 +128,6 @@ def check_references(values: dict, bad: set[str], problems: list[str]) -> None:
     if not isinstance(network, str) or "network" in bad:
         return
     try:
-        from twin.grid import load_case
         net = load_case(network)
     except (TwinError, OSError, ValueError) as exc:
         problems.append(f"network: {exc}")
@@ -209,8 +148,6 @@ def check_references(values: dict, bad: set[str], problems: list[str]) -> None:
         draft = Scenario(**{k: v for k, v in good.items() if k in fields})
     except (TypeError, ValueError):
         return
-    from twin.build import build
-    from twin.scenario import ScenarioError
     try:
         build(draft, net=net)
     except ScenarioError as exc:

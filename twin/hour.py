@@ -40,7 +40,7 @@ from twin.plant import (GRADED_GRID_PORTS, POWER_FLOW_DEFAULTS, bound_setpoints,
 if TYPE_CHECKING:
     # annotations only: the controller protocol builds on this model (twin.control imports it)
     from twin.control import Observation
-    from twin.scenario import Scenario
+    from twin.schema import Scenario
 
 __all__ = ["HourModel"]
 
