@@ -5,8 +5,11 @@
 - :mod:`twin.components`, :mod:`twin.scheduler`, :mod:`twin.control`: the
   FMU-shaped components, the SimPy scheduler that steps them hour by hour, and
   the controller protocol and registry.
-- :mod:`twin.scenario`, :mod:`twin.build`, :mod:`twin.run`: scenario files, the
-  twin they build, and ``python -m twin.run SCENARIO``.
+- :mod:`twin.plant`, :mod:`twin.hour`: the hour's steps, written once, and the
+  hour model the optimizers score candidates with (the same steps).
+- :mod:`twin.scenario` (its schema :mod:`twin.schema`), :mod:`twin.build`,
+  :mod:`twin.run`: scenario files, the twin they build, and
+  ``python -m twin.run SCENARIO``.
 - :mod:`twin.metrics`: the paper's costs, reward and evaluation metrics.
 """
 
