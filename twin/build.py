@@ -3,7 +3,7 @@
 Everything that can be wrong with a scenario is found here or in
 :mod:`twin.scenario`, before the first hour (STYLE principle 2): each
 component's constructor checks its parameters, and the problems of all of
-them are raised together as one :class:`~twin.scenario.ScenarioError`.
+them are raised together as one :class:`~twin.schema.ScenarioError`.
 
 The wiring, in the order of each hour::
 
@@ -16,6 +16,7 @@ the failing unit's component and on the grid.
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -28,7 +29,8 @@ from twin.components.thermal import ThermalUnits
 from twin.control import Controller, ControllerStage, resolve_controller
 from twin.grid import Network, load_case
 from twin.hour import HourModel
-from twin.scenario import Scenario, ScenarioError, model_class
+from twin.plant import GRADED_GRID_PORTS
+from twin.schema import COMPONENT_MODELS, Scenario, ScenarioError
 from twin.scheduler import Connection, InputEvent, Scheduler
 
 C = Connection
@@ -61,6 +63,13 @@ class Twin:
     def run(self, hours: int, observers=(), *, pause_before: str | None = None) -> bool:
         """Step ``hours`` (see :meth:`twin.scheduler.Scheduler.run`); True if it paused."""
         return self.scheduler.run(hours, observers, pause_before=pause_before)
+
+
+def model_class(section: str, model: str) -> type[Component]:
+    """The component class of ``model`` in a scenario's ``section`` (``load``, ``wind``, ``solar``):
+    the names are the schema's (:data:`twin.schema.COMPONENT_MODELS`), resolved here."""
+    module, _, cls = COMPONENT_MODELS[section][model].partition(":")
+    return getattr(importlib.import_module(module), cls)
 
 
 def scenario_seeds(scenario: Scenario, n: int | None = None) -> tuple[int, ...]:
@@ -184,7 +193,8 @@ def _wiring() -> list[Connection]:
                                ("can_shut_down", "can_shut_down"),
                                ("can_start_up", "can_start_up")):
         cons.append(C("thermal", src_port, "controller", dst_port, delayed=True))
-    for port in ("vm_pu", "va_rad", "branch_p_mw", "branch_q_mvar", "gen_q_mvar"):
+    for port in ("vm_pu", "va_rad", "branch_p_mw", "branch_q_mvar", "gen_q_mvar",
+                 "v_start_re_pu", "v_start_im_pu"):
         cons.append(C("grid", port, "controller", port, delayed=True))
     cons += [C("controller", "p_request_mw", "thermal", "p_request_mw"),
              C("controller", "commit_request", "thermal", "commit_request"),
@@ -194,8 +204,7 @@ def _wiring() -> list[Connection]:
              C("thermal", "on", "grid", "thermal_on"),
              C("thermal", "cost_per_h", "metrics", "thermal_cost_per_h"),
              C("controller", "p_avail_mw", "metrics", "p_avail_mw")]
-    for port in ("vm_pu", "converged", "vm_violation", "gen_q_violation", "branch_overload",
-                 "gen_p_mw", "p_loss_mw", "slack_p_mw", "balance_error_mw"):
+    for port in GRADED_GRID_PORTS:        # what the hour model grades too
         cons.append(C("grid", port, "metrics", port))
     return cons
 
