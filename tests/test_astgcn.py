@@ -1,4 +1,4 @@
-"""Tests of the MG-ASTGCN encoder (controllers/ddpg/astgcn.py, paper Sec. III-A)."""
+"""Tests of the MG-ASTGCN encoder (controllers/ddpg/astgcn.py, stblock.py; paper Sec. III-A)."""
 
 from __future__ import annotations
 
@@ -12,10 +12,11 @@ import pytest
 torch = pytest.importorskip("torch")
 
 import twin.grid  # noqa: E402
-from controllers.ddpg import astgcn  # noqa: E402
+from controllers.ddpg import stblock  # noqa: E402
 from controllers.ddpg.astgcn import (  # noqa: E402
-    EncoderConfig, Graph, MGASTGCN, encoder_for, node_feature_size,
+    EncoderConfig, MGASTGCN, encoder_for, node_feature_size,
 )
+from controllers.ddpg.stblock import Graph  # noqa: E402
 from twin.grid.graph import adjacency, chebyshev_polynomials, scaled_laplacian  # noqa: E402
 
 
@@ -41,7 +42,7 @@ def _threads():
 @pytest.fixture(params=["dense", "sparse"])
 def path(request, monkeypatch):
     """Both implementations of the graph convolution: dense N x N (small batches) and edges."""
-    monkeypatch.setattr(astgcn, "DENSE_LIMIT", 1 << 40 if request.param == "dense" else 0)
+    monkeypatch.setattr(stblock, "DENSE_LIMIT", 1 << 40 if request.param == "dense" else 0)
     return request.param
 
 
@@ -148,8 +149,8 @@ def test_graph_convolution_is_the_dense_equation(net33):
     torch.manual_seed(0)
     enc = encoder_for(net33).double()
     graph, cheb = enc.graph, enc.cheb
-    conv = astgcn._ChebConv(3, 6, 5).double()                  # C <= F: theta first
-    conv_wide = astgcn._ChebConv(3, 6, 9).double()             # C > F: product first
+    conv = stblock._ChebConv(3, 6, 5).double()                  # C <= F: theta first
+    conv_wide = stblock._ChebConv(3, 6, 9).double()             # C > F: product first
     x = torch.randn(2, 33, 4, 6, dtype=torch.float64)
     logits = torch.randn(2, 33, graph.d, dtype=torch.float64).masked_fill(~graph.valid, -np.inf)
     s = torch.softmax(logits, -1)
@@ -174,7 +175,7 @@ def test_messages_are_a_sparse_product():
     y = torch.randn(2, 4, 3, generator=gen)
     dense = torch.zeros(2, 4, 4)
     dense[:, rows, cols] = coef
-    assert torch.allclose(astgcn._messages(coef, y, rows, cols), dense @ y, atol=1e-6)
+    assert torch.allclose(stblock._messages(coef, y, rows, cols), dense @ y, atol=1e-6)
 
 
 def test_graph_convolution_is_local(net33):
@@ -229,9 +230,9 @@ def test_sparse_and_dense_paths_agree(net118, monkeypatch):
     torch.manual_seed(0)
     enc = encoder_for(net118)
     xs = _inputs(enc.config, 2)
-    monkeypatch.setattr(astgcn, "DENSE_LIMIT", 0)
+    monkeypatch.setattr(stblock, "DENSE_LIMIT", 0)
     sparse = enc(*xs)
-    monkeypatch.setattr(astgcn, "DENSE_LIMIT", 1 << 40)
+    monkeypatch.setattr(stblock, "DENSE_LIMIT", 1 << 40)
     assert torch.allclose(enc(*xs), sparse, atol=1e-5)
 
 
@@ -240,7 +241,7 @@ def test_sparse_and_dense_paths_agree(net118, monkeypatch):
 @pytest.mark.parametrize("n_steps, stride", [(8, 1), (16, 2), (15, 2), (32, 8), (16, 4), (10, 4)])
 def test_time_conv_is_a_convolution(n_steps, stride):
     torch.manual_seed(0)
-    conv = astgcn._TimeConv(n_steps, 3, 5, stride=stride)
+    conv = stblock._TimeConv(n_steps, 3, 5, stride=stride)
     x = torch.randn(2, 4, n_steps, 3)
     weight = conv.weight.permute(2, 1, 0)                             # (C_out, C_in, kernel)
     flat = x.permute(0, 1, 3, 2).reshape(8, 3, n_steps)
