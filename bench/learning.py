@@ -67,9 +67,11 @@ TARGET_MAIN_JOB_S = 60.0
 def _agent(system: str):
     import torch
 
-    from controllers.ddpg.agent import DDPGAgent, DDPGConfig, Normaliser, default_reward_scale
+    from controllers.ddpg.agent import DDPGAgent
     from controllers.ddpg.astgcn import EncoderConfig
     from controllers.ddpg.buffer import feature_mask
+    from controllers.ddpg.config import DDPGConfig, default_reward_scale
+    from controllers.ddpg.networks import Normaliser
     from twin.env import TwinEnv
     from twin.scenario import load_scenario
 
@@ -119,7 +121,7 @@ def training_episode(system: str) -> dict:
 def inference(system: str, hours: int) -> dict:
     import torch
 
-    from controllers.ddpg.agent import save_checkpoint, shipped_policies
+    from controllers.ddpg.policyfile import save_checkpoint, shipped_policies
     from twin.build import build
     from twin.recorder import Recorder
     from twin.scenario import load_scenario
@@ -180,10 +182,12 @@ def clone_stage(system: str, teacher: str, rows: int, hours: int) -> dict:
     """Seconds per decision hour of collecting and per 1000 decision hours of one fit epoch."""
     import torch
 
-    from controllers.ddpg.agent import DDPGAgent, DDPGConfig, Normaliser
+    from controllers.ddpg.agent import DDPGAgent
     from controllers.ddpg.astgcn import EncoderConfig
     from controllers.ddpg.buffer import feature_mask
+    from controllers.ddpg.config import DDPGConfig
     from controllers.ddpg.hourstate import HourNormaliser
+    from controllers.ddpg.networks import Normaliser
     from twin.build import build
     from twin.clone import collect, fit
     from twin.scenario import load_scenario

@@ -12,11 +12,12 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("gymnasium")
 pytest.importorskip("safetensors")
 
-from controllers.ddpg.agent import (CheckpointError, DDPGAgent, DDPGConfig,  # noqa: E402
-                                    Normaliser, _as_windows, _soft_update, load_checkpoint,
-                                    save_checkpoint)
+from controllers.ddpg.agent import DDPGAgent  # noqa: E402
 from controllers.ddpg.astgcn import GRAIN_NAMES, EncoderConfig  # noqa: E402
 from controllers.ddpg.buffer import ReplayBuffer, estimate_nbytes, feature_mask  # noqa: E402
+from controllers.ddpg.config import DDPGConfig  # noqa: E402
+from controllers.ddpg.networks import Normaliser, as_windows, soft_update  # noqa: E402
+from controllers.ddpg.policyfile import CheckpointError, load_checkpoint, save_checkpoint  # noqa: E402
 from twin.build import build  # noqa: E402
 from twin.checkpoint import load_state  # noqa: E402
 from twin.env import TwinEnv  # noqa: E402
@@ -164,7 +165,7 @@ def test_soft_update_moves_targets_one_percent(env):
             p.fill_(1.0)
         for p in target.parameters():
             p.fill_(0.0)
-    _soft_update(target, online, 0.01)
+    soft_update(target, online, 0.01)
     for p in target.parameters():
         torch.testing.assert_close(p, torch.full_like(p, 0.01))
 
@@ -320,7 +321,7 @@ def test_checkpoint_round_trip_gives_identical_actions(env, trained):
     for seed in (11, 12):
         obs = env.reset(seed=seed)[0]
         with torch.no_grad():
-            got = policy(*_as_windows(obs))[0].numpy()
+            got = policy(*as_windows(obs))[0].numpy()
         np.testing.assert_array_equal(got, agent.act(obs))
 
 
@@ -382,7 +383,7 @@ def test_controller_rebuilds_the_node_features_the_environment_records(env, trai
     clipped = twin.components["controller"]._out["n_clipped"]
     assert np.all(clipped == 0)                         # the mapping stays inside the bounds
     # its state (for twin.run's checkpoints) carries the history: a restored copy acts alike
-    from controllers.ddpg.agent import DDPGController
+    from controllers.ddpg.controller import DDPGController
 
     copy = DDPGController(net, checkpoint=path)
     copy.reset(seeds=[1, 2])
@@ -534,8 +535,8 @@ def test_short_training_beats_a_random_policy(tmp_path):
     """Six 24-hour episodes on ieee33: the critic's TD error falls, and on fixed episodes the
     policy scores above uniformly random actions and within 5 % of ``nominal``.
 
-    It trains with the default recipe (nominal prior, small voltage noise, TD3's fixes; module
-    docstring of controllers.ddpg.agent) but a p anchor of 1 instead of 30, so that the
+    It trains with the default recipe (nominal prior, small voltage noise, TD3's fixes;
+    docs/ddpg.md) but a p anchor of 1 instead of 30, so that the
     actor does move in six episodes. The prior alone beats random actions; what can fail is
     training that wrecks it, as plain DDPG did (voltage collapse within four episodes).
     """
@@ -568,7 +569,7 @@ def test_short_training_beats_a_random_policy(tmp_path):
     rng = np.random.default_rng(0)
     random_policy = total(lambda obs: rng.uniform(-1, 1, vec.action_space.shape))
     with torch.no_grad():
-        learned = total(lambda obs: policy(*_as_windows(obs)).numpy())
+        learned = total(lambda obs: policy(*as_windows(obs)).numpy())
     nominal = nominal_reference(vec, 1000)["reward"]
     assert learned > random_policy + 50, (learned, random_policy)
     assert learned > 0.95 * nominal, (learned, nominal)
@@ -665,7 +666,7 @@ def test_controller_decides_as_the_policy_on_the_environments_windows(trained):
 
 
 def test_snap_sets_renewable_p_near_a_bound_to_it_and_leaves_the_rest():
-    from controllers.ddpg.agent import snap_bounds
+    from controllers.ddpg.controller import snap_bounds
 
     a = np.array([[0.95, 0.79, -0.85, 0.99, 0.95, -0.99],
                   [0.81, 0.80, -0.80, 0.0, 1.0, 0.5]])
@@ -679,7 +680,7 @@ def test_snap_sets_renewable_p_near_a_bound_to_it_and_leaves_the_rest():
 
 
 def test_snap_is_checked_and_reaches_only_renewable_units(trained):
-    from controllers.ddpg.agent import DDPGController
+    from controllers.ddpg.controller import DDPGController
 
     _, path = trained
     net = load_case("ieee33")

@@ -13,9 +13,10 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("safetensors")
 
-from controllers.ddpg import agent as ddpg  # noqa: E402
-from controllers.ddpg.agent import (CheckpointError, DDPGController,  # noqa: E402
-                                    load_checkpoint, resolve_policy, shipped_policies)
+from controllers.ddpg import policyfile  # noqa: E402
+from controllers.ddpg.controller import DDPGController  # noqa: E402
+from controllers.ddpg.policyfile import (CheckpointError, load_checkpoint,  # noqa: E402
+                                         resolve_policy, shipped_policies)
 from twin.grid import load_case  # noqa: E402
 from twin.scenario import load_scenario  # noqa: E402
 
@@ -59,15 +60,15 @@ def test_shipped_118_bus_policy_is_within_one_percent_of_lqp():
 
 
 def test_a_policy_is_named_or_given_by_path(tmp_path, monkeypatch):
-    assert resolve_policy("ieee33") == ddpg.POLICY_DIR / "ieee33.safetensors"
+    assert resolve_policy("ieee33") == policyfile.POLICY_DIR / "ieee33.safetensors"
     assert resolve_policy(tmp_path / "mine.safetensors") == tmp_path / "mine.safetensors"
     with pytest.raises(CheckpointError, match="neither a file nor a shipped policy .shipped: "
                                                "ieee118, ieee33, ieee69"):
         resolve_policy("ieee34")
     # the controller defaults to the network's shipped policy; without one it says what to give
     ctrl = DDPGController(load_case("ieee69"))
-    assert ctrl.checkpoint == str(ddpg.POLICY_DIR / "ieee69.safetensors")
-    monkeypatch.setattr(ddpg, "POLICY_DIR", tmp_path)
+    assert ctrl.checkpoint == str(policyfile.POLICY_DIR / "ieee69.safetensors")
+    monkeypatch.setattr(policyfile, "POLICY_DIR", tmp_path)
     with pytest.raises(ValueError, match="no policy ships for network 'ieee69'.*checkpoint: PATH"):
         DDPGController(load_case("ieee69"))
 

@@ -271,11 +271,13 @@ def clone_policy(scenario: Scenario, out, options: CloneOptions, *, seed: int = 
     """
     from pathlib import Path
 
-    from controllers.ddpg.agent import (DDPGAgent, DDPGConfig, Normaliser, default_reward_scale,
-                                        save_checkpoint)
+    from controllers.ddpg.agent import DDPGAgent
     from controllers.ddpg.astgcn import EncoderConfig
     from controllers.ddpg.buffer import feature_mask
+    from controllers.ddpg.config import DDPGConfig, default_reward_scale
     from controllers.ddpg.hourstate import HourNormaliser
+    from controllers.ddpg.networks import Normaliser
+    from controllers.ddpg.policyfile import save_checkpoint
 
     options.check()
     from twin.control import resolve_controller

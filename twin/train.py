@@ -5,7 +5,7 @@ default, from random start hours with the weekly history in front) and writes
 into ``--out`` (default ``results/<scenario name>/train``):
 
 - ``policy.safetensors``: the policy that ships (actor, encoder, normaliser
-  and the metadata that checks it fits; :func:`controllers.ddpg.agent.load_checkpoint`),
+  and the metadata that checks it fits; :func:`controllers.ddpg.policyfile.load_checkpoint`),
   for the ``ddpg`` controller's ``checkpoint`` parameter;
 - ``best_policy.safetensors``: the policy as it was at the evaluation with
   the highest reward so far (every ``--eval-every`` episodes the policy acts
@@ -87,8 +87,8 @@ class TrainOptions:
     encoder: dict[str, Any] = field(default_factory=dict)
     """:class:`controllers.ddpg.astgcn.EncoderConfig` fields other than N and F'."""
     ddpg: dict[str, Any] = field(default_factory=dict)
-    """:class:`controllers.ddpg.agent.DDPGConfig` fields; ``reward_scale`` defaults to
-    :func:`controllers.ddpg.agent.default_reward_scale` of the scenario."""
+    """:class:`controllers.ddpg.config.DDPGConfig` fields; ``reward_scale`` defaults to
+    :func:`controllers.ddpg.config.default_reward_scale` of the scenario."""
     vol_shaping: float = 0.0
     """Reward units per percent of the hour's alpha_vol (100 J_vol / N_L) taken off the reward
     the agent learns from (:func:`learning_reward`); 0: Eq. reward_func alone."""
@@ -113,9 +113,8 @@ def learning_reward(reward, j_vol, n_load: int, vol_shaping: float):
     w_vol sqrt(sum_n exp(-(1 - |V_n|)^2)), is flat where the twin's grids operate. Load
     voltages within about 1e-3 p.u. of 1.0 move it by about 1e-9 per hour, against rewards of
     20-100 per hour and penalties of 10, so a learner is paid nothing for holding voltages
-    tight, and ``nominal``'s all-1.0 setpoints are hard to beat on alpha_vol (measured in the
-    module docstring of :mod:`controllers.ddpg.agent`). The term is J_vol, the quantity
-    alpha_vol averages and Eq. optimization_obj minimises, in the units alpha_vol is reported
+    tight, and ``nominal``'s all-1.0 setpoints are hard to beat on alpha_vol (measured:
+    docs/ddpg.md, "Voltage shaping"). The term is J_vol, the quantity alpha_vol averages and Eq. optimization_obj minimises, in the units alpha_vol is reported
     in. Hours whose power flow did not converge (J_vol NaN) are not shaped: they end the
     episode with the reward's own penalty. The environment's reward, the SCORE and every
     logged reward stay Eq. reward_func.
@@ -255,11 +254,13 @@ def train(scenario: Scenario | str | os.PathLike, *, out: str | os.PathLike | No
     See the module docstring for the files. ``command`` goes into the
     checkpoint's metadata (the CLI passes its command line).
     """
-    from controllers.ddpg.agent import (CheckpointError, DDPGAgent, DDPGConfig, Normaliser,
-                                        default_reward_scale, load_checkpoint, save_checkpoint)
-    from controllers.ddpg.hourstate import HourNormaliser
+    from controllers.ddpg.agent import DDPGAgent
     from controllers.ddpg.astgcn import EncoderConfig
     from controllers.ddpg.buffer import feature_mask
+    from controllers.ddpg.config import DDPGConfig, default_reward_scale
+    from controllers.ddpg.hourstate import HourNormaliser
+    from controllers.ddpg.networks import Normaliser
+    from controllers.ddpg.policyfile import CheckpointError, load_checkpoint, save_checkpoint
     from twin.env import TwinEnv, TwinVectorEnv
 
     opts = options or TrainOptions()
