@@ -20,9 +20,9 @@ critic's loss only; historical embeddings for most rows of a batch
 in stages (``python -m twin.train``): behaviour cloning of a teacher
 (:mod:`twin.clone`), then DDPG from the cloned policy.
 
-``DDPGController`` is imported here because ``controllers.ddpg.agent:DDPGController``
-is the ``ddpg`` alias (:data:`twin.control.BUILTIN`) and the name scenarios give;
-it lives in :mod:`controllers.ddpg.controller`.
+``DDPGController`` lives in :mod:`controllers.ddpg.controller`; it is imported here
+because ``controllers.ddpg.agent:DDPGController`` is what the ``ddpg`` alias resolves
+to (:data:`twin.control.BUILTIN`) and a ``module:Class`` name scenarios may already give.
 """
 
 from __future__ import annotations
