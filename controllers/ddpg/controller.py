@@ -63,8 +63,8 @@ class DDPGController(Controller):
     scenario, normalised as they come in; assembles the recent, daily and
     weekly windows (before enough hours exist, the missing ones are the oldest
     X available: a run starting cold has no history); runs encoder and actor
-    on all B scenarios at once (traced, with one thread for a few scenarios
-    and every core for many: ``threads``, ``trace``); and maps the tanh action onto the hour's bounds with
+    on all B scenarios at once (traced, on one torch thread unless ``threads`` says
+    otherwise: ``threads``, ``trace``); and maps the tanh action onto the hour's bounds with
     :class:`twin.env.ExternalController` (the environment's mapping itself).
     At the first hour there is no last observation: its own load stands in.
 
@@ -81,7 +81,7 @@ class DDPGController(Controller):
     alias = "ddpg"
 
     def __init__(self, net, *, checkpoint: str | os.PathLike | None = None,
-                 reserve_margin: float = 0.1, threads: int | str | None = "auto",
+                 reserve_margin: float = 0.1, threads: int | str | None = 1,
                  trace: bool = True, action_mode: str | None = None,
                  correction: bool | None = None, snap: float = SNAP) -> None:
         super().__init__(net)
@@ -181,11 +181,16 @@ class DDPGController(Controller):
         return self.mapping.act(obs)
 
     def _set_threads(self, batch: int) -> None:
-        """torch's intra-op threads for a batch: ``threads``, or with "auto" one thread for
-        fewer than 16 scenarios (a decision is then a few ms of small tensor operations, which
-        a second thread only synchronises: 8x slower on a busy 2-core machine) and every core
-        (at most 8) for more (the evaluation protocol's 100 at once: 0.21 s a decision on one
-        core of this 2-core machine, 0.12 s on two). None leaves torch's setting alone."""
+        """torch's intra-op threads for a batch: ``threads`` (default 1), or with "auto" one
+        thread for fewer than 16 scenarios and every core (at most 8) for more. None leaves
+        torch's setting alone.
+
+        Why one by default: torch's threads wait for each other at every operation, so a
+        second thread pays only while no other process wants the core. On this project's
+        2-core machine the evaluation protocol's 100 episodes at once took 0.12 s a decision
+        on two threads and 0.21 s on one with the machine otherwise idle, but 4.35 s against
+        0.77 s per 100 decisions (118 buses, the same run) with three other jobs beside it:
+        5.7x slower. One thread is also the same arithmetic on every machine."""
         if self.threads is None:
             return
         want = (self.threads if self.threads != "auto"
