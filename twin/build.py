@@ -5,35 +5,33 @@ Everything that can be wrong with a scenario is found here or in
 component's constructor checks its parameters, and the problems of all of
 them are raised together as one :class:`~twin.schema.ScenarioError`.
 
-The wiring, in the order of each hour::
+The components and their wiring are the scenario's plant
+(:func:`twin.wiring.describe_plant`): by default the paper's, in the order of each hour::
 
     load, wind, solar -> controller -> thermal -> grid -> metrics
 
 with the controller reading last hour's thermal state and grid state
-(delayed connections). A fault becomes two input events (failure, repair) on
+(delayed connections), and whatever the scenario's ``plant`` section adds. A fault becomes two input events (failure, repair) on
 the failing unit's component and on the grid.
 """
 
 from __future__ import annotations
 
-import importlib
 from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
 
 from twin.components.base import HOURS_PER_YEAR, Component
-from twin.components.grid import GridPowerFlow
-from twin.components.reward import HourlyMetrics
-from twin.components.thermal import ThermalUnits
 from twin.control import Controller, ControllerStage, resolve_controller
 from twin.grid import Network, load_case
 from twin.hour import HourModel
-from twin.plant import GRADED_GRID_PORTS
-from twin.schema import COMPONENT_MODELS, Scenario, ScenarioError
-from twin.scheduler import Connection, InputEvent, Scheduler
+from twin.schema import Scenario, ScenarioError
+from twin.scheduler import InputEvent, Scheduler
+from twin.wiring import BuildContext, Plant, collect_plant as plant_of, model_class  # noqa: F401
 
-C = Connection
+SECTIONS = {"grid": "power_flow"}
+"""The scenario section a default component's constructor problems are reported under."""
 
 
 @dataclass
@@ -48,6 +46,8 @@ class Twin:
     start_hours: tuple[int, ...]
     index: dict[str, np.ndarray] = field(default_factory=dict)
     """Generator positions by kind: ``thermal``, ``wind``, ``pv``, ``renewable``."""
+    plant: Plant | None = None
+    """What it was built from: the components by role and their connections."""
 
     @property
     def n_scenarios(self) -> int:
@@ -63,13 +63,6 @@ class Twin:
     def run(self, hours: int, observers=(), *, pause_before: str | None = None) -> bool:
         """Step ``hours`` (see :meth:`twin.scheduler.Scheduler.run`); True if it paused."""
         return self.scheduler.run(hours, observers, pause_before=pause_before)
-
-
-def model_class(section: str, model: str) -> type[Component]:
-    """The component class of ``model`` in a scenario's ``section`` (``load``, ``wind``, ``solar``):
-    the names are the schema's (:data:`twin.schema.COMPONENT_MODELS`), resolved here."""
-    module, _, cls = COMPONENT_MODELS[section][model].partition(":")
-    return getattr(importlib.import_module(module), cls)
 
 
 def scenario_seeds(scenario: Scenario, n: int | None = None) -> tuple[int, ...]:
@@ -101,58 +94,23 @@ def build(scenario: Scenario, *, seeds: Sequence[int] | None = None,
     start_hours = tuple(int(h) for h in start_hours)
     if len(start_hours) != len(seeds):
         raise ValueError(f"{len(start_hours)} start hours for {len(seeds)} seeds")
-    problems: list[str] = []
     net = net if net is not None else load_case(scenario.network)
     kind = np.array(net.gens.kind)
     idx = {k: np.flatnonzero(kind == k) for k in ("thermal", "wind", "pv")}
     idx["renewable"] = np.concatenate([idx["wind"], idx["pv"]])
-    gens = net.gens
-
-    def make(section: str, factory):
-        try:
-            return factory()
-        except (ValueError, TypeError) as exc:
-            problems.append(f"{section}: {exc}")
-            return None
-
+    plant, problems = plant_of(scenario)
+    ctx = BuildContext(scenario, net, idx)
     comps: dict[str, Component | None] = {}
-    load = scenario.load
-    comps["load"] = make("load", lambda: model_class("load", load.model)(
-        name="load", p_peak_mw=net.p_load_mw, q_peak_mvar=net.q_load_mvar, **load.params))
-    for key, kind_name, spec in (("wind", "wind", scenario.wind), ("solar", "pv", scenario.solar)):
-        comps[key] = make(key, lambda key=key, kind_name=kind_name, spec=spec: model_class(
-            key, spec.model)(name=key, p_rated_mw=gens.p_max_mw[idx[kind_name]], **spec.params))
-    name = controller or scenario.controller.name
-    if controller_params is None:
-        # the scenario's parameters belong to the scenario's controller only
-        controller_params = (scenario.controller.params if name == scenario.controller.name
-                             else {})
-    params = dict(controller_params)
     ctrl = None
-    try:
-        ctrl = resolve_controller(name)(net, **params)
-        ctrl.bind(HourModel.from_scenario(scenario, net))
-    except ValueError as exc:
-        problems.append(f"controller: {exc}")
-    except TypeError as exc:
-        # a parameter of a type the constructor cannot use ('<' not supported ...): name the
-        # parameters, since the constructor's message does not
-        given = ", ".join(f"{k}={v!r}" for k, v in params.items())[:200] or "none"
-        problems.append(f"controller.params: {name} cannot use its parameters ({given}): {exc}")
-    th = scenario.thermal
-    comps["thermal"] = make("thermal", lambda: ThermalUnits(
-        "thermal", gens.p_min_mw[idx["thermal"]], gens.p_max_mw[idx["thermal"]],
-        ramp_mw_per_h=th.ramp_fraction * gens.p_max_mw[idx["thermal"]], min_up_h=th.min_up_h,
-        min_down_h=th.min_down_h, initial_on=th.initial_on, cost_a=th.cost_a,
-        cost_b=th.cost_b, cost_c=th.cost_c))
-    pf = scenario.power_flow
-    comps["grid"] = make("power_flow", lambda: GridPowerFlow(
-        "grid", net, thermal_index=idx["thermal"], method=pf.method, tol_mva=pf.tol_mva,
-        max_iter=pf.max_iter, enforce_q_limits=pf.enforce_q_limits))
-    rw, co = scenario.reward, scenario.costs
-    comps["metrics"] = HourlyMetrics("metrics", net, w_vol=rw.w_vol, w_rer=rw.w_rer,
-                                     w_gen=rw.w_gen, penalty=rw.penalty, c_reserve=co.reserve,
-                                     c_penalty=co.penalty)
+    for role in plant.roles:
+        if role.make is None:                       # the controller stage
+            ctrl = _controller(scenario, net, controller, controller_params, problems)
+            continue
+        try:
+            comps[role.name] = role.make(ctx)
+        except (ValueError, TypeError) as exc:
+            problems.append(role.error_path(str(exc)) if role.path
+                            else f"{SECTIONS.get(role.name, role.name)}: {exc}")
     if problems:
         raise ScenarioError(problems, scenario.source or None)
     comps["controller"] = ControllerStage("controller", net, ctrl)
@@ -162,9 +120,8 @@ def build(scenario: Scenario, *, seeds: Sequence[int] | None = None,
             raise ScenarioError([f"{n}: cannot run {len(seeds)} scenarios at once (it does not "
                                  "batch); use scenarios: 1" for n in lonely],
                                 scenario.source or None)
-    order = ("load", "wind", "solar", "controller", "thermal", "grid", "metrics")
-    components = [comps[n] for n in order]
-    connections = _wiring()
+    components = [comps[r.name] for r in plant.roles]
+    connections = plant.connections
     n_g = net.n_gen
     external = {"controller": {"gen_available": np.ones(n_g, dtype=bool)},
                 "grid": {"gen_available": np.ones(n_g, dtype=bool)},
@@ -174,39 +131,30 @@ def build(scenario: Scenario, *, seeds: Sequence[int] | None = None,
     events = _fault_events(scenario, net, idx)
     sched = Scheduler(components, connections, events=events, external=external)
     return Twin(scenario=scenario, net=net, scheduler=sched, controller=ctrl, seeds=seeds,
-                start_hours=start_hours, index=idx)
+                start_hours=start_hours, index=idx, plant=plant)
 
 
-def _wiring() -> list[Connection]:
-    cons = []
-    for dst in ("controller", "grid"):
-        cons += [C("load", "p_load_mw", dst, "p_load_mw"), C("load", "q_load_mvar", dst,
-                                                            "q_load_mvar")]
-    cons.append(C("load", "p_load_mw", "metrics", "p_load_mw"))
-    for src in ("wind", "solar"):
-        cons += [C(src, "p_avail_mw", "controller", f"{src}_p_avail_mw"),
-                 C(src, "p_quantiles_mw", "controller", f"{src}_p_quantiles_mw"),
-                 C(src, "p_quantiles_mw", "metrics", f"{src}_p_quantiles_mw")]
-    # feedback: the controller sees last hour's thermal and grid state
-    for src_port, dst_port in (("p_mw", "thermal_p_mw"), ("on", "thermal_on"),
-                               ("p_lo_mw", "thermal_p_lo_mw"), ("p_hi_mw", "thermal_p_hi_mw"),
-                               ("can_shut_down", "can_shut_down"),
-                               ("can_start_up", "can_start_up")):
-        cons.append(C("thermal", src_port, "controller", dst_port, delayed=True))
-    for port in ("vm_pu", "va_rad", "branch_p_mw", "branch_q_mvar", "gen_q_mvar",
-                 "v_start_re_pu", "v_start_im_pu"):
-        cons.append(C("grid", port, "controller", port, delayed=True))
-    cons += [C("controller", "p_request_mw", "thermal", "p_request_mw"),
-             C("controller", "commit_request", "thermal", "commit_request"),
-             C("controller", "gen_p_mw", "grid", "gen_p_mw"),
-             C("controller", "gen_vm_pu", "grid", "gen_vm_pu"),
-             C("thermal", "p_mw", "grid", "thermal_p_mw"),
-             C("thermal", "on", "grid", "thermal_on"),
-             C("thermal", "cost_per_h", "metrics", "thermal_cost_per_h"),
-             C("controller", "p_avail_mw", "metrics", "p_avail_mw")]
-    for port in GRADED_GRID_PORTS:        # what the hour model grades too
-        cons.append(C("grid", port, "metrics", port))
-    return cons
+def _controller(scenario: Scenario, net: Network, name: str | None,
+                controller_params: dict | None, problems: list[str]) -> Controller | None:
+    """The run's controller, bound to the scenario's hour model; None (and problems) if unusable."""
+    name = name or scenario.controller.name
+    if controller_params is None:
+        # the scenario's parameters belong to the scenario's controller only
+        controller_params = (scenario.controller.params if name == scenario.controller.name
+                             else {})
+    params = dict(controller_params)
+    try:
+        ctrl = resolve_controller(name)(net, **params)
+        ctrl.bind(HourModel.from_scenario(scenario, net))
+        return ctrl
+    except ValueError as exc:
+        problems.append(f"controller: {exc}")
+    except TypeError as exc:
+        # a parameter of a type the constructor cannot use ('<' not supported ...): name the
+        # parameters, since the constructor's message does not
+        given = ", ".join(f"{k}={v!r}" for k, v in params.items())[:200] or "none"
+        problems.append(f"controller.params: {name} cannot use its parameters ({given}): {exc}")
+    return None
 
 
 def _fault_events(scenario: Scenario, net: Network, idx) -> list[InputEvent]:

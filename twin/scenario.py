@@ -16,6 +16,9 @@ before anything is built or run. A scenario file looks like::
       - {generator: T1, start_h: 2000, duration_h: 48}
     evaluation: {episodes: 100, episode_hours: 100, seed: 7}   # the paper's protocol
     comparison: {controllers: [nominal, ip, lqp, hho, gwo]}    # for python -m twin.compare
+    plant:                                                     # beyond the paper's plant
+      components: {battery: {model: battery, params: {bus: "18", e_max_mwh: 2.0}}}
+      connections: [{from: battery.bus_p_mw, to: grid.bus_p_inj_mw}]   # see twin.wiring
 
 Every section and key is optional except ``network``; the defaults are the
 paper's (Table parameters). Component sections pass their keys to the model's
@@ -32,18 +35,20 @@ above them all. The schema's classes are importable from here as well.
 from __future__ import annotations
 
 import dataclasses
+import re
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Mapping
 
-from twin.build import model_class
+from twin.wiring import model_class, plant_problems, resolve_component
 from twin.checks import check_keywords, check_references
 from twin.grid import SHIPPED_SYSTEMS
 from twin.safeyaml import YamlError, load_yaml
 from twin.schema import (BUILDER_ARGS, COMPONENT_MODELS, MAX_HOURS, TABLES, ComparisonSpec,
                          ControllerSpec, CostSpec, EvaluationSpec, FaultSpec, ModelSpec,
-                         OutputSpec, PowerFlowSpec, RewardSpec, Scenario, ScenarioError,
-                         ThermalSpec, read_fields, show)
+                         OutputSpec, PlantComponentSpec, PlantLinkSpec, PlantSpec,
+                         PowerFlowSpec, RewardSpec, Scenario, ScenarioError, ThermalSpec,
+                         PLANT_BUILDER_ARGS, read_fields, show, unknown_key)
 
 __all__ = ["load_scenario", "parse_scenario", "notes", "Scenario", "ScenarioError", "ModelSpec",
            "ControllerSpec", "ThermalSpec", "CostSpec", "RewardSpec", "PowerFlowSpec",
@@ -118,6 +123,11 @@ def parse_scenario(data: Mapping, *, base_dir: Path | None = None, source: str =
             sections[key] = _model_spec(key, data.pop(key), problems)
             if len(problems) > n or sections[key] is None:
                 bad.add(key)
+    if "plant" in data:
+        n = len(problems)
+        sections["plant"] = _plant_spec(data.pop("plant"), problems)
+        if len(problems) > n:
+            bad.add("plant")
     if "controller" in data and isinstance(data["controller"], str):
         data["controller"] = {"name": data["controller"]}
     comp = data.get("comparison")
@@ -133,6 +143,8 @@ def parse_scenario(data: Mapping, *, base_dir: Path | None = None, source: str =
             bad.add("network")
     _resolve_checkpoint(values, base_dir)
     check_references(values, bad, problems)
+    if values.get("plant") and "plant" not in bad:
+        _check_wiring(values, bad, problems)
     if problems:
         raise ScenarioError(_blame(problems, flags or {}), source or None)
     return Scenario(**values, source=source)
@@ -165,6 +177,95 @@ def _model_spec(section: str, raw: Any, problems: list[str]) -> ModelSpec | None
         return None
     check_keywords(section, model_class(section, model), raw, problems, skip=BUILDER_ARGS)
     return ModelSpec(model, MappingProxyType(raw))
+
+
+_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+_END = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)\.([A-Za-z_][A-Za-z0-9_]*)")
+
+
+def _plant_spec(raw: Any, problems: list[str]) -> PlantSpec | None:
+    """The ``plant`` section (:mod:`twin.wiring`): its keys, each component's model and
+    parameters, each connection's ends; the wiring itself is checked by :func:`_check_wiring`."""
+    if raw is None:
+        return PlantSpec()
+    if not isinstance(raw, dict):
+        problems.append(f"plant: expected a mapping (components, connections), got {show(raw)}")
+        return None
+    for key in raw:
+        if key not in ("components", "connections"):
+            problems.append(unknown_key(f"plant.{key}", str(key), ("components", "connections")))
+    comps = []
+    raw_comps = raw.get("components") or {}
+    if not isinstance(raw_comps, dict):
+        problems.append(f"plant.components: expected a mapping of name: {{model, params}}, "
+                        f"got {show(raw_comps)}")
+        raw_comps = {}
+    for name, entry in raw_comps.items():
+        path = f"plant.components.{name}"
+        if not isinstance(name, str) or not _NAME.fullmatch(name):
+            problems.append(f"{path}: a component's name is letters, digits and '_' (not "
+                            f"starting with a digit), got {show(name)}")
+            continue
+        if not isinstance(entry, dict) or not isinstance(entry.get("model"), str):
+            problems.append(f"{path}: expected {{model: alias or 'module:Class', params: "
+                            f"{{...}}}}, got {show(entry)}")
+            continue
+        for key in entry:
+            if key not in ("model", "params"):
+                problems.append(unknown_key(f"{path}.{key}", str(key), ("model", "params")))
+        params = entry.get("params") or {}
+        if not isinstance(params, dict):
+            problems.append(f"{path}.params: expected a mapping, got {show(params)}")
+            continue
+        try:
+            cls = resolve_component(entry["model"])
+        except ValueError as exc:
+            problems.append(f"{path}.model: {exc}")
+            continue
+        check_keywords(f"{path}.params", cls, params, problems, skip=PLANT_BUILDER_ARGS)
+        comps.append(PlantComponentSpec(name, entry["model"], MappingProxyType(dict(params))))
+    links = []
+    raw_links = raw.get("connections") or []
+    if not isinstance(raw_links, list):
+        problems.append(f"plant.connections: expected a list of {{from, to}}, got "
+                        f"{show(raw_links)}")
+        raw_links = []
+    for i, entry in enumerate(raw_links):
+        path = f"plant.connections[{i}]"
+        if not isinstance(entry, dict):
+            problems.append(f"{path}: expected {{from: component.port, to: component.port}}, "
+                            f"got {show(entry)}")
+            continue
+        for key in entry:
+            if key not in ("from", "to", "delayed"):
+                problems.append(unknown_key(f"{path}.{key}", str(key), ("from", "to", "delayed")))
+        ends = []
+        for side in ("from", "to"):
+            m = _END.fullmatch(entry.get(side)) if isinstance(entry.get(side), str) else None
+            if m is None:
+                problems.append(f"{path}.{side}: expected 'component.port', got "
+                                f"{show(entry.get(side))}")
+            ends.append(m)
+        delayed = entry.get("delayed", False)
+        if not isinstance(delayed, bool):
+            problems.append(f"{path}.delayed: expected true or false, got {show(delayed)}")
+        elif all(ends):
+            links.append(PlantLinkSpec(*ends[0].groups(), *ends[1].groups(), delayed))
+    return PlantSpec(tuple(comps), tuple(links))
+
+
+def _check_wiring(values: dict, bad: set[str], problems: list[str]) -> None:
+    """The plant's wiring from the components' port declarations (the rest valid or default)."""
+    fields = {f.name for f in dataclasses.fields(Scenario)}
+    good = {k: v for k, v in values.items() if k in fields and k not in bad and v is not None}
+    try:
+        draft = Scenario(**good)
+    except (TypeError, ValueError):
+        return
+    found = plant_problems(draft)
+    problems.extend(p for p in found if p not in problems)
+    if found:
+        bad.add("plant")
 
 
 def _resolve_network(value: str, base_dir: Path | None, problems: list[str]) -> str:

@@ -194,6 +194,38 @@ class OutputSpec:
 
 
 @dataclass(frozen=True)
+class PlantComponentSpec:
+    """One component of the ``plant`` section: a new role, or one that replaces a default role."""
+
+    name: str
+    """Its role: the name connections use (``battery``); a default role's name replaces it."""
+    model: str
+    """A registered alias (:data:`PLANT_MODELS`) or ``"module:Class"``."""
+    params: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
+    """Keyword arguments of its constructor (``name`` and ``net`` are the builder's)."""
+
+
+@dataclass(frozen=True)
+class PlantLinkSpec:
+    """One connection of the ``plant`` section: ``{from: src.port, to: dst.port, delayed: false}``."""
+
+    src: str
+    src_port: str
+    dst: str
+    dst_port: str
+    delayed: bool = False
+
+
+@dataclass(frozen=True)
+class PlantSpec:
+    """The ``plant`` section: components added to (or replacing those of) the default plant, and
+    their connections; a connection into an input a default connection feeds replaces it."""
+
+    components: tuple[PlantComponentSpec, ...] = ()
+    connections: tuple[PlantLinkSpec, ...] = ()
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A validated scenario; see the module docstring for the file format."""
 
@@ -218,6 +250,8 @@ class Scenario:
     evaluation: EvaluationSpec = field(default_factory=EvaluationSpec)
     comparison: ComparisonSpec = field(default_factory=ComparisonSpec)
     outputs: OutputSpec = field(default_factory=OutputSpec)
+    plant: PlantSpec = field(default_factory=PlantSpec)
+    """Components and connections beyond the paper's plant (:mod:`twin.wiring`)."""
     source: str = ""
     """The file it was read from (set by :func:`load_scenario`)."""
 
@@ -247,6 +281,13 @@ COMPONENT_MODELS = {
     "solar": {"lognormal": "twin.components.solar:SolarPV",
               "replay": "twin.components.replay:ReplaySolar"},
 }
+PLANT_MODELS = {
+    "battery": "twin.components.battery:Battery",
+}
+"""Aliases a ``plant`` section's component may name (or it names ``"module:Class"``), resolved
+by :func:`twin.wiring.resolve_component`."""
+PLANT_BUILDER_ARGS = {"name", "net"}
+"""A plant component's arguments the builder fills, never the scenario."""
 BUILDER_ARGS = {"name", "p_rated_mw", "p_peak_mw", "q_peak_mvar", "profile"}
 """A component model's arguments the builder fills from the network, never from the scenario."""
 

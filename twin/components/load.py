@@ -139,7 +139,7 @@ class Load(Component):
 
     ports = (
         Port("p_load_mw", "MW", "output", ("bus",), "active load of each bus"),
-        Port("q_load_mvar", "Mvar", "output", ("bus",), "reactive load of each bus"),
+        Port("q_load_mvar", "MVAr", "output", ("bus",), "reactive load of each bus"),
         Port("load_pu", "p.u.", "output", (), "profile value of the hour (of the annual peak)"),
     )
 

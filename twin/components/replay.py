@@ -127,7 +127,7 @@ class _ReplayPlants(Component):
     file: str = ""
     kind: str = ""
     ports = (
-        Port("available", "bool", "input", ("unit",), "unit in service (default True)"),
+        Port("available", "1", "input", ("unit",), "unit in service (default True)"),
         Port("p_avail_mw", "MW", "output", ("unit",), "available power of the hour"),
         Port("p_quantiles_mw", "MW", "output", ("unit", "quantile"),
              "midpoint quantiles of the available power over the same month and hour of day"),

@@ -1,0 +1,372 @@
+"""The plant as data: its components by role, how each is made, and the connections of their ports.
+
+Issue 14. :func:`describe_plant` turns a scenario into a :class:`Plant`: the paper's plant
+(:data:`DEFAULT_ORDER`, :func:`default_connections`), then the scenario's ``plant``
+section, which adds components or replaces a default role and wires them by port name::
+
+    plant:
+      components:
+        battery: {model: battery, params: {bus: 18, e_max_mwh: 2.0}}   # alias or module:Class
+      connections:
+        - {from: battery.bus_p_mw, to: grid.bus_p_inj_mw}
+        - {from: grid.slack_p_mw, to: battery.slack_p_mw, delayed: true}
+
+A connection into an input that a default connection feeds replaces that one. Names are
+resolved by :func:`resolve_component` (an alias of :data:`twin.schema.PLANT_MODELS` or
+``"module:Class"``, never evaluated). :func:`wiring_problems` checks the wiring from the
+classes' port declarations before anything is built (STYLE principle 2): unknown components
+and ports, units and shapes that disagree, an input fed twice, same-hour cycles. Every
+problem is named with its key path and raised together, as the scheduler's checks do.
+
+Shapes: a port's axes are named (``bus``, ``gen``, ``wind``); ``unit`` is a component's own
+units, whose number the builder gives it, and matches any axis of the other side.
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+import inspect
+import re
+from dataclasses import dataclass
+from typing import Callable, Mapping
+
+import numpy as np
+
+from twin.components.base import Component, Port
+from twin.components.grid import GridPowerFlow
+from twin.components.reward import HourlyMetrics
+from twin.components.thermal import ThermalUnits
+from twin.control import ControllerStage
+from twin.grid import Network
+from twin.plant import GRADED_GRID_PORTS
+from twin.scheduler import Connection
+from twin.schema import (COMPONENT_MODELS, PLANT_MODELS, PlantSpec, Scenario, ScenarioError,
+                         show)
+
+C = Connection
+DEFAULT_ORDER = ("load", "wind", "solar", "controller", "thermal", "grid", "metrics")
+"""The paper's components in the order given to the scheduler (its ties follow it)."""
+OWN_UNITS = "unit"
+"""The axis name of a component's own units: it matches any axis (see the module docstring)."""
+
+
+@dataclass(frozen=True)
+class BuildContext:
+    """What a factory builds a component from."""
+
+    scenario: Scenario
+    net: Network
+    index: Mapping[str, np.ndarray]
+    """Generator positions by kind: ``thermal``, ``wind``, ``pv``, ``renewable``."""
+
+
+@dataclass(frozen=True)
+class Role:
+    """One component of the plant: its name, its class, and how it is made."""
+
+    name: str
+    cls: type[Component]
+    make: Callable[[BuildContext], Component] | None
+    """None for the controller stage, which :func:`twin.build.build` makes with its controller."""
+    path: str = ""
+    """Where the scenario defines it (``plant.components.battery``); "" for a default role."""
+    params: Mapping = None
+
+    def error_path(self, message: str) -> str:
+        """A constructor's ``key: problem`` message placed at the key's path."""
+        head, sep, rest = message.partition(":")
+        if sep and self.params and head.strip() in self.params:
+            return f"{self.path}.params.{head.strip()}:{rest}"
+        return f"{self.path}: {message}"
+
+
+@dataclass(frozen=True)
+class Link:
+    """A connection and where the scenario gives it (``plant.connections[2]``; "" a default)."""
+
+    connection: Connection
+    path: str = ""
+
+
+@dataclass(frozen=True)
+class Plant:
+    """The components by role (in the scheduler's given order) and their connections."""
+
+    roles: tuple[Role, ...]
+    links: tuple[Link, ...]
+
+    @property
+    def connections(self) -> list[Connection]:
+        return [link.connection for link in self.links]
+
+    def role(self, name: str) -> Role | None:
+        return next((r for r in self.roles if r.name == name), None)
+
+
+# -- names ---------------------------------------------------------------------------------
+_MODULE_CLASS = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*")
+
+
+def resolve_component(name: str) -> type[Component]:
+    """The component class of an alias (:data:`twin.schema.PLANT_MODELS`) or ``"module:Class"``;
+    a ValueError says what is known, the nearest name, and why an import failed."""
+    target = PLANT_MODELS.get(name)
+    if target is None and ":" not in name:
+        near = difflib.get_close_matches(name, PLANT_MODELS, n=1)
+        hint = f" (did you mean {near[0]!r}?)" if near else ""
+        raise ValueError(f"unknown component model {name!r}{hint}; known: "
+                         f"{', '.join(PLANT_MODELS)}, or 'module:Class'")
+    target = target or name
+    if not _MODULE_CLASS.fullmatch(target):
+        raise ValueError(f"{show(name)} is not 'module:Class' (a dotted module name, a colon, "
+                         "a class name)")
+    module, _, cls = target.partition(":")
+    try:
+        obj = getattr(importlib.import_module(module), cls)
+    except (ImportError, AttributeError) as exc:
+        raise ValueError(f"cannot import {module}:{cls} ({exc})") from None
+    if not (isinstance(obj, type) and issubclass(obj, Component)):
+        raise ValueError(f"{module}:{cls} is not a twin.components.base.Component subclass")
+    return obj
+
+
+def model_class(section: str, model: str) -> type[Component]:
+    """The component class of ``model`` in a scenario's ``section`` (``load``, ``wind``, ``solar``):
+    the names are the schema's (:data:`twin.schema.COMPONENT_MODELS`), resolved here."""
+    module, _, cls = COMPONENT_MODELS[section][model].partition(":")
+    return getattr(importlib.import_module(module), cls)
+
+
+# -- the paper's plant -----------------------------------------------------------------------
+def _load(ctx: BuildContext) -> Component:
+    spec, net = ctx.scenario.load, ctx.net
+    return model_class("load", spec.model)(name="load", p_peak_mw=net.p_load_mw,
+                                           q_peak_mvar=net.q_load_mvar, **spec.params)
+
+
+def _renewable(section: str, kind: str) -> Callable[[BuildContext], Component]:
+    def make(ctx: BuildContext) -> Component:
+        spec = getattr(ctx.scenario, section)
+        return model_class(section, spec.model)(
+            name=section, p_rated_mw=ctx.net.gens.p_max_mw[ctx.index[kind]], **spec.params)
+    return make
+
+
+def _thermal(ctx: BuildContext) -> Component:
+    th, gens, i = ctx.scenario.thermal, ctx.net.gens, ctx.index["thermal"]
+    return ThermalUnits("thermal", gens.p_min_mw[i], gens.p_max_mw[i],
+                        ramp_mw_per_h=th.ramp_fraction * gens.p_max_mw[i], min_up_h=th.min_up_h,
+                        min_down_h=th.min_down_h, initial_on=th.initial_on, cost_a=th.cost_a,
+                        cost_b=th.cost_b, cost_c=th.cost_c)
+
+
+def _grid(ctx: BuildContext) -> Component:
+    pf = ctx.scenario.power_flow
+    return GridPowerFlow("grid", ctx.net, thermal_index=ctx.index["thermal"], method=pf.method,
+                         tol_mva=pf.tol_mva, max_iter=pf.max_iter,
+                         enforce_q_limits=pf.enforce_q_limits)
+
+
+def _metrics(ctx: BuildContext) -> Component:
+    rw, co = ctx.scenario.reward, ctx.scenario.costs
+    return HourlyMetrics("metrics", ctx.net, w_vol=rw.w_vol, w_rer=rw.w_rer, w_gen=rw.w_gen,
+                         penalty=rw.penalty, c_reserve=co.reserve, c_penalty=co.penalty)
+
+
+def default_roles(scenario: Scenario) -> tuple[Role, ...]:
+    """The paper's components (the scenario's load, wind and solar models), in :data:`DEFAULT_ORDER`."""
+    return (Role("load", model_class("load", scenario.load.model), _load),
+            Role("wind", model_class("wind", scenario.wind.model), _renewable("wind", "wind")),
+            Role("solar", model_class("solar", scenario.solar.model), _renewable("solar", "pv")),
+            Role("controller", ControllerStage, None),
+            Role("thermal", ThermalUnits, _thermal),
+            Role("grid", GridPowerFlow, _grid),
+            Role("metrics", HourlyMetrics, _metrics))
+
+
+def default_connections() -> list[Connection]:
+    """The paper's wiring, in the order of an hour; the controller reads last hour's thermal
+    and grid state (delayed connections)."""
+    cons = []
+    for dst in ("controller", "grid"):
+        cons += [C("load", "p_load_mw", dst, "p_load_mw"), C("load", "q_load_mvar", dst,
+                                                            "q_load_mvar")]
+    cons.append(C("load", "p_load_mw", "metrics", "p_load_mw"))
+    for src in ("wind", "solar"):
+        cons += [C(src, "p_avail_mw", "controller", f"{src}_p_avail_mw"),
+                 C(src, "p_quantiles_mw", "controller", f"{src}_p_quantiles_mw"),
+                 C(src, "p_quantiles_mw", "metrics", f"{src}_p_quantiles_mw")]
+    # feedback: the controller sees last hour's thermal and grid state
+    for src_port, dst_port in (("p_mw", "thermal_p_mw"), ("on", "thermal_on"),
+                               ("p_lo_mw", "thermal_p_lo_mw"), ("p_hi_mw", "thermal_p_hi_mw"),
+                               ("can_shut_down", "can_shut_down"),
+                               ("can_start_up", "can_start_up")):
+        cons.append(C("thermal", src_port, "controller", dst_port, delayed=True))
+    for port in ("vm_pu", "va_rad", "branch_p_mw", "branch_q_mvar", "gen_q_mvar",
+                 "v_start_re_pu", "v_start_im_pu"):
+        cons.append(C("grid", port, "controller", port, delayed=True))
+    cons += [C("controller", "p_request_mw", "thermal", "p_request_mw"),
+             C("controller", "commit_request", "thermal", "commit_request"),
+             C("controller", "gen_p_mw", "grid", "gen_p_mw"),
+             C("controller", "gen_vm_pu", "grid", "gen_vm_pu"),
+             C("thermal", "p_mw", "grid", "thermal_p_mw"),
+             C("thermal", "on", "grid", "thermal_on"),
+             C("thermal", "cost_per_h", "metrics", "thermal_cost_per_h"),
+             C("controller", "p_avail_mw", "metrics", "p_avail_mw")]
+    for port in GRADED_GRID_PORTS:        # what the hour model grades too
+        cons.append(C("grid", port, "metrics", port))
+    return cons
+
+
+# -- the scenario's plant --------------------------------------------------------------------
+def _plant_factory(name: str, cls: type[Component], params: Mapping
+                   ) -> Callable[[BuildContext], Component]:
+    takes_net = "net" in inspect.signature(cls).parameters
+
+    def make(ctx: BuildContext) -> Component:
+        return cls(name=name, **({"net": ctx.net} if takes_net else {}), **dict(params))
+    return make
+
+
+def describe_plant(scenario: Scenario) -> Plant:
+    """The plant of ``scenario``; a :class:`ScenarioError` lists every problem of its wiring."""
+    plant, problems = collect_plant(scenario)
+    if problems:
+        raise ScenarioError(problems, scenario.source or None)
+    return plant
+
+
+def plant_problems(scenario: Scenario) -> list[str]:
+    """What is wrong with the plant of ``scenario`` (nothing: [])."""
+    return collect_plant(scenario)[1]
+
+
+def collect_plant(scenario: Scenario) -> tuple[Plant, list[str]]:
+    spec: PlantSpec = scenario.plant
+    problems: list[str] = []
+    roles = {r.name: r for r in default_roles(scenario)}
+    for comp in spec.components:
+        path = f"plant.components.{comp.name}"
+        if comp.name == "controller":
+            problems.append(f"{path}: the controller stage is the scenario's controller "
+                            "(controller: {name: ...}); give this component another name")
+            continue
+        try:
+            cls = resolve_component(comp.model)
+        except ValueError as exc:
+            problems.append(f"{path}.model: {exc}")
+            continue
+        roles[comp.name] = Role(comp.name, cls, _plant_factory(comp.name, cls, comp.params),
+                                path, comp.params)
+    links = [Link(c) for c in default_connections()]
+    given: dict[tuple[str, str], str] = {}
+    for i, ln in enumerate(spec.connections):
+        path = f"plant.connections[{i}]"
+        key = (ln.dst, ln.dst_port)
+        if key in given:
+            problems.append(f"{path}.to: input {ln.dst}.{ln.dst_port} is fed already by "
+                            f"{given[key]}; an input takes one connection")
+            continue
+        given[key] = path
+        # a scenario's connection into an input that a default one feeds replaces it
+        links = [lk for lk in links if lk.path or (lk.connection.dst, lk.connection.dst_port)
+                 != key]
+        links.append(Link(C(ln.src, ln.src_port, ln.dst, ln.dst_port, ln.delayed), path))
+    plant = Plant(tuple(roles.values()), tuple(links))
+    if not problems:
+        problems += wiring_problems(plant)
+    return plant, problems
+
+
+# -- the checks ------------------------------------------------------------------------------
+def _port(cls: type[Component], name: str, causality: str) -> Port | None:
+    return next((p for p in cls.ports if p.name == name and p.causality == causality), None)
+
+
+def _shapes_agree(a: tuple[str, ...], b: tuple[str, ...]) -> bool:
+    return len(a) == len(b) and all(x == y or OWN_UNITS in (x, y) for x, y in zip(a, b))
+
+
+def wiring_problems(plant: Plant) -> list[str]:
+    """Every problem of ``plant``'s wiring, each with the key path that causes it."""
+    problems: list[str] = []
+    roles = {r.name: r for r in plant.roles}
+    for link in plant.links:
+        con = link.connection
+        ends = {"from": (con.src, con.src_port, "output"), "to": (con.dst, con.dst_port, "input")}
+        # a default connection's problem comes from the role that replaced its default
+        blame = link.path or next((roles[n].path for n in (con.src, con.dst)
+                                   if n in roles and roles[n].path), "plant")
+        what = "" if link.path else (f" (the default connection {con.src}.{con.src_port} -> "
+                                     f"{con.dst}.{con.dst_port})")
+        ports: dict[str, Port] = {}
+        for side, (comp, port, causality) in ends.items():
+            where = f"{blame}.{side}" if link.path else blame
+            if comp not in roles:
+                near = difflib.get_close_matches(comp, roles, n=1)
+                hint = f" (did you mean {near[0]!r}?)" if near else ""
+                problems.append(f"{where}: no component {comp!r}{hint}; components: "
+                                f"{', '.join(roles)}{what}")
+                continue
+            found = _port(roles[comp].cls, port, causality)
+            if found is None:
+                names = sorted({p.name for p in roles[comp].cls.ports
+                                if p.causality == causality})
+                near = difflib.get_close_matches(port, names, n=1)
+                hint = f" (did you mean {near[0]!r}?)" if near else ""
+                problems.append(f"{where}: {comp!r} has no {causality} {port!r}{hint}; "
+                                f"{causality}s: {', '.join(names) or 'none'}{what}")
+                continue
+            ports[side] = found
+        if len(ports) < 2:
+            continue
+        src, dst = ports["from"], ports["to"]
+        pair = f"{con.src}.{con.src_port} -> {con.dst}.{con.dst_port}"
+        if src.unit != dst.unit:
+            problems.append(f"{blame}: units disagree in {pair}: {src.unit or 'none'} into "
+                            f"{dst.unit or 'none'}; connect an output of the input's unit")
+        if not _shapes_agree(src.shape, dst.shape):
+            problems.append(f"{blame}: shapes disagree in {pair}: ({', '.join(src.shape)}) "
+                            f"into ({', '.join(dst.shape)}) (per scenario)")
+    problems += _cycle_problems(plant, roles)
+    return problems
+
+
+def _cycle_problems(plant: Plant, roles: Mapping[str, Role]) -> list[str]:
+    """A cycle of same-hour connections, named by its connections and where each is given."""
+    after: dict[str, list[Link]] = {n: [] for n in roles}
+    for link in plant.links:
+        con = link.connection
+        if not con.delayed and con.src in roles and con.dst in roles:
+            after[con.dst].append(link)
+    state: dict[str, int] = {}
+    stack: list[Link] = []
+
+    def visit(n: str) -> list[Link] | None:
+        state[n] = 1
+        for link in after[n]:
+            m = link.connection.src
+            stack.append(link)
+            if state.get(m) == 1:
+                start = next(i for i, lk in enumerate(stack) if lk.connection.dst == m)
+                return stack[start:]
+            if m not in state:
+                found = visit(m)
+                if found:
+                    return found
+            stack.pop()
+        state[n] = 2
+        return None
+
+    for n in roles:
+        if n not in state:
+            cycle = visit(n)
+            if cycle:
+                steps = ", ".join(f"{lk.connection.src}.{lk.connection.src_port} -> "
+                                  f"{lk.connection.dst}.{lk.connection.dst_port}"
+                                  f" ({lk.path or 'default'})" for lk in reversed(cycle))
+                where = next((lk.path for lk in cycle if lk.path), "plant.connections")
+                return [f"{where}: same-hour connections form a cycle: {steps}; mark a "
+                        "feedback connection delayed: true (it then reads last hour's value)"]
+    return []
