@@ -346,7 +346,13 @@ def _summary(twin: Twin, rec: Recorder, scenario: Scenario, wall: float) -> dict
                         "p_thermal_mw", "p_loss_mw")}
     energy["grid_import_mwh"] = float(np.maximum(a["p_slack_mw"], 0).sum() / twin.n_scenarios)
     energy["grid_export_mwh"] = float(np.maximum(-a["p_slack_mw"], 0).sum() / twin.n_scenarios)
+    parts = {n: c.summary() for n, c in twin.components.items() if c.summary()}
+    for part in parts.values():             # storage: its energy in the run's balance
+        if "charge_mwh" in part:
+            for k in ("charge_mwh", "discharge_mwh", "self_discharge_mwh"):
+                energy[f"storage_{k}"] = energy.get(f"storage_{k}", 0.0) + part[k]
     times = twin.scheduler.times
+    extra = {"components": parts} if parts else {}
     return {
         "scenario": scenario.to_dict(), "seeds": list(twin.seeds),
         "start_hours": list(twin.start_hours), "hours": hours, "versions": _versions(),
@@ -364,6 +370,7 @@ def _summary(twin: Twin, rec: Recorder, scenario: Scenario, wall: float) -> dict
                     **{f"component_{k}": v for k, v in times.per_component.items()},
                     "recording": times.observers, "scheduler_overhead": times.scheduler},
         "events": [[t, label] for t, label in twin.scheduler.event_log if label],
+        **extra,
     }
 
 

@@ -155,6 +155,11 @@ class Component:
             rng.bit_generator.state = s
         self._set_state({k: v for k, v in state.items() if k != "rngs"})
 
+    def summary(self) -> dict:
+        """What the run's summary reports of this component (a battery's energy totals);
+        {} (nothing) by default."""
+        return {}
+
     # -- helpers --------------------------------------------------------------------------
     @property
     def input_names(self) -> set[str]:

@@ -4,7 +4,9 @@ Inputs are the hour's loads and the generators' enforced setpoints; outputs
 are the solved state and the constraint checks the reward needs (paper Eqs.
 cons_load_voltage, cons_gen_reactive_power_*, cons_branch_flow; a power flow
 that does not converge is the violation of Eqs. cons_active_power_balance and
-cons_reactive_power_balance). A diverging hour is a recorded result
+cons_reactive_power_balance). Other components' injections (a battery's) come in per bus through the optional
+``bus_p_inj_mw`` / ``bus_q_inj_mvar`` inputs and count as negative load, so
+``balance_error_mw`` closes with them. A diverging hour is a recorded result
 (``converged`` False, its last iterate), never an exception.
 
 Each scenario's power flow starts from its own last converged voltages (a warm
@@ -41,6 +43,8 @@ class GridPowerFlow(Component):
         Port("thermal_p_mw", "MW", "input", ("thermal",), "enforced thermal output"),
         Port("thermal_on", "1", "input", ("thermal",), "thermal commitment"),
         Port("gen_available", "1", "input", _G, "False: unit failed (a fault)"),
+        Port("bus_p_inj_mw", "MW", "input", _N, "other injections per bus (storage; optional)"),
+        Port("bus_q_inj_mvar", "MVAr", "input", _N, "their reactive injections (optional)"),
         Port("vm_pu", "p.u.", "output", _N), Port("va_rad", "rad", "output", _N),
         Port("converged", "1", "output"), Port("n_iter", "1", "output"),
         Port("p_loss_mw", "MW", "output"), Port("q_loss_mvar", "MVAr", "output"),
@@ -106,7 +110,12 @@ class GridPowerFlow(Component):
         gen_p, on = dispatch(inp["gen_p_mw"], inp.get("thermal_p_mw"), inp.get("thermal_on"),
                              inp.get("gen_available", True), self.thermal_index)
         # warm_start False: every hour from a flat start, the same the solver takes without one
-        res = solve_hour(self.net, p_load_mw=inp["p_load_mw"], q_load_mvar=inp["q_load_mvar"],
+        p_load, q_load = inp["p_load_mw"], inp["q_load_mvar"]
+        if "bus_p_inj_mw" in inp:            # an injection is a negative load (a component's)
+            p_load = p_load - inp["bus_p_inj_mw"]
+        if "bus_q_inj_mvar" in inp:
+            q_load = q_load - inp["bus_q_inj_mvar"]
+        res = solve_hour(self.net, p_load_mw=p_load, q_load_mvar=q_load,
                          gen_p_mw=gen_p, gen_vm_pu=inp["gen_vm_pu"], gen_in_service=on,
                          v_start=self._v, options=self.options)
         self._v = next_start(res, self.warm_start)

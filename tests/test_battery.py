@@ -1,0 +1,106 @@
+"""The battery (twin.components.battery) on 33 buses: energy balance, limits, its rule's effect,
+its checkpoint, and bad parameters named by key path."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from twin.build import build
+from twin.run import main
+from twin.scenario import load_scenario
+
+SCENARIOS = Path(__file__).parents[1] / "scenarios"
+HOURS = 400
+
+
+def run(path, hours=HOURS):
+    twin = build(load_scenario(path, hours=hours))
+    twin.setup()
+    seen = []
+    twin.run(hours, [lambda t, o: seen.append({n: dict(v) for n, v in o.items()})])
+    return twin, seen
+
+
+@pytest.fixture(scope="module")
+def runs():
+    return run(SCENARIOS / "battery_33.yaml"), run(SCENARIOS / "year_33.yaml")
+
+
+def series(seen, comp, port):
+    return np.array([h[comp][port][0] for h in seen])
+
+
+def test_the_battery_closes_its_energy_balance_and_keeps_its_limits(runs):
+    (twin, seen), _ = runs
+    bat = twin.components["battery"]
+    e = np.concatenate([[bat.e_initial_mwh], series(seen, "battery", "e_mwh")])
+    c, d = series(seen, "battery", "p_charge_mw"), series(seen, "battery", "p_discharge_mw")
+    sd = series(seen, "battery", "self_discharge_mw")
+    # stored energy change = charge x eta_c - discharge / eta_d - self-discharge (dt_h = 1)
+    hourly = np.diff(e) - (bat.eta_charge * c - d / bat.eta_discharge - sd)
+    assert np.abs(hourly).max() < 1e-9
+    assert abs(hourly.sum()) < 1e-6
+    assert bat.summary()["balance_residual_mwh"] < 1e-6
+    soc = series(seen, "battery", "soc")
+    assert soc.min() >= 0.1 - 1e-12 and soc.max() <= 0.9 + 1e-12
+    assert soc.max() - soc.min() > 0.5                   # it does cycle
+    assert c.max() <= bat.p_charge_max_mw + 1e-12 and d.max() <= bat.p_discharge_max_mw + 1e-12
+    assert not np.any((c > 0) & (d > 0))
+    p, q = series(seen, "battery", "p_mw"), series(seen, "battery", "q_mvar")
+    assert np.all(p ** 2 + q ** 2 <= bat.s_max_mva ** 2 + 1e-12)
+    # the grid took the injection: its balance closes with it
+    assert np.all(series(seen, "grid", "converged"))
+    assert np.abs(series(seen, "grid", "balance_error_mw")).max() < 1e-6
+
+
+def test_the_rule_lowers_export_and_the_import_peak(runs):
+    (_, with_b), (_, without) = runs
+    slack_b, slack_0 = series(with_b, "grid", "slack_p_mw"), series(without, "grid", "slack_p_mw")
+    export = lambda s: np.maximum(-s, 0).sum()          # noqa: E731
+    assert export(slack_b) < export(slack_0) - 1.0       # charges from what was exported
+    assert slack_b.max() < slack_0.max() - 0.1           # discharges at the import peak
+    d = series(with_b, "battery", "p_discharge_mw") > 0
+    assert d.any() and np.all(slack_b[d] < slack_0[d])   # every discharge hour imports less
+    np.testing.assert_array_equal(series(with_b, "metrics", "p_load_mw"),
+                                  series(without, "metrics", "p_load_mw"))
+
+
+def test_the_battery_state_is_in_the_checkpoint():
+    scenario = load_scenario(SCENARIOS / "battery_33.yaml", hours=96)
+    whole = build(scenario)
+    whole.setup()
+    whole.run(96)
+    first = build(scenario)
+    first.setup()
+    first.run(48)
+    state = first.scheduler.get_state()
+    second = build(scenario)
+    second.setup()
+    second.scheduler.set_state(state)
+    second.run(48)
+    for port, value in whole.components["battery"].outputs().items():
+        np.testing.assert_array_equal(second.components["battery"].outputs()[port], value)
+    assert second.components["battery"].summary() == whole.components["battery"].summary()
+
+
+@pytest.mark.parametrize("param, value, path", [
+    ("bus", 99, "plant.components.battery.params.bus: no bus 99 in"),
+    ("e_max_mwh", -2.0, "plant.components.battery.params.e_max_mwh: must be > 0, got -2.0"),
+])
+def test_bad_battery_parameters_are_one_message_and_write_nothing(tmp_path, capsys, param,
+                                                                  value, path):
+    data = yaml.safe_load((SCENARIOS / "battery_33.yaml").read_text())
+    data["plant"]["components"]["battery"]["params"][param] = value
+    data["hours"] = 24
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(data))
+    out = tmp_path / "out"
+    rc = main([str(bad), "--out", str(out), "--quiet", "--no-eval"])
+    err = capsys.readouterr().err
+    problems = [line[4:] for line in err.splitlines() if line.startswith("  - ")]
+    assert rc == 2 and not out.exists(), err
+    assert len(problems) == 1 and problems[0].startswith(path), problems

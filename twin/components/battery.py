@@ -1,0 +1,187 @@
+"""A battery storage at one bus of the feeder: energy, power limits, efficiencies, an inverter.
+
+Each hour the battery charges ``p_charge_mw`` or discharges ``p_discharge_mw`` (AC side, never
+both) and injects ``p_mw = p_discharge_mw - p_charge_mw`` and ``q_mvar`` at its bus, which the
+grid's power flow takes through its ``bus_p_inj_mw`` / ``bus_q_inj_mvar`` inputs. The stored
+energy follows (dt_h hours, self-discharge a fraction ``self_discharge_per_h`` of the stored
+energy per hour)::
+
+    e' = e - self_discharge_per_h * dt_h * e + eta_charge * p_charge * dt_h
+           - p_discharge * dt_h / eta_discharge
+
+inside ``[soc_min, soc_max] * e_max_mwh`` (a charge or discharge that would leave it is cut
+to the limit; where self-discharge alone would take it below ``soc_min``, the battery charges
+what it takes to stay there, as a battery management system does). The power is held inside
+the charge and discharge limits and the inverter rating ``s_max_mva``; Q within what the
+rating leaves: ``q^2 <= s_max^2 - p^2``.
+
+Its own rule (no controller sets ``p_set_mw``): from the hour's same-hour inputs it estimates
+the feeder's import (load + last hour's losses - renewable setpoints - thermal output);
+it charges from an export (what the feeder would otherwise send upstream), and discharges
+what the import exceeds ``peak_import_mw`` (the feeder's import peak); Q is ``q_mvar``.
+The energy totals (charge, discharge, self-discharge) are its state, saved in checkpoints,
+and :meth:`Battery.summary` gives them to the run's summary.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping
+
+import numpy as np
+
+from twin.arrays import row_sum
+from twin.components.base import Component, Port
+from twin.grid import Network
+
+_N = ("bus",)
+
+
+def _problem(problems: list[str], ok: bool, text: str) -> None:
+    if not ok:
+        problems.append(text)
+
+
+class Battery(Component):
+    """One battery at bus ``bus`` (the system file's bus number); see the module docstring."""
+
+    ports = (
+        Port("p_load_mw", "MW", "input", _N, "the hour's load per bus"),
+        Port("gen_p_mw", "MW", "input", ("gen",), "the controller's setpoints"),
+        Port("thermal_p_mw", "MW", "input", ("thermal",), "the thermal units' output"),
+        Port("p_loss_mw", "MW", "input", (), "last hour's losses (delayed)"),
+        Port("p_set_mw", "MW", "input", (), "a controller's request, + discharge (optional)"),
+        Port("q_set_mvar", "MVAr", "input", (), "a controller's reactive request (optional)"),
+        Port("p_mw", "MW", "output", (), "active injection at its bus, + discharging"),
+        Port("q_mvar", "MVAr", "output", (), "reactive injection at its bus"),
+        Port("bus_p_mw", "MW", "output", _N, "p_mw at its bus, 0 elsewhere"),
+        Port("bus_q_mvar", "MVAr", "output", _N, "q_mvar at its bus, 0 elsewhere"),
+        Port("p_charge_mw", "MW", "output", (), "AC power taken to charge"),
+        Port("p_discharge_mw", "MW", "output", (), "AC power given by discharging"),
+        Port("self_discharge_mw", "MW", "output", (), "energy lost to self-discharge per hour"),
+        Port("e_mwh", "MWh", "output", (), "stored energy after the hour"),
+        Port("soc", "1", "output", (), "state of charge after the hour, e / e_max"),
+    )
+
+    def __init__(self, name: str, net: Network, *, bus: int, e_max_mwh: float = 1.0,
+                 p_charge_max_mw: float = 0.5, p_discharge_max_mw: float = 0.5,
+                 s_max_mva: float = 0.6, eta_charge: float = 0.95, eta_discharge: float = 0.95,
+                 soc_min: float = 0.1, soc_max: float = 0.9, soc_initial: float = 0.5,
+                 self_discharge_per_h: float = 0.0001, peak_import_mw: float = 2.0,
+                 q_mvar: float = 0.0) -> None:
+        super().__init__(name)
+        problems: list[str] = []
+        buses = net.bus_index
+        _problem(problems, isinstance(bus, int) and not isinstance(bus, bool) and bus in buses,
+                 f"bus: no bus {bus!r} in {net.name} (buses {min(buses)}..{max(buses)}); "
+                 "give the system file's bus number")
+        for key, value in (("e_max_mwh", e_max_mwh), ("s_max_mva", s_max_mva)):
+            _problem(problems, value > 0, f"{key}: must be > 0, got {value}")
+        for key, value in (("p_charge_max_mw", p_charge_max_mw),
+                           ("p_discharge_max_mw", p_discharge_max_mw)):
+            _problem(problems, value >= 0, f"{key}: must be >= 0, got {value}")
+        for key, value in (("eta_charge", eta_charge), ("eta_discharge", eta_discharge)):
+            _problem(problems, 0 < value <= 1, f"{key}: must be in (0, 1], got {value}")
+        _problem(problems, 0 <= soc_min <= soc_max <= 1,
+                 f"soc_min: must satisfy 0 <= soc_min <= soc_max <= 1, got {soc_min}, {soc_max}")
+        _problem(problems, soc_min <= soc_initial <= soc_max,
+                 f"soc_initial: must be in soc_min..soc_max ({soc_min}..{soc_max}), "
+                 f"got {soc_initial}")
+        _problem(problems, 0 <= self_discharge_per_h < 1,
+                 f"self_discharge_per_h: must be in [0, 1), got {self_discharge_per_h}")
+        if not problems:
+            # the charge must be able to make up self-discharge at soc_min
+            need = self_discharge_per_h * soc_min * e_max_mwh / eta_charge
+            _problem(problems, p_charge_max_mw >= need,
+                     f"p_charge_max_mw: must make up self-discharge at soc_min, >= {need:g}")
+        if problems:
+            raise ValueError("; ".join(problems))
+        self.net = net
+        self.bus = int(bus)
+        self.bus_index = buses[self.bus]
+        self.e_max_mwh = float(e_max_mwh)
+        self.p_charge_max_mw = min(float(p_charge_max_mw), float(s_max_mva))
+        self.p_discharge_max_mw = min(float(p_discharge_max_mw), float(s_max_mva))
+        self.s_max_mva = float(s_max_mva)
+        self.eta_charge, self.eta_discharge = float(eta_charge), float(eta_discharge)
+        self.e_min_mwh, self.e_hi_mwh = soc_min * self.e_max_mwh, soc_max * self.e_max_mwh
+        self.e_initial_mwh = soc_initial * self.e_max_mwh
+        self.self_discharge_per_h = float(self_discharge_per_h)
+        self.peak_import_mw = float(peak_import_mw)
+        self.q_mvar = float(q_mvar)
+        self.renewable = np.flatnonzero(np.array(net.gens.kind) != "thermal")
+
+    # -- protocol -------------------------------------------------------------------------
+    def _setup(self) -> None:
+        b = self.n_scenarios
+        self._e = np.full(b, self.e_initial_mwh)
+        self._totals = {k: np.zeros(b) for k in ("charge_mwh", "discharge_mwh",
+                                                  "self_discharge_mwh")}
+        self._publish(np.zeros(b), np.zeros(b), np.zeros(b), np.zeros(b))
+
+    def _step(self, t_h: float, dt_h: float) -> None:
+        inp = self._in
+        e = self._e
+        loss = self.self_discharge_per_h * dt_h * e                  # MWh this hour
+        e0 = e - loss
+        c_max = np.clip((self.e_hi_mwh - e0) / (self.eta_charge * dt_h), 0.0,
+                        self.p_charge_max_mw)
+        c_min = np.clip((self.e_min_mwh - e0) / (self.eta_charge * dt_h), 0.0, c_max)
+        d_max = np.clip((e0 - self.e_min_mwh) * self.eta_discharge / dt_h, 0.0,
+                        self.p_discharge_max_mw)
+        want = (np.broadcast_to(np.asarray(inp["p_set_mw"], float), e.shape)
+                if "p_set_mw" in inp else self.rule_p_mw(inp))
+        p = np.clip(want, -c_max, d_max)
+        p = np.where(c_min > 0, -np.maximum(c_min, -p), p)          # make up self-discharge
+        charge, discharge = np.maximum(-p, 0.0), np.maximum(p, 0.0)
+        self._e = e0 + self.eta_charge * charge * dt_h - discharge * dt_h / self.eta_discharge
+        self._e = np.clip(self._e, self.e_min_mwh, self.e_hi_mwh)    # rounding only
+        t = self._totals
+        t["charge_mwh"] = t["charge_mwh"] + charge * dt_h
+        t["discharge_mwh"] = t["discharge_mwh"] + discharge * dt_h
+        t["self_discharge_mwh"] = t["self_discharge_mwh"] + loss
+        q_room = np.sqrt(np.maximum(self.s_max_mva ** 2 - p ** 2, 0.0))
+        q_want = (np.asarray(inp["q_set_mvar"], float) if "q_set_mvar" in inp
+                  else np.full(e.shape, self.q_mvar))
+        self._publish(p, np.clip(q_want, -q_room, q_room), charge, discharge,
+                      loss / dt_h)
+
+    def rule_p_mw(self, inp: Mapping) -> np.ndarray:
+        """(B,) its own rule: charge from an export, discharge above ``peak_import_mw``."""
+        load = row_sum(inp["p_load_mw"])
+        ren = row_sum(np.asarray(inp["gen_p_mw"])[:, self.renewable])
+        thermal = row_sum(inp["thermal_p_mw"]) if "thermal_p_mw" in inp else 0.0
+        loss = np.asarray(inp.get("p_loss_mw", 0.0), float)
+        import_mw = load + loss - ren - thermal
+        return np.where(import_mw < 0, import_mw,
+                        np.maximum(import_mw - self.peak_import_mw, 0.0))
+
+    def _publish(self, p, q, charge, discharge, self_loss_mw=None) -> None:
+        b, n = self.n_scenarios, self.net.n_bus
+        bus_p, bus_q = np.zeros((b, n)), np.zeros((b, n))
+        bus_p[:, self.bus_index] = p
+        bus_q[:, self.bus_index] = q
+        self._out = {"p_mw": p, "q_mvar": q, "bus_p_mw": bus_p, "bus_q_mvar": bus_q,
+                     "p_charge_mw": charge, "p_discharge_mw": discharge,
+                     "self_discharge_mw": np.zeros(b) if self_loss_mw is None else self_loss_mw,
+                     "e_mwh": self._e.copy(), "soc": self._e / self.e_max_mwh}
+
+    def summary(self) -> dict:
+        """Energy totals per scenario (mean over scenarios), MWh, and the balance's residual:
+        stored change - (charge * eta_c - discharge / eta_d - self-discharge)."""
+        t = self._totals
+        change = self._e - self.e_initial_mwh
+        residual = change - (self.eta_charge * t["charge_mwh"]
+                             - t["discharge_mwh"] / self.eta_discharge
+                             - t["self_discharge_mwh"])
+        return {"bus": self.bus, "charge_mwh": float(t["charge_mwh"].mean()),
+                "discharge_mwh": float(t["discharge_mwh"].mean()),
+                "self_discharge_mwh": float(t["self_discharge_mwh"].mean()),
+                "stored_change_mwh": float(change.mean()),
+                "balance_residual_mwh": float(np.abs(residual).max())}
+
+    def _get_state(self) -> dict:
+        return {"e_mwh": self._e.copy(), **{k: v.copy() for k, v in self._totals.items()}}
+
+    def _set_state(self, state: Mapping) -> None:
+        self._e = np.array(state["e_mwh"], dtype=float)
+        self._totals = {k: np.array(state[k], dtype=float) for k in self._totals}
