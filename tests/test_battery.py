@@ -104,3 +104,53 @@ def test_bad_battery_parameters_are_one_message_and_write_nothing(tmp_path, caps
     problems = [line[4:] for line in err.splitlines() if line.startswith("  - ")]
     assert rc == 2 and not out.exists(), err
     assert len(problems) == 1 and problems[0].startswith(path), problems
+
+
+def test_a_controller_that_does_not_set_the_battery_leaves_it_to_its_rule(runs):
+    """nominal (storage off) sets nothing: the stage sends NaN, and the battery does what it
+    does with no controller wired to it at all, bit for bit."""
+    from twin.scheduler import Scheduler
+    (twin, seen), _ = runs
+    assert np.all(np.isnan(series(seen, "controller", "battery.p_set_mw")))
+    fresh = build(load_scenario(SCENARIOS / "battery_33.yaml", hours=HOURS))
+    cons = [c for c in fresh.scheduler.connections
+            if not (c.dst == "battery" and c.dst_port in ("p_set_mw", "q_set_mvar"))]
+    alone = Scheduler(list(fresh.scheduler.components.values()), cons,
+                      events=fresh.scheduler.events, external=fresh.scheduler.external)
+    alone.setup(fresh.start_hours, fresh.seeds)
+    bare = []
+    alone.run(HOURS, [lambda t, o: bare.append(dict(o["battery"]))])
+    for hour, outputs in enumerate(bare):
+        for port, value in outputs.items():
+            np.testing.assert_array_equal(seen[hour]["battery"][port], value)
+
+
+def test_nominal_with_storage_sets_the_battery_inside_its_window(runs):
+    (_, own), _ = runs
+    scenario = load_scenario(SCENARIOS / "battery_33.yaml", hours=HOURS)
+    scenario = scenario.replace(controller=type(scenario.controller)("nominal",
+                                                                     {"storage": True}))
+    twin, seen = run_twin(scenario)
+    obs = twin.components["controller"].last_observation
+    assert set(obs.devices["battery"]) == {"soc", "e_mwh", "p_lo_mw", "p_hi_mw"}
+    request = series(seen, "controller", "battery.p_set_mw")
+    p = series(seen, "battery", "p_mw")
+    lo = np.concatenate([[-np.inf], series(seen, "battery", "p_lo_mw")[:-1]])
+    hi = np.concatenate([[np.inf], series(seen, "battery", "p_hi_mw")[:-1]])
+    assert np.all(np.isfinite(request))
+    np.testing.assert_allclose(p, np.clip(request, lo, hi), atol=1e-12)
+    assert np.all(request >= lo - 1e-12) and np.all(request <= hi + 1e-12)   # it used the window
+    assert twin.components["battery"].summary()["balance_residual_mwh"] < 1e-6
+    soc = series(seen, "battery", "soc")
+    assert soc.min() >= 0.1 - 1e-12 and soc.max() <= 0.9 + 1e-12
+    # storage first: the thermal units serve less than under the battery's own rule
+    assert (series(seen, "metrics", "p_thermal_mw").sum()
+            < series(own, "metrics", "p_thermal_mw").sum() - 1.0)
+
+
+def run_twin(scenario):
+    twin = build(scenario)
+    twin.setup()
+    seen = []
+    twin.run(scenario.hours, [lambda t, o: seen.append({n: dict(v) for n, v in o.items()})])
+    return twin, seen

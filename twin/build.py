@@ -113,7 +113,7 @@ def build(scenario: Scenario, *, seeds: Sequence[int] | None = None,
                             else f"{SECTIONS.get(role.name, role.name)}: {exc}")
     if problems:
         raise ScenarioError(problems, scenario.source or None)
-    comps["controller"] = ControllerStage("controller", net, ctrl)
+    comps["controller"] = ControllerStage("controller", net, ctrl, devices=plant.devices)
     if len(seeds) > 1:
         lonely = [n for n, c in comps.items() if not c.can_batch]
         if lonely:

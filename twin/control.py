@@ -24,7 +24,8 @@ from __future__ import annotations
 
 import difflib
 import importlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Any, ClassVar, Mapping, Sequence
 
 import numpy as np
@@ -74,6 +75,10 @@ class Observation:
     gen_q_mvar: np.ndarray | None = None
     """(B, n_gen) last hour's reactive output of every unit (None where the stage is not wired
     to the grid's output)."""
+    devices: Mapping[str, Mapping[str, np.ndarray]] = field(
+        default_factory=lambda: MappingProxyType({}))
+    """What each device of the plant shows (:class:`twin.components.base.Device`), by device
+    and port: last hour's values (a battery's ``soc``, its reachable ``p_lo_mw``..``p_hi_mw``)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -84,6 +89,9 @@ class Action:
     vm_pu: np.ndarray
     commit: np.ndarray | None = None
     """None: every thermal unit stays as it is."""
+    devices: Mapping[str, Mapping[str, np.ndarray]] | None = None
+    """Setpoints of devices by device and port, (B,) each; a device or port left out (or NaN)
+    follows the device's own rule."""
 
 
 class Controller:
@@ -218,15 +226,34 @@ class ControllerStage(Component):
         Port("n_clipped", "1", "output", (), "action entries the stage held inside bounds"),
     )
 
-    def __init__(self, name: str, net: Network, controller: Controller) -> None:
+    def __init__(self, name: str, net: Network, controller: Controller,
+                 devices: Mapping[str, type[Component]] = MappingProxyType({})) -> None:
         super().__init__(name)
         if not controller.can_batch:
             self.can_batch = False
         self.net = net
         self.controller = controller
+        self.devices = {n: cls.device for n, cls in devices.items()}
+        self.ports = type(self).ports + self.device_ports(devices)
         kind = np.array(net.gens.kind)
         self.idx = {k: np.flatnonzero(kind == k) for k in ("thermal", "wind", "pv")}
         self.last_observation: Observation | None = None
+
+    @staticmethod
+    def device_ports(devices: Mapping[str, type[Component]]) -> tuple[Port, ...]:
+        """The stage's ports of the plant's devices: ``<device>.<port>`` for each observed
+        output (an input here) and each settable input (an output here), with its unit."""
+        out = []
+        for name, cls in devices.items():
+            dev = cls.device
+            for port in cls.ports:
+                if port.causality == "output" and port.name in dev.observe:
+                    out.append(Port(f"{name}.{port.name}", port.unit, "input", port.shape,
+                                    f"{name}'s {port.name}, last hour"))
+                if port.causality == "input" and port.name in dev.settable:
+                    out.append(Port(f"{name}.{port.name}", port.unit, "output", port.shape,
+                                    f"setpoint of {name}'s {port.name} (NaN: its own rule)"))
+        return tuple(out)
 
     def _setup(self) -> None:
         seeds = [int(r.integers(2 ** 63)) for r in self.rngs]
@@ -235,7 +262,9 @@ class ControllerStage(Component):
         self._out = {"gen_p_mw": np.zeros((b, g)), "gen_vm_pu": np.ones((b, g)),
                      "p_avail_mw": np.zeros((b, g)), "p_request_mw": np.zeros((b, t)),
                      "commit_request": np.ones((b, t), dtype=bool),
-                     "n_clipped": np.zeros(b, dtype=np.int64)}
+                     "n_clipped": np.zeros(b, dtype=np.int64),
+                     **{f"{n}.{p}": np.full(b, np.nan) for n, d in self.devices.items()
+                        for p in d.settable}}
 
     def observe(self, t_h: float) -> Observation:
         """The observation of the hour starting at ``t_h`` from the current inputs."""
@@ -269,7 +298,10 @@ class ControllerStage(Component):
             branch_p_mw=inp["branch_p_mw"], branch_q_mvar=inp["branch_q_mvar"],
             gen_available=avail_gen,
             v_start_pu=join_start(inp["v_start_re_pu"], inp["v_start_im_pu"]),
-            gen_q_mvar=inp.get("gen_q_mvar"))
+            gen_q_mvar=inp.get("gen_q_mvar"),
+            devices=MappingProxyType({n: MappingProxyType({p: inp[f"{n}.{p}"] for p in d.observe
+                                                           if f"{n}.{p}" in inp})
+                                      for n, d in self.devices.items()}))
 
     def _step(self, t_h: float, dt_h: float) -> None:
         obs = self.observe(t_h)
@@ -298,7 +330,23 @@ class ControllerStage(Component):
         self._out = {"gen_p_mw": p_c, "gen_vm_pu": v_c, "p_avail_mw": obs.p_avail_mw,
                      "p_request_mw": thermal_request(p[:, th], commit, gens.p_max_mw[th]),
                      "commit_request": np.broadcast_to(commit, (b, th.size)).copy(),
-                     "n_clipped": clipped.astype(np.int64)}
+                     "n_clipped": clipped.astype(np.int64), **self._device_setpoints(act, b)}
+
+    def _device_setpoints(self, act: Action, b: int) -> dict[str, np.ndarray]:
+        """The action's device entries as the stage's outputs: (B,) each, NaN where not set."""
+        given = act.devices or {}
+        unknown = sorted(set(given) - set(self.devices))
+        if unknown:
+            raise ValueError(f"controller {type(self.controller).__name__} set the devices "
+                             f"{', '.join(unknown)}, which the plant does not have (devices: "
+                             f"{', '.join(self.devices) or 'none'})")
+        out = {}
+        for name, dev in self.devices.items():
+            for port in dev.settable:
+                value = given.get(name, {}).get(port)
+                out[f"{name}.{port}"] = (np.full(b, np.nan) if value is None else
+                                         np.broadcast_to(np.asarray(value, float), (b,)).copy())
+        return out
 
     def _get_state(self) -> dict:
         return {"controller": self.controller.get_state()}

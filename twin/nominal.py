@@ -7,6 +7,9 @@
   residual; the others are asked to shut down (the thermal units enforce the
   minimum up and down times and shut down only from their lower limit).
 - Every voltage setpoint is 1.0 p.u.
+- With ``storage: true``, storage devices (a battery) take the residual first
+  (:func:`storage_first`): they charge from a renewable surplus and discharge into the
+  residual before the thermal units; otherwise they follow their own rule.
 
 The substation (slack) balances whatever is left, losses included. It is the
 baseline every optimizing controller is compared against. It lives in twin, not
@@ -53,7 +56,8 @@ class NominalController(Controller):
 
     alias = "nominal"
 
-    def __init__(self, net, *, vm_pu: float = 1.0, reserve_margin: float = 0.1) -> None:
+    def __init__(self, net, *, vm_pu: float = 1.0, reserve_margin: float = 0.1,
+                 storage: bool = False) -> None:
         super().__init__(net)
         if not 0.5 < vm_pu < 1.5:
             raise ValueError(f"nominal: vm_pu must be a p.u. voltage near 1, got {vm_pu}")
@@ -61,6 +65,7 @@ class NominalController(Controller):
             raise ValueError(f"nominal: reserve_margin must be >= 0, got {reserve_margin}")
         self.vm_pu = float(vm_pu)
         self.reserve_margin = float(reserve_margin)
+        self.storage = bool(storage)
         gens = net.gens
         th = self.thermal
         self.p_max_th = gens.p_max_mw[th]
@@ -76,10 +81,33 @@ class NominalController(Controller):
         commit = commitment(obs, self.thermal, residual, self.reserve_margin)
         # dispatch: the residual shared in proportion to the ratings of the committed units
         on = np.asarray(obs.thermal_on, bool) & commit
+        devices = None
+        if self.storage:
+            floor = row_sum(np.where(on, obs.p_lo_mw[:, th], 0.0))
+            devices, residual = storage_first(obs, residual, floor)
         share = np.where(on, self.p_max_th, 0.0)
         total = row_sum(share)
         with np.errstate(invalid="ignore", divide="ignore"):
             target = np.where(total[:, None] > 0,
                               share / total[:, None] * np.maximum(residual, 0.0)[:, None], 0.0)
         p[:, th] = np.clip(target, obs.p_lo_mw[:, th], obs.p_hi_mw[:, th])
-        return Action(p_mw=p, vm_pu=vm, commit=commit)
+        return Action(p_mw=p, vm_pu=vm, commit=commit, devices=devices)
+
+
+def storage_first(obs: Observation, residual_mw: np.ndarray, floor_mw: np.ndarray
+                  ) -> tuple[dict, np.ndarray]:
+    """Storage devices (those that show a window ``p_lo_mw``..``p_hi_mw``) take the residual
+    above the committed thermal units' floor ``floor_mw`` (their lowest output): they charge
+    what would be exported (residual below the floor: a renewable surplus or the units'
+    minimum output) and discharge into the residual above it, each inside its window, in
+    the plant's order. Returns their setpoints (``Action.devices``) and the residual left
+    for the thermal units."""
+    left = np.array(residual_mw, dtype=float)
+    devices = {}
+    for name, seen in obs.devices.items():
+        if "p_lo_mw" not in seen or "p_hi_mw" not in seen:
+            continue
+        p = np.clip(left - floor_mw, seen["p_lo_mw"], seen["p_hi_mw"])
+        devices[name] = {"p_set_mw": p}
+        left = left - p
+    return devices, left

@@ -20,10 +20,15 @@ problem is named with its key path and raised together, as the scheduler's check
 
 Shapes: a port's axes are named (``bus``, ``gen``, ``wind``); ``unit`` is a component's own
 units, whose number the builder gives it, and matches any axis of the other side.
+
+Devices (a component with a :class:`~twin.components.base.Device` declaration, such as the
+battery) are wired to the controller stage by :func:`device_connections`: what a controller
+sees of them and what it may set, in :class:`twin.control.Observation` / ``Action.devices``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import importlib
 import inspect
@@ -72,6 +77,12 @@ class Role:
     path: str = ""
     """Where the scenario defines it (``plant.components.battery``); "" for a default role."""
     params: Mapping = None
+    extra_ports: tuple[Port, ...] = ()
+    """Ports beyond the class's: the controller stage's ports of the plant's devices."""
+
+    @property
+    def ports(self) -> tuple[Port, ...]:
+        return tuple(self.cls.ports) + self.extra_ports
 
     def error_path(self, message: str) -> str:
         """A constructor's ``key: problem`` message placed at the key's path."""
@@ -102,6 +113,11 @@ class Plant:
 
     def role(self, name: str) -> Role | None:
         return next((r for r in self.roles if r.name == name), None)
+
+    @property
+    def devices(self) -> dict[str, type[Component]]:
+        """The components a controller sees and may set (:class:`~twin.components.base.Device`)."""
+        return {r.name: r.cls for r in self.roles if r.cls.device is not None}
 
 
 # -- names ---------------------------------------------------------------------------------
@@ -259,7 +275,12 @@ def collect_plant(scenario: Scenario) -> tuple[Plant, list[str]]:
             continue
         roles[comp.name] = Role(comp.name, cls, _plant_factory(comp.name, cls, comp.params),
                                 path, comp.params)
-    links = [Link(c) for c in default_connections()]
+    devices = {n: r.cls for n, r in roles.items() if r.cls.device is not None}
+    problems += _device_problems(roles, devices)
+    if devices and not problems:
+        roles["controller"] = dataclasses.replace(
+            roles["controller"], extra_ports=ControllerStage.device_ports(devices))
+    links = [Link(c) for c in default_connections() + device_connections(devices)]
     given: dict[tuple[str, str], str] = {}
     for i, ln in enumerate(spec.connections):
         path = f"plant.connections[{i}]"
@@ -279,9 +300,37 @@ def collect_plant(scenario: Scenario) -> tuple[Plant, list[str]]:
     return plant, problems
 
 
+def device_connections(devices: Mapping[str, type[Component]]) -> list[Connection]:
+    """Each device's observed outputs into the controller stage (last hour's: delayed), and its
+    settable inputs from it (``<device>.<port>`` on the stage)."""
+    cons = []
+    for name, cls in devices.items():
+        cons += [C(name, p, "controller", f"{name}.{p}", delayed=True) for p in cls.device.observe]
+        cons += [C("controller", f"{name}.{p}", name, p) for p in cls.device.settable]
+    return cons
+
+
+def _device_problems(roles: Mapping[str, Role], devices: Mapping[str, type[Component]]
+                     ) -> list[str]:
+    """A device must name ports it has; what a controller sets is one value per scenario."""
+    problems = []
+    for name, cls in devices.items():
+        where = roles[name].path or name
+        for side, causality in (("observe", "output"), ("settable", "input")):
+            for port in getattr(cls.device, side):
+                found = _port(roles[name], port, causality)
+                if found is None:
+                    problems.append(f"{where}: {cls.__name__}.device.{side} names {port!r}, "
+                                    f"which is no {causality} of it")
+                elif side == "settable" and found.shape:
+                    problems.append(f"{where}: {cls.__name__}.device.settable {port!r} has "
+                                    f"shape {found.shape}; a setpoint is one value per scenario")
+    return problems
+
+
 # -- the checks ------------------------------------------------------------------------------
-def _port(cls: type[Component], name: str, causality: str) -> Port | None:
-    return next((p for p in cls.ports if p.name == name and p.causality == causality), None)
+def _port(role: Role, name: str, causality: str) -> Port | None:
+    return next((p for p in role.ports if p.name == name and p.causality == causality), None)
 
 
 def _shapes_agree(a: tuple[str, ...], b: tuple[str, ...]) -> bool:
@@ -309,9 +358,9 @@ def wiring_problems(plant: Plant) -> list[str]:
                 problems.append(f"{where}: no component {comp!r}{hint}; components: "
                                 f"{', '.join(roles)}{what}")
                 continue
-            found = _port(roles[comp].cls, port, causality)
+            found = _port(roles[comp], port, causality)
             if found is None:
-                names = sorted({p.name for p in roles[comp].cls.ports
+                names = sorted({p.name for p in roles[comp].ports
                                 if p.causality == causality})
                 near = difflib.get_close_matches(port, names, n=1)
                 hint = f" (did you mean {near[0]!r}?)" if near else ""

@@ -77,6 +77,21 @@ class Port:
                              f"{', '.join(CAUSALITIES)}")
 
 
+@dataclass(frozen=True)
+class Device:
+    """What a controller sees of a component and what it may set (its entries in
+    :class:`twin.control.Observation` and :class:`twin.control.Action`, ``devices``).
+
+    The build wires each ``observe`` output into the controller stage (last hour's value, a
+    delayed connection) and each ``settable`` input (shape (), one value per scenario) from
+    it. An entry the controller does not set arrives as NaN: the component then follows
+    its own rule.
+    """
+
+    observe: tuple[str, ...] = ()
+    settable: tuple[str, ...] = ()
+
+
 class Component:
     """Base class of the native components; see the module docstring for the protocol.
 
@@ -91,6 +106,8 @@ class Component:
 
     ports: ClassVar[tuple[Port, ...]] = ()
     can_batch: ClassVar[bool] = True
+    device: ClassVar[Device | None] = None
+    """What a controller sees of it and may set; None: nothing (see :class:`Device`)."""
 
     def __init__(self, name: str) -> None:
         self.name = name

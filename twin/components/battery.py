@@ -15,7 +15,10 @@ what it takes to stay there, as a battery management system does). The power is 
 the charge and discharge limits and the inverter rating ``s_max_mva``; Q within what the
 rating leaves: ``q^2 <= s_max^2 - p^2``.
 
-Its own rule (no controller sets ``p_set_mw``): from the hour's same-hour inputs it estimates
+A controller sees it as a device (:class:`~twin.components.base.Device`: its state of charge
+and the next hour's window ``p_lo_mw``..``p_hi_mw``) and may set ``p_set_mw`` and
+``q_set_mvar``; a setpoint outside the window is held at its edge. Its own rule (where no
+controller sets ``p_set_mw``: NaN or not wired): from the hour's same-hour inputs it estimates
 the feeder's import (load + last hour's losses - renewable setpoints - thermal output);
 it charges from an export (what the feeder would otherwise send upstream), and discharges
 what the import exceeds ``peak_import_mw`` (the feeder's import peak); Q is ``q_mvar``.
@@ -30,7 +33,7 @@ from typing import Mapping
 import numpy as np
 
 from twin.arrays import row_sum
-from twin.components.base import Component, Port
+from twin.components.base import Component, Device, Port
 from twin.grid import Network
 
 _N = ("bus",)
@@ -60,7 +63,12 @@ class Battery(Component):
         Port("self_discharge_mw", "MW", "output", (), "energy lost to self-discharge per hour"),
         Port("e_mwh", "MWh", "output", (), "stored energy after the hour"),
         Port("soc", "1", "output", (), "state of charge after the hour, e / e_max"),
+        Port("p_lo_mw", "MW", "output", (), "the next hour's lowest injection (charging most)"),
+        Port("p_hi_mw", "MW", "output", (), "the next hour's highest injection"),
     )
+    device = Device(observe=("soc", "e_mwh", "p_lo_mw", "p_hi_mw"),
+                    settable=("p_set_mw", "q_set_mvar"))
+    """A controller sees its state of charge and the next hour's window, and may set P and Q."""
 
     def __init__(self, name: str, net: Network, *, bus: int, e_max_mwh: float = 1.0,
                  p_charge_max_mw: float = 0.5, p_discharge_max_mw: float = 0.5,
@@ -121,15 +129,11 @@ class Battery(Component):
     def _step(self, t_h: float, dt_h: float) -> None:
         inp = self._in
         e = self._e
-        loss = self.self_discharge_per_h * dt_h * e                  # MWh this hour
+        loss, c_min, c_max, d_max = self.window(e, dt_h)
         e0 = e - loss
-        c_max = np.clip((self.e_hi_mwh - e0) / (self.eta_charge * dt_h), 0.0,
-                        self.p_charge_max_mw)
-        c_min = np.clip((self.e_min_mwh - e0) / (self.eta_charge * dt_h), 0.0, c_max)
-        d_max = np.clip((e0 - self.e_min_mwh) * self.eta_discharge / dt_h, 0.0,
-                        self.p_discharge_max_mw)
-        want = (np.broadcast_to(np.asarray(inp["p_set_mw"], float), e.shape)
-                if "p_set_mw" in inp else self.rule_p_mw(inp))
+        # a controller's setpoint where it gives one (not NaN), else the battery's own rule
+        given = np.broadcast_to(np.asarray(inp.get("p_set_mw", np.nan), float), e.shape)
+        want = np.where(np.isnan(given), self.rule_p_mw(inp), given)
         p = np.clip(want, -c_max, d_max)
         p = np.where(c_min > 0, -np.maximum(c_min, -p), p)          # make up self-discharge
         charge, discharge = np.maximum(-p, 0.0), np.maximum(p, 0.0)
@@ -140,10 +144,23 @@ class Battery(Component):
         t["discharge_mwh"] = t["discharge_mwh"] + discharge * dt_h
         t["self_discharge_mwh"] = t["self_discharge_mwh"] + loss
         q_room = np.sqrt(np.maximum(self.s_max_mva ** 2 - p ** 2, 0.0))
-        q_want = (np.asarray(inp["q_set_mvar"], float) if "q_set_mvar" in inp
-                  else np.full(e.shape, self.q_mvar))
+        q_given = np.broadcast_to(np.asarray(inp.get("q_set_mvar", np.nan), float), e.shape)
+        q_want = np.where(np.isnan(q_given), self.q_mvar, q_given)
         self._publish(p, np.clip(q_want, -q_room, q_room), charge, discharge,
                       loss / dt_h)
+
+    def window(self, e_mwh: np.ndarray, dt_h: float = 1.0):
+        """The hour's self-discharge (MWh) and charge and discharge limits (MW, AC side) from
+        the stored energy ``e_mwh``: ``(loss, c_min, c_max, d_max)``; ``c_min`` > 0 where the
+        battery must charge to stay at soc_min."""
+        loss = self.self_discharge_per_h * dt_h * e_mwh
+        e0 = e_mwh - loss
+        c_max = np.clip((self.e_hi_mwh - e0) / (self.eta_charge * dt_h), 0.0,
+                        self.p_charge_max_mw)
+        c_min = np.clip((self.e_min_mwh - e0) / (self.eta_charge * dt_h), 0.0, c_max)
+        d_max = np.clip((e0 - self.e_min_mwh) * self.eta_discharge / dt_h, 0.0,
+                        self.p_discharge_max_mw)
+        return loss, c_min, c_max, d_max
 
     def rule_p_mw(self, inp: Mapping) -> np.ndarray:
         """(B,) its own rule: charge from an export, discharge above ``peak_import_mw``."""
@@ -163,7 +180,14 @@ class Battery(Component):
         self._out = {"p_mw": p, "q_mvar": q, "bus_p_mw": bus_p, "bus_q_mvar": bus_q,
                      "p_charge_mw": charge, "p_discharge_mw": discharge,
                      "self_discharge_mw": np.zeros(b) if self_loss_mw is None else self_loss_mw,
-                     "e_mwh": self._e.copy(), "soc": self._e / self.e_max_mwh}
+                     "e_mwh": self._e.copy(), "soc": self._e / self.e_max_mwh,
+                     **self._next_window()}
+
+    def _next_window(self) -> dict[str, np.ndarray]:
+        """The next hour's reachable injection: [-c_max, d_max], or -c_min at most where it
+        must charge."""
+        _, c_min, c_max, d_max = self.window(self._e)
+        return {"p_lo_mw": -c_max, "p_hi_mw": np.where(c_min > 0, -c_min, d_max)}
 
     def summary(self) -> dict:
         """Energy totals per scenario (mean over scenarios), MWh, and the balance's residual:
