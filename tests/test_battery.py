@@ -3,6 +3,7 @@ its checkpoint, and bad parameters named by key path."""
 
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -132,7 +133,7 @@ def test_nominal_with_storage_sets_the_battery_inside_its_window(runs):
                                                                      {"storage": True}))
     twin, seen = run_twin(scenario)
     obs = twin.components["controller"].last_observation
-    assert set(obs.devices["battery"]) == {"soc", "e_mwh", "p_lo_mw", "p_hi_mw"}
+    assert set(obs.devices["battery"]) == {"soc", "e_mwh", "p_lo_mw", "p_hi_mw", "at_bus"}
     request = series(seen, "controller", "battery.p_set_mw")
     p = series(seen, "battery", "p_mw")
     lo = np.concatenate([[-np.inf], series(seen, "battery", "p_lo_mw")[:-1]])
@@ -154,3 +155,20 @@ def run_twin(scenario):
     seen = []
     twin.run(scenario.hours, [lambda t, o: seen.append({n: dict(v) for n, v in o.items()})])
     return twin, seen
+
+
+@pytest.mark.skipif(importlib.util.find_spec("highspy") is None,
+                    reason="highspy is not installed")
+def test_lqp_with_storage_sets_the_battery_inside_the_hours_window():
+    scenario = load_scenario(SCENARIOS / "battery_33.yaml", hours=48)
+    scenario = scenario.replace(controller=type(scenario.controller)("lqp", {"storage": True}))
+    twin, seen = run_twin(scenario)
+    request = series(seen, "controller", "battery.p_set_mw")
+    lo = np.concatenate([[-np.inf], series(seen, "battery", "p_lo_mw")[:-1]])
+    hi = np.concatenate([[np.inf], series(seen, "battery", "p_hi_mw")[:-1]])
+    assert np.all(np.isfinite(request))
+    assert np.all(request >= lo - 1e-12) and np.all(request <= hi + 1e-12)
+    np.testing.assert_allclose(series(seen, "battery", "p_mw"), request, atol=1e-12)
+    assert np.abs(request).sum() > 0.5                   # it did use the battery
+    assert twin.components["battery"].summary()["balance_residual_mwh"] < 1e-6
+    assert np.all(series(seen, "grid", "converged"))

@@ -111,3 +111,12 @@ def storage_first(obs: Observation, residual_mw: np.ndarray, floor_mw: np.ndarra
         devices[name] = {"p_set_mw": p}
         left = left - p
     return devices, left
+
+
+def device_injection_mw(obs: Observation, devices: dict) -> np.ndarray:
+    """(B, n_bus) the injections ``devices`` (``Action.devices``) ask for, at the buses their
+    ``at_bus`` shows: what a controller's model of the hour adds to the load (as a negative)."""
+    inj = np.zeros(np.shape(obs.p_load_mw))
+    for name, setpoint in devices.items():
+        inj = inj + np.asarray(setpoint["p_set_mw"])[:, None] * obs.devices[name]["at_bus"]
+    return inj

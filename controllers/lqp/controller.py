@@ -14,6 +14,7 @@ measurements behind the defaults.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Mapping, Sequence
 
@@ -24,6 +25,7 @@ from controllers.lqp.config import (INF, P_TINY, THERMAL_PIECES, TOL_ELASTIC, LQ
 from controllers.lqp.feeder import Feeder
 from controllers.lqp.programme import Programme
 from controllers.nominal import NominalController, commitment, residual_load
+from twin.nominal import device_injection_mw, storage_first
 from twin import metrics
 from twin.control import Action, Controller, Observation
 
@@ -83,6 +85,12 @@ class LinDistFlowController(Controller):
     time_limit_s : float
         HiGHS time limit per solve (default 1.0 s); a solve that does not end
         optimal falls back to the nominal setpoints, with a message.
+    storage : bool
+        Set the plant's storage devices (default False: they follow their own
+        rule): storage first inside each device's window for the hour
+        (:func:`twin.nominal.storage_first`), its injection then a negative load
+        at its bus in the programme. A rule, not an optimum: the programme has
+        one hour and no stored-energy value.
     """
 
     alias = "lqp"
@@ -97,8 +105,9 @@ class LinDistFlowController(Controller):
                  rating_margin: float = LQPConfig.rating_margin,
                  j_vol_floor: float = LQPConfig.j_vol_floor,
                  n_quantiles: int = LQPConfig.n_quantiles,
-                 time_limit_s: float = LQPConfig.time_limit_s) -> None:
+                 time_limit_s: float = LQPConfig.time_limit_s, storage: bool = False) -> None:
         super().__init__(net)
+        self.storage = bool(storage)
         self.config = LQPConfig(
             reserve_margin=reserve_margin, loss_correction=loss_correction, passes=passes,
             branch_sides=branch_sides, capability_sides=capability_sides,
@@ -193,11 +202,20 @@ class LinDistFlowController(Controller):
                             self.config.reserve_margin)
         p_th, on_th = self.model.thermal_output(obs, np.arange(n_b), obs.p_lo_mw[:, th],
                                                 commit)
+        devices = None
+        if self.storage and obs.devices:
+            # storage first, inside each device's window for the hour; the programme then
+            # sees its injection as negative load at its bus
+            floor = np.where(on_th, obs.p_lo_mw[:, th], 0.0).sum(axis=1)
+            devices, _ = storage_first(obs, residual_load(obs, self.feeder.renewable_all),
+                                       floor)
+            obs = dataclasses.replace(obs, p_load_mw=np.asarray(obs.p_load_mw)
+                                      - device_injection_mw(obs, devices))
         p = np.array(obs.p_hi_mw, dtype=float)
         vm = np.ones_like(p)
         for b in range(n_b):
             p[b], vm[b] = self._solve(obs, b, commit[b], p_th[b], on_th[b])
-        return Action(p_mw=p, vm_pu=vm, commit=commit)
+        return Action(p_mw=p, vm_pu=vm, commit=commit, devices=devices)
 
     # -- one scenario's hour ---------------------------------------------------------------
     def _hour_columns(self, obs: Observation, b: int, dispatch, in_service, p_th):

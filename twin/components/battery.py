@@ -65,8 +65,9 @@ class Battery(Component):
         Port("soc", "1", "output", (), "state of charge after the hour, e / e_max"),
         Port("p_lo_mw", "MW", "output", (), "the next hour's lowest injection (charging most)"),
         Port("p_hi_mw", "MW", "output", (), "the next hour's highest injection"),
+        Port("at_bus", "1", "output", _N, "1 at its bus, 0 elsewhere (where it injects)"),
     )
-    device = Device(observe=("soc", "e_mwh", "p_lo_mw", "p_hi_mw"),
+    device = Device(observe=("soc", "e_mwh", "p_lo_mw", "p_hi_mw", "at_bus"),
                     settable=("p_set_mw", "q_set_mvar"))
     """A controller sees its state of charge and the next hour's window, and may set P and Q."""
 
@@ -187,7 +188,9 @@ class Battery(Component):
         """The next hour's reachable injection: [-c_max, d_max], or -c_min at most where it
         must charge."""
         _, c_min, c_max, d_max = self.window(self._e)
-        return {"p_lo_mw": -c_max, "p_hi_mw": np.where(c_min > 0, -c_min, d_max)}
+        at = np.zeros((self.n_scenarios, self.net.n_bus))
+        at[:, self.bus_index] = 1.0
+        return {"p_lo_mw": -c_max, "p_hi_mw": np.where(c_min > 0, -c_min, d_max), "at_bus": at}
 
     def summary(self) -> dict:
         """Energy totals per scenario (mean over scenarios), MWh, and the balance's residual:
