@@ -61,7 +61,8 @@ def test_the_battery_closes_its_energy_balance_and_keeps_its_limits(runs):
 def test_the_rule_lowers_export_and_the_import_peak(runs):
     (_, with_b), (_, without) = runs
     slack_b, slack_0 = series(with_b, "grid", "slack_p_mw"), series(without, "grid", "slack_p_mw")
-    export = lambda s: np.maximum(-s, 0).sum()          # noqa: E731
+    def export(s):
+        return np.maximum(-s, 0).sum()
     assert export(slack_b) < export(slack_0) - 1.0       # charges from what was exported
     assert slack_b.max() < slack_0.max() - 0.1           # discharges at the import peak
     d = series(with_b, "battery", "p_discharge_mw") > 0

@@ -78,7 +78,7 @@ def test_a_component_of_this_file_runs_from_the_plant_section_alone():
     assert "probe" in with_probe.scheduler.order
     assert with_probe.scheduler.order.index("probe") > with_probe.scheduler.order.index("load")
     _, plain = run_hours(parse_scenario(short()))
-    for hour, (a, b) in enumerate(zip(seen, plain)):
+    for hour, (a, b) in enumerate(zip(seen, plain, strict=True)):
         np.testing.assert_array_equal(a["probe"]["p_total_mw"], a["metrics"]["p_load_mw"])
         if hour:                                  # delayed: last hour's slack
             np.testing.assert_array_equal(a["probe"]["slack_seen_mw"],

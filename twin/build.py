@@ -11,8 +11,8 @@ The components and their wiring are the scenario's plant
     load, wind, solar -> controller -> thermal -> grid -> metrics
 
 with the controller reading last hour's thermal state and grid state
-(delayed connections), and whatever the scenario's ``plant`` section adds. A fault becomes two input events (failure, repair) on
-the failing unit's component and on the grid.
+(delayed connections), and whatever the scenario's ``plant`` section adds. A fault
+becomes two input events (failure, repair) on the failing unit's component and on the grid.
 """
 
 from __future__ import annotations
@@ -28,7 +28,8 @@ from twin.grid import Network, load_case
 from twin.hour import HourModel
 from twin.schema import Scenario, ScenarioError
 from twin.scheduler import InputEvent, Scheduler
-from twin.wiring import BuildContext, Plant, collect_plant as plant_of, model_class  # noqa: F401
+from twin.wiring import BuildContext, Plant, model_class  # noqa: F401 (model_class: re-exported)
+from twin.wiring import collect_plant as plant_of
 
 SECTIONS = {"grid": "power_flow"}
 """The scenario section a default component's constructor problems are reported under."""

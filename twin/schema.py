@@ -207,7 +207,8 @@ class PlantComponentSpec:
 
 @dataclass(frozen=True)
 class PlantLinkSpec:
-    """One connection of the ``plant`` section: ``{from: src.port, to: dst.port, delayed: false}``."""
+    """One connection of the ``plant`` section: ``{from: src.port, to: dst.port}``, with
+    ``delayed: true`` for feedback (last hour's value)."""
 
     src: str
     src_port: str

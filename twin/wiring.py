@@ -191,7 +191,8 @@ def _metrics(ctx: BuildContext) -> Component:
 
 
 def default_roles(scenario: Scenario) -> tuple[Role, ...]:
-    """The paper's components (the scenario's load, wind and solar models), in :data:`DEFAULT_ORDER`."""
+    """The paper's components (the scenario's load, wind and solar models), in
+    :data:`DEFAULT_ORDER`."""
     return (Role("load", model_class("load", scenario.load.model), _load),
             Role("wind", model_class("wind", scenario.wind.model), _renewable("wind", "wind")),
             Role("solar", model_class("solar", scenario.solar.model), _renewable("solar", "pv")),
@@ -334,7 +335,8 @@ def _port(role: Role, name: str, causality: str) -> Port | None:
 
 
 def _shapes_agree(a: tuple[str, ...], b: tuple[str, ...]) -> bool:
-    return len(a) == len(b) and all(x == y or OWN_UNITS in (x, y) for x, y in zip(a, b))
+    return len(a) == len(b) and all(x == y or OWN_UNITS in (x, y)
+                                    for x, y in zip(a, b, strict=True))
 
 
 def wiring_problems(plant: Plant) -> list[str]:
@@ -416,6 +418,6 @@ def _cycle_problems(plant: Plant, roles: Mapping[str, Role]) -> list[str]:
                                   f"{lk.connection.dst}.{lk.connection.dst_port}"
                                   f" ({lk.path or 'default'})" for lk in reversed(cycle))
                 where = next((lk.path for lk in cycle if lk.path), "plant.connections")
-                return [f"{where}: same-hour connections form a cycle: {steps}; mark a "
-                        "feedback connection delayed: true (it then reads last hour's value)"]
+                return [(f"{where}: same-hour connections form a cycle: {steps}; mark a "
+                         "feedback connection delayed: true (it then reads last hour's value)")]
     return []
