@@ -71,7 +71,8 @@ def test_the_rule_lowers_export_and_the_import_peak(runs):
                                   series(without, "metrics", "p_load_mw"))
 
 
-def test_the_battery_state_is_in_the_checkpoint():
+def test_the_battery_state_is_in_the_checkpoint(tmp_path):
+    from twin.checkpoint import load_state, save_state
     scenario = load_scenario(SCENARIOS / "battery_33.yaml", hours=96)
     whole = build(scenario)
     whole.setup()
@@ -79,10 +80,10 @@ def test_the_battery_state_is_in_the_checkpoint():
     first = build(scenario)
     first.setup()
     first.run(48)
-    state = first.scheduler.get_state()
+    save_state(tmp_path / "checkpoint", first.scheduler.get_state())
     second = build(scenario)
     second.setup()
-    second.scheduler.set_state(state)
+    second.scheduler.set_state(load_state(tmp_path / "checkpoint"))
     second.run(48)
     for port, value in whole.components["battery"].outputs().items():
         np.testing.assert_array_equal(second.components["battery"].outputs()[port], value)

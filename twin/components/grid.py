@@ -4,10 +4,11 @@ Inputs are the hour's loads and the generators' enforced setpoints; outputs
 are the solved state and the constraint checks the reward needs (paper Eqs.
 cons_load_voltage, cons_gen_reactive_power_*, cons_branch_flow; a power flow
 that does not converge is the violation of Eqs. cons_active_power_balance and
-cons_reactive_power_balance). Other components' injections (a battery's) come in per bus through the optional
-``bus_p_inj_mw`` / ``bus_q_inj_mvar`` inputs and count as negative load, so
-``balance_error_mw`` closes with them. A diverging hour is a recorded result
-(``converged`` False, its last iterate), never an exception.
+cons_reactive_power_balance). Other components' injections (a battery's) come
+in per bus through the optional ``bus_p_inj_mw`` / ``bus_q_inj_mvar`` inputs and
+count as negative load, so ``balance_error_mw`` closes with them. A diverging
+hour is a recorded result (``converged`` False, its last iterate), never an
+exception.
 
 Each scenario's power flow starts from its own last converged voltages (a warm
 start, part of the saved state), from a flat start after a failure
