@@ -12,7 +12,7 @@ load: {model: rts79}
 wind: {model: weibull, weibull_k: 2.0, weibull_c_m_s: 8.0, lag1_autocorr: 0.85}
 solar: {model: lognormal, latitude_deg: 35.0}
 evaluation: {episodes: 100, episode_hours: 100, seed: 7}
-outputs: {tables: [metrics, buses, generators, renewables], format: parquet, plots: true,
+outputs: {tables: [metrics, buses, generators, renewables, devices], format: parquet, plots: true,
           checkpoint_every_h: 1000}
 plant:
   components:

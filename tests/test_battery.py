@@ -174,3 +174,22 @@ def test_lqp_with_storage_sets_the_battery_inside_the_hours_window():
     assert np.abs(request).sum() > 0.5                   # it did use the battery
     assert twin.components["battery"].summary()["balance_residual_mwh"] < 1e-6
     assert np.all(series(seen, "grid", "converged"))
+
+
+def test_the_devices_table_records_the_battery_and_closes_its_balance(tmp_path):
+    import pandas as pd
+    out = tmp_path / "out"
+    rc = main([str(SCENARIOS / "battery_33.yaml"), "--out", str(out), "--hours", "72",
+               "--quiet", "--no-eval", "--no-plots"])
+    assert rc == 0
+    df = pd.read_parquet(out / "devices.parquet")
+    assert len(df) == 72 and {"battery_p_mw", "battery_soc", "battery_e_mwh"} <= set(df)
+    import json
+    summary = json.loads((out / "summary.json").read_text())
+    bat = summary["components"]["battery"]
+    e0 = 0.5 * 2.0
+    change = df["battery_e_mwh"].iloc[-1] - e0
+    flows = (0.95 * df["battery_p_charge_mw"].sum() - df["battery_p_discharge_mw"].sum() / 0.95
+             - df["battery_self_discharge_mw"].sum())
+    assert abs(change - flows) < 1e-6 and abs(bat["stored_change_mwh"] - change) < 1e-9
+    assert summary["energy_per_scenario"]["storage_charge_mwh"] == bat["charge_mwh"]

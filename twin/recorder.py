@@ -15,6 +15,8 @@ generators     ``p_set_mw_<unit>``, ``vm_set_pu_<unit>``, ``p_mw_<unit>``,
                ``q_mvar_<unit>``, ``on_<unit>``
 renewables     ``p_avail_mw_<unit>``, ``p_mw_<unit>``, ``curtailed_mw_<unit>``
 branches       ``loading_percent_<from>_<to>``
+devices        ``<device>_<port>``: every one-value output of each device of the
+               plant (a battery's ``p_mw``, ``soc``, ``e_mwh``, ...), if any
 =============  ==============================================================
 
 Besides, :meth:`Recorder.timing_table` gives each hour's wall time of the
@@ -45,6 +47,14 @@ _SPEC = {
 MAX_BYTES = 4 * 2 ** 30
 
 
+def _device_columns(twin) -> list[tuple[str, str, str]]:
+    """The ``devices`` table's columns: each device's outputs of one value per scenario."""
+    plant = getattr(twin, "plant", None)
+    devices = plant.devices if plant is not None else {}
+    return [(f"{name}_{p.name}", name, p.name) for name, cls in devices.items()
+            for p in cls.ports if p.causality == "output" and p.shape == ()]
+
+
 class Recorder:
     """Records ``tables`` of a run of ``hours`` hours starting at run time ``t0_h``."""
 
@@ -62,8 +72,10 @@ class Recorder:
         names = list(net.gens.name)
         ren = twin.index["renewable"]
         size = 0
+        self.spec = {t: _SPEC[t] if t != "devices" else _device_columns(twin)
+                     for t in self.tables}
         for table in self.tables:
-            for col, comp, port in _SPEC[table]:
+            for col, comp, port in self.spec[table]:
                 sel = ren if table == "renewables" else None
                 width = self._width(table, net, sel)
                 shape = (self.hours, b) if width is None else (self.hours, b, width)
@@ -135,7 +147,7 @@ class Recorder:
         start = np.tile(np.asarray(self.twin.start_hours), n)
         data = {"t_h": t_h, "scenario": scen,
                 "hour_of_year": (start + t_h) % HOURS_PER_YEAR}
-        for col, comp, port in _SPEC[name]:
+        for col, comp, port in self.spec[name]:
             arr = self.arrays[(name, col)][:n]
             if arr.ndim == 2:
                 data[col] = arr.reshape(-1)

@@ -104,7 +104,7 @@ def _doc(text: str, default: Any = dataclasses.MISSING, check=None, **kw) -> Any
 
 MAX_HOURS = 10 * 8760
 """Hours one run may simulate: ten years."""
-TABLES = ("metrics", "buses", "generators", "renewables", "branches")
+TABLES = ("metrics", "buses", "generators", "renewables", "branches", "devices")
 
 
 @dataclass(frozen=True)
@@ -185,7 +185,8 @@ class ComparisonSpec:
 @dataclass(frozen=True)
 class OutputSpec:
     tables: tuple[str, ...] = _doc("hourly tables to write: metrics, buses, generators, "
-                                   "renewables, branches",
+                                   "renewables, branches, devices (the plant's devices: a "
+                                   "battery's p_mw, soc, ...)",
                                    ("metrics", "buses", "generators", "renewables"),
                                    lambda v: each_of(v, TABLES))
     format: str = _doc("parquet or csv", "parquet", one_of("parquet", "csv"))
