@@ -2,7 +2,7 @@
 
 Writes into the results folder (``--out``, default ``results/<scenario name>``):
 
-- ``metrics``, ``buses``, ``generators``, ``renewables`` (and ``branches``)
+- ``metrics``, ``buses``, ``generators``, ``renewables`` (and ``branches``, ``devices``)
   hourly tables as Parquet (or CSV), one row per hour and scenario;
 - ``summary.json``: the scenario, seeds, package versions, the run's shares
   of hours with violations, energy totals, SCORE / alpha_vol / alpha_RER of
