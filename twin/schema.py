@@ -104,7 +104,7 @@ def _doc(text: str, default: Any = dataclasses.MISSING, check=None, **kw) -> Any
 
 MAX_HOURS = 10 * 8760
 """Hours one run may simulate: ten years."""
-TABLES = ("metrics", "buses", "generators", "renewables", "branches")
+TABLES = ("metrics", "buses", "generators", "renewables", "branches", "devices")
 
 
 @dataclass(frozen=True)
@@ -185,12 +185,46 @@ class ComparisonSpec:
 @dataclass(frozen=True)
 class OutputSpec:
     tables: tuple[str, ...] = _doc("hourly tables to write: metrics, buses, generators, "
-                                   "renewables, branches",
+                                   "renewables, branches, devices (the plant's devices: a "
+                                   "battery's p_mw, soc, ...)",
                                    ("metrics", "buses", "generators", "renewables"),
                                    lambda v: each_of(v, TABLES))
     format: str = _doc("parquet or csv", "parquet", one_of("parquet", "csv"))
     plots: bool = _doc("write the PNG plots", True)
     checkpoint_every_h: int = _doc("hours between checkpoints (0: none)", 1000, at_least(0))
+
+
+@dataclass(frozen=True)
+class PlantComponentSpec:
+    """One component of the ``plant`` section: a new role, or one that replaces a default role."""
+
+    name: str
+    """Its role: the name connections use (``battery``); a default role's name replaces it."""
+    model: str
+    """A registered alias (:data:`PLANT_MODELS`) or ``"module:Class"``."""
+    params: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
+    """Keyword arguments of its constructor (``name`` and ``net`` are the builder's)."""
+
+
+@dataclass(frozen=True)
+class PlantLinkSpec:
+    """One connection of the ``plant`` section: ``{from: src.port, to: dst.port}``, with
+    ``delayed: true`` for feedback (last hour's value)."""
+
+    src: str
+    src_port: str
+    dst: str
+    dst_port: str
+    delayed: bool = False
+
+
+@dataclass(frozen=True)
+class PlantSpec:
+    """The ``plant`` section: components added to (or replacing those of) the default plant, and
+    their connections; a connection into an input a default connection feeds replaces it."""
+
+    components: tuple[PlantComponentSpec, ...] = ()
+    connections: tuple[PlantLinkSpec, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -218,6 +252,8 @@ class Scenario:
     evaluation: EvaluationSpec = field(default_factory=EvaluationSpec)
     comparison: ComparisonSpec = field(default_factory=ComparisonSpec)
     outputs: OutputSpec = field(default_factory=OutputSpec)
+    plant: PlantSpec = field(default_factory=PlantSpec)
+    """Components and connections beyond the paper's plant (:mod:`twin.wiring`)."""
     source: str = ""
     """The file it was read from (set by :func:`load_scenario`)."""
 
@@ -247,6 +283,13 @@ COMPONENT_MODELS = {
     "solar": {"lognormal": "twin.components.solar:SolarPV",
               "replay": "twin.components.replay:ReplaySolar"},
 }
+PLANT_MODELS = {
+    "battery": "twin.components.battery:Battery",
+}
+"""Aliases a ``plant`` section's component may name (or it names ``"module:Class"``), resolved
+by :func:`twin.wiring.resolve_component`."""
+PLANT_BUILDER_ARGS = {"name", "net"}
+"""A plant component's arguments the builder fills, never the scenario."""
 BUILDER_ARGS = {"name", "p_rated_mw", "p_peak_mw", "q_peak_mvar", "profile"}
 """A component model's arguments the builder fills from the network, never from the scenario."""
 
