@@ -19,7 +19,7 @@ import pytest
 ROOT = Path(__file__).parents[1]
 
 FUNCTION_LEVEL_CONTROLLERS = {
-    "twin.train": "the training stages build and save the ddpg agent (torch is optional)",
+    "twin.training.loop": "the training stages build and save the ddpg agent (torch is optional)",
     "twin.clone": "behaviour cloning trains the ddpg agent's networks (torch is optional)",
 }
 """twin modules that import the ``controllers`` package inside a function, and why. None may at
