@@ -26,13 +26,13 @@ import dataclasses
 import difflib
 import inspect
 import math
-import re
 from typing import Any, Mapping
 
 from twin.build import build
 from twin.control import ControllerNameError, ControllerUnavailable, resolve_controller
 from twin.errors import TwinError
 from twin.grid import load_case
+from twin.registry import MODULE_CLASS
 from twin.schema import ControllerSpec, FaultSpec, Scenario, ScenarioError, show, unknown_key
 
 
@@ -86,9 +86,6 @@ def check_like(path: str, value: Any, default: Any, problems: list[str]) -> None
         problems.append(f"{path}: expected {want}, got {show(value)}")
 
 # -- checks of references -------------------------------------------------------------------
-_MODULE_CLASS = re.compile(r"[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*:[A-Za-z_]\w*")
-
-
 def check_controller(name: Any, params: Mapping, where: str, problems: list[str]):
     """The controller class of ``name`` with ``params`` checked; None (and problems) if unusable.
 
@@ -99,7 +96,7 @@ def check_controller(name: Any, params: Mapping, where: str, problems: list[str]
     if not isinstance(name, str):
         problems.append(f"{where}.name: expected a string, got {show(name)}")
         return None
-    if ":" in name and not _MODULE_CLASS.fullmatch(name):
+    if ":" in name and not MODULE_CLASS.fullmatch(name):
         problems.append(f"{where}.name: {show(name)} is not 'module:Class' (a dotted module "
                         "name, a colon, a class name)")
         return None

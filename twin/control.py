@@ -22,8 +22,6 @@ to clip: a well-behaved controller never needs it).
 
 from __future__ import annotations
 
-import difflib
-import importlib
 from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any, ClassVar, Mapping, Sequence
@@ -35,6 +33,7 @@ from twin.errors import TwinError
 from twin.grid import Network
 from twin.hour import HourModel
 from twin.plant import bound_setpoints, join_start, thermal_request
+from twin.registry import resolve
 
 
 @dataclass(frozen=True, eq=False)
@@ -171,27 +170,9 @@ def known_controllers() -> list[str]:
 
 
 def resolve_controller(name: str) -> type[Controller]:
-    """The controller class for an alias or ``"module:Class"``."""
-    target = BUILTIN.get(name)
-    if target is None and ":" not in name:
-        near = difflib.get_close_matches(name, BUILTIN, n=1)
-        hint = f" (did you mean {near[0]!r}?)" if near else ""
-        raise ControllerNameError(f"unknown controller {name!r}{hint}; known: "
-                                  f"{', '.join(known_controllers())}, or 'module:Class'")
-    module, _, cls = (target or name).partition(":")
-    try:
-        obj = getattr(importlib.import_module(module), cls)
-    except (ImportError, AttributeError) as exc:
-        missing = getattr(exc, "name", None)
-        if name in OPTIONAL and missing in OPTIONAL[name][0]:
-            raise ControllerUnavailable(f"controller {name!r} needs the package {missing!r}, "
-                                        f"which is not installed: {OPTIONAL[name][1]}") from None
-        raise ControllerNameError(f"controller {name!r}: cannot import {module}:{cls} "
-                                  f"({exc})") from None
-    if not (isinstance(obj, type) and issubclass(obj, Controller)):
-        raise ControllerNameError(f"controller {name!r}: {module}:{cls} is not a "
-                                  "twin.control.Controller subclass")
-    return obj
+    """The controller class for an alias or ``"module:Class"`` (:func:`twin.registry.resolve`)."""
+    return resolve(name, BUILTIN, what="controller", base=Controller, optional=OPTIONAL,
+                   error=ControllerNameError, unavailable=ControllerUnavailable)
 
 
 # -- the stage -----------------------------------------------------------------------------

@@ -32,7 +32,6 @@ import dataclasses
 import difflib
 import importlib
 import inspect
-import re
 from dataclasses import dataclass
 from typing import Callable, Mapping
 
@@ -45,9 +44,9 @@ from twin.components.thermal import ThermalUnits
 from twin.control import ControllerStage
 from twin.grid import Network
 from twin.plant import GRADED_GRID_PORTS
+from twin.registry import resolve
 from twin.scheduler import Connection
-from twin.schema import (COMPONENT_MODELS, PLANT_MODELS, PlantSpec, Scenario, ScenarioError,
-                         show)
+from twin.schema import (COMPONENT_MODELS, PLANT_MODELS, PlantSpec, Scenario, ScenarioError)
 
 C = Connection
 DEFAULT_ORDER = ("load", "wind", "solar", "controller", "thermal", "grid", "metrics")
@@ -121,30 +120,11 @@ class Plant:
 
 
 # -- names ---------------------------------------------------------------------------------
-_MODULE_CLASS = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*")
-
-
 def resolve_component(name: str) -> type[Component]:
-    """The component class of an alias (:data:`twin.schema.PLANT_MODELS`) or ``"module:Class"``;
-    a ValueError says what is known, the nearest name, and why an import failed."""
-    target = PLANT_MODELS.get(name)
-    if target is None and ":" not in name:
-        near = difflib.get_close_matches(name, PLANT_MODELS, n=1)
-        hint = f" (did you mean {near[0]!r}?)" if near else ""
-        raise ValueError(f"unknown component model {name!r}{hint}; known: "
-                         f"{', '.join(PLANT_MODELS)}, or 'module:Class'")
-    target = target or name
-    if not _MODULE_CLASS.fullmatch(target):
-        raise ValueError(f"{show(name)} is not 'module:Class' (a dotted module name, a colon, "
-                         "a class name)")
-    module, _, cls = target.partition(":")
-    try:
-        obj = getattr(importlib.import_module(module), cls)
-    except (ImportError, AttributeError) as exc:
-        raise ValueError(f"cannot import {module}:{cls} ({exc})") from None
-    if not (isinstance(obj, type) and issubclass(obj, Component)):
-        raise ValueError(f"{module}:{cls} is not a twin.components.base.Component subclass")
-    return obj
+    """The component class of an alias (:data:`twin.schema.PLANT_MODELS`) or ``"module:Class"``
+    (:func:`twin.registry.resolve`); a ValueError says what is known, the nearest name, and
+    why an import failed."""
+    return resolve(name, PLANT_MODELS, what="component model", base=Component)
 
 
 def model_class(section: str, model: str) -> type[Component]:
