@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from controllers.nominal import NominalController
-from twin.errors import CaseError, TwinError
+from twin.errors import CaseError
 from twin.grid import load_case, load_system
 from twin.grid.cases import case_path
 from twin.results import LOCK_NAME, MARKER, ResultsError, ResultsFolder

@@ -183,7 +183,7 @@ _NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 _END = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)\.([A-Za-z_][A-Za-z0-9_]*)")
 
 
-def _plant_spec(raw: Any, problems: list[str]) -> PlantSpec | None:
+def _plant_spec(raw: Any, problems: list[str]) -> PlantSpec | None:  # noqa: C901 (one check per key; to split components from connections)
     """The ``plant`` section (:mod:`twin.wiring`): its keys, each component's model and
     parameters, each connection's ends; the wiring itself is checked by :func:`_check_wiring`."""
     if raw is None:

@@ -166,7 +166,7 @@ def _pair(v, path: str, problems: list[str]) -> tuple[float, float]:
     return float(v[0]), float(v[1])
 
 
-def _generators(doc: dict, net: Network, problems: list[str]) -> Generators:
+def _generators(doc: dict, net: Network, problems: list[str]) -> Generators:  # noqa: C901 (one check per field; to split with the other sections' checks)
     items = doc.get("generators")
     if items is None:
         return Generators.empty()

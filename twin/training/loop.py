@@ -79,7 +79,7 @@ def _run_config(scenario: Scenario, opts: TrainOptions, enc_cfg, ddpg_cfg) -> di
         "encoder": enc_cfg.to_dict(), "ddpg": ddpg_cfg.to_dict()}))
 
 
-def train(scenario: Scenario | str | os.PathLike, *, out: str | os.PathLike | None = None,
+def train(scenario: Scenario | str | os.PathLike, *, out: str | os.PathLike | None = None,  # noqa: C901 (stages, resume and outputs; to split by stage)
           options: TrainOptions | None = None, resume: bool = False, progress: bool = True,
           command: str | None = None, log=print) -> dict:
     """Train (or continue training) the DDPG agent on ``scenario``; returns a summary.
