@@ -15,7 +15,7 @@ What it measures, in one process (``time.perf_counter``, medians), on the
   ``--hours`` hours after one that is not counted), target 5 ms on 118 buses;
   with a shipped policy if there is one, else an untrained one of the same size;
 - **replay memory** at 1e5 transitions on 118 buses (the buffer's own
-  accounting, :func:`controllers.ddpg.buffer.estimate_nbytes`, which the test
+  accounting, :func:`twin.controllers.ddpg.buffer.estimate_nbytes`, which the test
   suite checks against a filled buffer), target 2 GB, beside the 29 GB that
   storing each transition's windows would take;
 - **vector environment**: hours per second of ``TwinVectorEnv`` with 1 and
@@ -67,11 +67,11 @@ TARGET_MAIN_JOB_S = 60.0
 def _agent(system: str):
     import torch
 
-    from controllers.ddpg.agent import DDPGAgent
-    from controllers.ddpg.astgcn import EncoderConfig
-    from controllers.ddpg.buffer import feature_mask
-    from controllers.ddpg.config import DDPGConfig, default_reward_scale
-    from controllers.ddpg.networks import Normaliser
+    from twin.controllers.ddpg.agent import DDPGAgent
+    from twin.controllers.ddpg.astgcn import EncoderConfig
+    from twin.controllers.ddpg.buffer import feature_mask
+    from twin.controllers.ddpg.config import DDPGConfig, default_reward_scale
+    from twin.controllers.ddpg.networks import Normaliser
     from twin.env import TwinEnv
     from twin.scenario import load_scenario
 
@@ -121,7 +121,7 @@ def training_episode(system: str) -> dict:
 def inference(system: str, hours: int) -> dict:
     import torch
 
-    from controllers.ddpg.policyfile import save_checkpoint, shipped_policies
+    from twin.controllers.ddpg.policyfile import save_checkpoint, shipped_policies
     from twin.build import build
     from twin.recorder import Recorder
     from twin.scenario import load_scenario
@@ -145,7 +145,7 @@ def inference(system: str, hours: int) -> dict:
 
 
 def replay_bytes() -> dict:
-    from controllers.ddpg.buffer import estimate_nbytes, feature_mask
+    from twin.controllers.ddpg.buffer import estimate_nbytes, feature_mask
     from twin.features import node_feature_size
     from twin.grid import load_case
 
@@ -182,12 +182,12 @@ def clone_stage(system: str, teacher: str, rows: int, hours: int) -> dict:
     """Seconds per decision hour of collecting and per 1000 decision hours of one fit epoch."""
     import torch
 
-    from controllers.ddpg.agent import DDPGAgent
-    from controllers.ddpg.astgcn import EncoderConfig
-    from controllers.ddpg.buffer import feature_mask
-    from controllers.ddpg.config import DDPGConfig
-    from controllers.ddpg.hourstate import HourNormaliser
-    from controllers.ddpg.networks import Normaliser
+    from twin.controllers.ddpg.agent import DDPGAgent
+    from twin.controllers.ddpg.astgcn import EncoderConfig
+    from twin.controllers.ddpg.buffer import feature_mask
+    from twin.controllers.ddpg.config import DDPGConfig
+    from twin.controllers.ddpg.hourstate import HourNormaliser
+    from twin.controllers.ddpg.networks import Normaliser
     from twin.build import build
     from twin.clone import collect, fit
     from twin.scenario import load_scenario

@@ -3,7 +3,7 @@
 Each hour, for all B scenarios at once:
 
 1. Active power and thermal commitment are the ``nominal`` controller's
-   (:class:`controllers.nominal.NominalController`): renewables at their
+   (:class:`twin.controllers.nominal.NominalController`): renewables at their
    available power, thermal units on the residual load.
 2. q: one AC power flow with every unit at q = 0 gives the operating point;
    a few projected Newton iterations on the feeder's LinDistFlow sensitivities
@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from controllers.nominal import NominalController
+from twin.controllers.nominal import NominalController
 from twin.control import Action, Controller, Observation
 from twin.sensitivity import Limits, check_params, optimise, sensitivities
 

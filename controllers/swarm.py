@@ -1,6 +1,6 @@
 """The ``hho`` and ``gwo`` controllers: Harris hawks and grey wolves searching each hour's setpoints.
 
-Each hour and scenario, the optimizer (:mod:`controllers.metaheuristics`)
+Each hour and scenario, the optimizer (:mod:`twin.controllers.metaheuristics`)
 searches the generators' ``[p, v]`` box, paper Eq. (action):
 
 - ``p`` of every unit in its reachable window (``obs.p_lo_mw``/``p_hi_mw``:
@@ -20,7 +20,7 @@ of at most sqrt(N_L) = 8.1 on 69 buses); searched on the reward alone, both
 optimizers drove the 69-bus feeder into voltage collapse in 43 % of the
 evaluation hours. The paper ends an episode at such an hour (Sec. III-B),
 forfeiting every later reward, so no policy it trains would prefer it. Commitment is the rule every
-built-in controller shares (:func:`controllers.nominal.commitment`).
+built-in controller shares (:func:`twin.controllers.nominal.commitment`).
 
 The initial population holds the scenario's best setpoints of the previous
 hour and the ``nominal`` action (both pulled into this hour's box), the rest is
@@ -37,8 +37,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from controllers.metaheuristics import grey_wolf, harris_hawks
-from controllers.nominal import NominalController
+from twin.controllers.metaheuristics import grey_wolf, harris_hawks
+from twin.controllers.nominal import NominalController
 from twin.control import Action, Controller, Observation
 
 

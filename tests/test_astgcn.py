@@ -12,11 +12,11 @@ import pytest
 torch = pytest.importorskip("torch")
 
 import twin.grid  # noqa: E402
-from controllers.ddpg import stblock  # noqa: E402
-from controllers.ddpg.astgcn import (  # noqa: E402
+from twin.controllers.ddpg import stblock  # noqa: E402
+from twin.controllers.ddpg.astgcn import (  # noqa: E402
     EncoderConfig, MGASTGCN, encoder_for, node_feature_size,
 )
-from controllers.ddpg.stblock import Graph  # noqa: E402
+from twin.controllers.ddpg.stblock import Graph  # noqa: E402
 from twin.grid.graph import adjacency, chebyshev_polynomials, scaled_laplacian  # noqa: E402
 
 

@@ -5,8 +5,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from controllers.ddpg.controller import DDPGController  # noqa: E402
-from controllers.ddpg.policyfile import CheckpointError, load_checkpoint  # noqa: E402
+from twin.controllers.ddpg.controller import DDPGController  # noqa: E402
+from twin.controllers.ddpg.policyfile import CheckpointError, load_checkpoint  # noqa: E402
 from twin.build import build  # noqa: E402
 from twin.clone import CloneOptions, clone_policy, collect  # noqa: E402
 from twin.env import ExternalController  # noqa: E402

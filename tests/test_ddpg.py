@@ -12,12 +12,12 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("gymnasium")
 pytest.importorskip("safetensors")
 
-from controllers.ddpg.agent import DDPGAgent  # noqa: E402
-from controllers.ddpg.astgcn import GRAIN_NAMES, EncoderConfig  # noqa: E402
-from controllers.ddpg.buffer import ReplayBuffer, estimate_nbytes, feature_mask  # noqa: E402
-from controllers.ddpg.config import DDPGConfig  # noqa: E402
-from controllers.ddpg.networks import Normaliser, as_windows, soft_update  # noqa: E402
-from controllers.ddpg.policyfile import CheckpointError, load_checkpoint, save_checkpoint  # noqa: E402
+from twin.controllers.ddpg.agent import DDPGAgent  # noqa: E402
+from twin.controllers.ddpg.astgcn import GRAIN_NAMES, EncoderConfig  # noqa: E402
+from twin.controllers.ddpg.buffer import ReplayBuffer, estimate_nbytes, feature_mask  # noqa: E402
+from twin.controllers.ddpg.config import DDPGConfig  # noqa: E402
+from twin.controllers.ddpg.networks import Normaliser, as_windows, soft_update  # noqa: E402
+from twin.controllers.ddpg.policyfile import CheckpointError, load_checkpoint, save_checkpoint  # noqa: E402
 from twin.build import build  # noqa: E402
 from twin.checkpoint import load_state  # noqa: E402
 from twin.env import TwinEnv  # noqa: E402
@@ -27,7 +27,7 @@ from twin.grid import load_case  # noqa: E402
 from twin.scenario import load_scenario  # noqa: E402
 
 SCENARIOS = Path(__file__).parents[1] / "scenarios"
-CONTROLLER = "controllers.ddpg.agent:DDPGController"
+CONTROLLER = "twin.controllers.ddpg.agent:DDPGController"
 TINY = dict(n_blocks=1, cheb_filters=4, time_filters=4, node_dim=4, out_dim=16)
 """A small encoder: the tests check the machinery, not the paper's capacity."""
 
@@ -383,7 +383,7 @@ def test_controller_rebuilds_the_node_features_the_environment_records(env, trai
     clipped = twin.components["controller"]._out["n_clipped"]
     assert np.all(clipped == 0)                         # the mapping stays inside the bounds
     # its state (for twin.run's checkpoints) carries the history: a restored copy acts alike
-    from controllers.ddpg.controller import DDPGController
+    from twin.controllers.ddpg.controller import DDPGController
 
     copy = DDPGController(net, checkpoint=path)
     copy.reset(seeds=[1, 2])
@@ -638,7 +638,7 @@ def test_ddpg_without_torch_says_how_to_install_it(monkeypatch):
             raise ModuleNotFoundError("No module named 'torch'", name="torch")
         return real(name, *args, **kwargs)
 
-    for mod in [m for m in sys.modules if m.startswith("controllers.ddpg")]:
+    for mod in [m for m in sys.modules if m.startswith("twin.controllers.ddpg")]:
         monkeypatch.delitem(sys.modules, mod)
     monkeypatch.setattr(builtins, "__import__", no_torch)
     with pytest.raises(ControllerUnavailable, match=r"needs the package 'torch'.*pip install "
@@ -666,7 +666,7 @@ def test_controller_decides_as_the_policy_on_the_environments_windows(trained):
 
 
 def test_snap_sets_renewable_p_near_a_bound_to_it_and_leaves_the_rest():
-    from controllers.ddpg.controller import snap_bounds
+    from twin.controllers.ddpg.controller import snap_bounds
 
     a = np.array([[0.95, 0.79, -0.85, 0.99, 0.95, -0.99],
                   [0.81, 0.80, -0.80, 0.0, 1.0, 0.5]])
@@ -680,7 +680,7 @@ def test_snap_sets_renewable_p_near_a_bound_to_it_and_leaves_the_rest():
 
 
 def test_snap_is_checked_and_reaches_only_renewable_units(trained):
-    from controllers.ddpg.controller import DDPGController
+    from twin.controllers.ddpg.controller import DDPGController
 
     _, path = trained
     net = load_case("ieee33")

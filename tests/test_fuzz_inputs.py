@@ -42,7 +42,7 @@ SCALARS = st.one_of(st.none(), st.booleans(), st.integers(-10 ** 12, 10 ** 12),
                     st.floats(allow_nan=True, allow_infinity=True),
                     st.text(max_size=12), st.sampled_from(
                         ["ieee33", "nominal", "T1", "W2", "../x", "/etc", "a" * 80, ":",
-                         "no.such:Thing", "controllers.nominal:NominalController", "ddpg",
+                         "no.such:Thing", "twin.controllers.nominal:NominalController", "ddpg",
                          "metrics", "csv", "weibull", "replay", "x.yaml", "case33bw"]))
 KEYS = st.sampled_from(
     ["network", "name", "hours", "seed", "start_hour", "scenarios", "controller", "load",

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controllers.nominal import NominalController
+from twin.controllers.nominal import NominalController
 from twin.build import build
 from twin.components.reward import OUTPUTS
 from twin.hour import HourModel

@@ -22,7 +22,7 @@ FUNCTION_LEVEL_CONTROLLERS = {
     "twin.training.loop": "the training stages build and save the ddpg agent (torch is optional)",
     "twin.clone": "behaviour cloning trains the ddpg agent's networks (torch is optional)",
 }
-"""twin modules that import the ``controllers`` package inside a function, and why. None may at
+"""twin modules that import the ``twin.controllers`` package inside a function, and why. None may at
 module level: twin is what the controllers build on."""
 
 
@@ -159,7 +159,7 @@ def test_twin_does_not_import_the_controllers_at_module_level():
     at_module, in_function = [], {}
     for name, path in mods.items():
         for imp in imports(name, path, set(mods)):
-            if imp.target == "controllers" or imp.target.startswith("controllers."):
+            if imp.target == "twin.controllers" or imp.target.startswith("twin.controllers."):
                 where = f"{path.relative_to(ROOT)}:{imp.line} imports {imp.target}"
                 if imp.level == "function":
                     in_function.setdefault(name, []).append(where)

@@ -63,7 +63,7 @@ def nominal_day(day33):
 # -- derivatives ---------------------------------------------------------------------------
 def _fd_point(tw, elastic):
     obs = tw.components["controller"].last_observation
-    from controllers.ip import InteriorPointController
+    from twin.controllers.ip import InteriorPointController
     ctrl = InteriorPointController(tw.net)
     ctrl.bind(tw.controller.model)
     ctrl.reset(seeds=[0])
@@ -284,7 +284,7 @@ def test_impossible_voltage_limits_are_not_an_error(cyipopt, day33):
 
 # -- construction --------------------------------------------------------------------------
 def test_missing_cyipopt_says_how_to_install(monkeypatch, day33):
-    from controllers.ip import InteriorPointController
+    from twin.controllers.ip import InteriorPointController
     monkeypatch.setitem(sys.modules, "cyipopt", None)     # import cyipopt -> ImportError
     with pytest.raises(ControllerUnavailable) as err:
         InteriorPointController(load_case("ieee33"))
@@ -302,6 +302,6 @@ def test_missing_cyipopt_says_how_to_install(monkeypatch, day33):
     ("warm_start", True), ("elastic_penalty", 0.0), ("ipopt_options", {"tol": [1]}),
 ])
 def test_bad_parameters_name_themselves(cyipopt, param, value):
-    from controllers.ip import InteriorPointController
+    from twin.controllers.ip import InteriorPointController
     with pytest.raises(ValueError, match=param):
         InteriorPointController(load_case("ieee33"), **{param: value})

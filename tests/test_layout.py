@@ -1,4 +1,4 @@
-"""Named blocks (controllers.layout), and the ip and lqp problems laid out with them."""
+"""Named blocks (twin.controllers.layout), and the ip and lqp problems laid out with them."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import importlib.util
 import numpy as np
 import pytest
 
-from controllers.layout import Layout, SparsePattern
+from twin.controllers.layout import Layout, SparsePattern
 from twin.grid import load_case
 
 
@@ -53,7 +53,7 @@ def test_sparse_pattern_names_its_value_blocks():
 @pytest.mark.parametrize("elastic", [False, True], ids=["ipopt", "elastic"])
 def test_ip_layout_covers_its_vectors(elastic):
     """The ip structure's blocks tile the decision vector, the rows and the nonzeros."""
-    from controllers.ip.structure import Structure
+    from twin.controllers.ip.structure import Structure
     from twin.hour import HourModel
     net = load_case("ieee33")
     s = Structure(net, HourModel(net), 32, elastic=elastic)
@@ -68,7 +68,7 @@ def test_ip_layout_covers_its_vectors(elastic):
 @pytest.mark.skipif(importlib.util.find_spec("highspy") is None,
                     reason="highspy is not installed")
 def test_lqp_layout_is_the_matrix_shape():
-    from controllers.lqp import LinDistFlowController
+    from twin.controllers.lqp import LinDistFlowController
     ctrl = LinDistFlowController(load_case("ieee33"))
     prog = ctrl.programme
     assert ctrl.a_matrix.shape == (prog.row.size, prog.col.size)

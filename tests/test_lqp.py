@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controllers.lqp import LinDistFlowController
+from twin.controllers.lqp import LinDistFlowController
 from twin.build import build
 from twin.checkpoint import load_state, save_state
 from twin.components.thermal import check_schedule

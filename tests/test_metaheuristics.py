@@ -1,11 +1,11 @@
-"""HHO and GWO of controllers.metaheuristics: the papers' benchmark quality, reproducibility and the batching contract."""
+"""HHO and GWO of twin.controllers.metaheuristics: the papers' benchmark quality, reproducibility and the batching contract."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from controllers.metaheuristics import OptimizeResult, grey_wolf, harris_hawks
+from twin.controllers.metaheuristics import OptimizeResult, grey_wolf, harris_hawks
 
 ALGORITHMS = {"hho": harris_hawks, "gwo": grey_wolf}
 SEEDS = range(5)

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controllers.nominal import NominalController
+from twin.controllers.nominal import NominalController
 from twin.build import build
 from twin.components.reward import OUTPUTS
 from twin.control import Action

@@ -13,9 +13,9 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("safetensors")
 
-from controllers.ddpg import policyfile  # noqa: E402
-from controllers.ddpg.controller import DDPGController  # noqa: E402
-from controllers.ddpg.policyfile import (CheckpointError, load_checkpoint,  # noqa: E402
+from twin.controllers.ddpg import policyfile  # noqa: E402
+from twin.controllers.ddpg.controller import DDPGController  # noqa: E402
+from twin.controllers.ddpg.policyfile import (CheckpointError, load_checkpoint,  # noqa: E402
                                          resolve_policy, shipped_policies)
 from twin.grid import load_case  # noqa: E402
 from twin.scenario import load_scenario  # noqa: E402

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controllers.qsens import ReactiveSensitivityController
+from twin.controllers.qsens import ReactiveSensitivityController
 from twin.build import build
 from twin.control import resolve_controller
 from twin.reactive import q_window, v_setpoints

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from controllers.nominal import NominalController
+from twin.controllers.nominal import NominalController
 from twin.errors import CaseError
 from twin.grid import load_case, load_system
 from twin.grid.cases import case_path

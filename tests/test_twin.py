@@ -185,7 +185,7 @@ def test_failing_component_names_itself_and_the_hour(short33, tmp_path):
     assert len(pd.read_csv(tmp_path / "metrics.csv")) == 5     # hours 0-4 are kept
 
 
-from controllers.nominal import NominalController  # noqa: E402
+from twin.controllers.nominal import NominalController  # noqa: E402
 
 
 class FailsAtHour5(NominalController):
@@ -197,7 +197,7 @@ class FailsAtHour5(NominalController):
 
 def test_controller_registry():
     assert resolve_controller("nominal") is NominalController
-    assert resolve_controller("controllers.nominal:NominalController") is NominalController
+    assert resolve_controller("twin.controllers.nominal:NominalController") is NominalController
     with pytest.raises(ControllerNameError,
                        match="did you mean 'nominal'.*known: ddpg, gwo, hho, ip, lqp, nominal"):
         resolve_controller("nominl")

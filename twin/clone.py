@@ -271,13 +271,13 @@ def clone_policy(scenario: Scenario, out, options: CloneOptions, *, seed: int = 
     """
     from pathlib import Path
 
-    from controllers.ddpg.agent import DDPGAgent
-    from controllers.ddpg.astgcn import EncoderConfig
-    from controllers.ddpg.buffer import feature_mask
-    from controllers.ddpg.config import DDPGConfig, default_reward_scale
-    from controllers.ddpg.hourstate import HourNormaliser
-    from controllers.ddpg.networks import Normaliser
-    from controllers.ddpg.policyfile import save_checkpoint
+    from twin.controllers.ddpg.agent import DDPGAgent
+    from twin.controllers.ddpg.astgcn import EncoderConfig
+    from twin.controllers.ddpg.buffer import feature_mask
+    from twin.controllers.ddpg.config import DDPGConfig, default_reward_scale
+    from twin.controllers.ddpg.hourstate import HourNormaliser
+    from twin.controllers.ddpg.networks import Normaliser
+    from twin.controllers.ddpg.policyfile import save_checkpoint
 
     options.check()
     from twin.control import resolve_controller

@@ -11,7 +11,7 @@ one seed per scenario, and acts on all B scenarios at once::
             return Action(p_mw=obs.p_hi_mw, vm_pu=np.ones_like(obs.p_hi_mw))
 
 Controllers are named by a short alias (``nominal``, and those that
-``controllers`` registers) or by ``"module:Class"``; :func:`resolve_controller`
+``twin.controllers`` registers) or by ``"module:Class"``; :func:`resolve_controller`
 is the one place names are resolved.
 
 :class:`ControllerStage` is the component that wraps a controller for the
@@ -142,12 +142,12 @@ class Controller:
 # -- registry ------------------------------------------------------------------------------
 BUILTIN = {
     "nominal": "twin.nominal:NominalController",
-    "ip": "controllers.ip:InteriorPointController",
-    "lqp": "controllers.lqp:LinDistFlowController",
-    "qsens": "controllers.qsens:ReactiveSensitivityController",
-    "hho": "controllers.swarm:HarrisHawksController",
-    "gwo": "controllers.swarm:GreyWolfController",
-    "ddpg": "controllers.ddpg.agent:DDPGController",
+    "ip": "twin.controllers.ip:InteriorPointController",
+    "lqp": "twin.controllers.lqp:LinDistFlowController",
+    "qsens": "twin.controllers.qsens:ReactiveSensitivityController",
+    "hho": "twin.controllers.swarm:HarrisHawksController",
+    "gwo": "twin.controllers.swarm:GreyWolfController",
+    "ddpg": "twin.controllers.ddpg.agent:DDPGController",
 }
 """Short aliases; ``ddpg`` acts with the policy shipped for the network, or ``params:
 {checkpoint: PATH}`` (a policy ``twin.train`` wrote)."""

@@ -13,7 +13,7 @@
 
 The substation (slack) balances whatever is left, losses included. It is the
 baseline every optimizing controller is compared against. It lives in twin, not
-in the ``controllers`` package (which re-exports it), because the twin runs it
+in the ``twin.controllers`` package (which re-exports it), because the twin runs it
 itself: the learning environment's warm-up hours (:mod:`twin.env`).
 """
 

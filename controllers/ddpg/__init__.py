@@ -5,7 +5,7 @@
 - :mod:`.networks`: input normalisation, actor, critic (Eq. critic_net), the ``Policy`` that ships.
 - :mod:`.agent`: ``DDPGAgent``, Algorithm algo:ddpg (Eqs. critic_net_update, policy_gradient).
 - :mod:`.policyfile`: policy files (safetensors), the shipped policies.
-- :mod:`.controller`: ``DDPGController``, the ``ddpg`` controller (``controllers.ddpg.agent:
+- :mod:`.controller`: ``DDPGController``, the ``ddpg`` controller (``twin.controllers.ddpg.agent:
   DDPGController``, the alias's path, names the same class).
 - :mod:`.astgcn`, :mod:`.stblock`: the encoder (Eq. output_ASTGCN) and its ST components.
 - :mod:`.buffer`, :mod:`.hourstate`: the replay buffer; Z_t, the state's current-hour part.

@@ -1,7 +1,7 @@
 """The DDPG agent over the twin's environment (paper Sec. III-B, Algorithm algo:ddpg).
 
 :class:`DDPGAgent` acts, records transitions into the replay buffer and
-updates its networks (:mod:`controllers.ddpg.networks`) on the state of
+updates its networks (:mod:`twin.controllers.ddpg.networks`) on the state of
 Eq. state: the critic minimises Eq. critic_net_update, (Q_phi(s_t, a_t) -
 q_t)^2 with q_t = r_t + gamma Q_phi'(s_{t+1}, pi_theta'(s_{t+1})) (no
 bootstrap after a power flow that did not converge: the episode terminated
@@ -20,8 +20,8 @@ critic's loss only; historical embeddings for most rows of a batch
 in stages (``python -m twin.train``): behaviour cloning of a teacher
 (:mod:`twin.clone`), then DDPG from the cloned policy.
 
-``DDPGController`` lives in :mod:`controllers.ddpg.controller`; it is imported here
-because ``controllers.ddpg.agent:DDPGController`` is what the ``ddpg`` alias resolves
+``DDPGController`` lives in :mod:`twin.controllers.ddpg.controller`; it is imported here
+because ``twin.controllers.ddpg.agent:DDPGController`` is what the ``ddpg`` alias resolves
 to (:data:`twin.control.BUILTIN`) and a ``module:Class`` name scenarios may already give.
 """
 
@@ -36,12 +36,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from controllers.ddpg.astgcn import MGASTGCN, EncoderConfig
-from controllers.ddpg.buffer import Batch, ReplayBuffer, feature_mask
-from controllers.ddpg.config import DDPGConfig
-from controllers.ddpg.controller import DDPGController
-from controllers.ddpg.hourstate import HourNormaliser
-from controllers.ddpg.networks import (Actor, Critic, Normaliser, Policy, as_windows,
+from twin.controllers.ddpg.astgcn import MGASTGCN, EncoderConfig
+from twin.controllers.ddpg.buffer import Batch, ReplayBuffer, feature_mask
+from twin.controllers.ddpg.config import DDPGConfig
+from twin.controllers.ddpg.controller import DDPGController
+from twin.controllers.ddpg.hourstate import HourNormaliser
+from twin.controllers.ddpg.networks import (Actor, Critic, Normaliser, Policy, as_windows,
                                        chebyshev_of, soft_update)
 from twin.features import node_feature_size
 

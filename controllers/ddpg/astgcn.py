@@ -8,7 +8,7 @@ the node features of Eq. node_feature_vec zero-padded to F' (Eq.
 graph_feature_vec, :func:`node_feature_size`), and returns y_t (B, out_dim),
 the ST features appended to the DDPG state (Eq. state).
 
-Per grain, ``n_blocks`` ST components (:class:`~controllers.ddpg.stblock.STBlock`,
+Per grain, ``n_blocks`` ST components (:class:`~twin.controllers.ddpg.stblock.STBlock`,
 Fig. structure_ST_component): temporal attention (Eqs. temporal_att,
 temporal_att_softmax), spatial attention (Eqs. spatial_att,
 spatial_att_softmax), the attended Chebyshev graph convolution (Eq.
@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from controllers.ddpg.stblock import Graph, STBlock, steps_after
+from twin.controllers.ddpg.stblock import Graph, STBlock, steps_after
 from twin.features import node_feature_size as _feature_size
 
 __all__ = ["EncoderConfig", "MGASTGCN", "encoder_for", "node_feature_size", "config_dict",

@@ -18,7 +18,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from controllers.ddpg.astgcn import config_dict
+from twin.controllers.ddpg.astgcn import config_dict
 
 __all__ = ["DDPGConfig", "default_reward_scale"]
 

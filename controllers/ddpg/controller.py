@@ -18,8 +18,8 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
-from controllers.ddpg.networks import NormalisedPolicy
-from controllers.ddpg.policyfile import (CheckpointError, load_checkpoint, resolve_policy,
+from twin.controllers.ddpg.networks import NormalisedPolicy
+from twin.controllers.ddpg.policyfile import (CheckpointError, load_checkpoint, resolve_policy,
                                          shipped_policies)
 from twin.control import Action, Controller, Observation
 from twin.env import ExternalController, history_lookback, window_offsets

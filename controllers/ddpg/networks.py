@@ -5,7 +5,7 @@ the hour (Eq. node_feature_vec, flattened; the constant zero padding of
 Eq. graph_feature_vec left out, K entries) and the encoder's output y_t
 (Eq. output_ASTGCN) of the recent/daily/weekly windows (Eqs. recent_segment,
 daily_segment, weekly_segment); for a policy with an
-:class:`~controllers.ddpg.hourstate.HourNormaliser` also Z_t, the hour the
+:class:`~twin.controllers.ddpg.hourstate.HourNormaliser` also Z_t, the hour the
 action is for (:func:`twin.features.hour_features`), after X_t.
 
 - :class:`Actor`: pi_theta(s), the tanh action in [-1, 1]^(2 n_gen), each
@@ -26,8 +26,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from controllers.ddpg.astgcn import GRAIN_NAMES, MGASTGCN
-from controllers.ddpg.hourstate import HourNormaliser
+from twin.controllers.ddpg.astgcn import GRAIN_NAMES, MGASTGCN
+from twin.controllers.ddpg.hourstate import HourNormaliser
 
 __all__ = ["Normaliser", "Actor", "Critic", "Policy", "NormalisedPolicy", "as_windows",
            "soft_update", "chebyshev_of", "V_BAND_PU", "CLIP"]
@@ -149,7 +149,7 @@ class Policy(nn.Module):
     """What ships: normaliser, encoder and actor. ``forward(recent, daily, weekly)`` takes raw
     windows (B, N, F', T) as ``TwinEnv`` observes them and returns the tanh action (B, 2 n_gen).
 
-    With ``hour`` (:class:`~controllers.ddpg.hourstate.HourNormaliser`) the state also holds
+    With ``hour`` (:class:`~twin.controllers.ddpg.hourstate.HourNormaliser`) the state also holds
     Z_t, the hour the action is for (:func:`twin.features.hour_features`), passed as ``hour``
     (B, N, F_h): the actor reads [X_t, Z_t, y_t]."""
 

@@ -1,4 +1,4 @@
-"""Policy files: a trained :class:`~controllers.ddpg.networks.Policy` as one safetensors file.
+"""Policy files: a trained :class:`~twin.controllers.ddpg.networks.Policy` as one safetensors file.
 
 A file holds the actor pi_theta of Algorithm algo:ddpg, the MG-ASTGCN encoder
 of Eq. output_ASTGCN and the normalisation of the state of Eq. state, with
@@ -20,16 +20,16 @@ from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
 
-from controllers.ddpg.astgcn import MGASTGCN, EncoderConfig
-from controllers.ddpg.buffer import feature_mask
-from controllers.ddpg.hourstate import HourNormaliser
-from controllers.ddpg.networks import CLIP, Actor, Normaliser, Policy, chebyshev_of
+from twin.controllers.ddpg.astgcn import MGASTGCN, EncoderConfig
+from twin.controllers.ddpg.buffer import feature_mask
+from twin.controllers.ddpg.hourstate import HourNormaliser
+from twin.controllers.ddpg.networks import CLIP, Actor, Normaliser, Policy, chebyshev_of
 import twin
 from twin.errors import TwinError
 from twin.features import node_feature_size
 
 if TYPE_CHECKING:
-    from controllers.ddpg.agent import DDPGAgent
+    from twin.controllers.ddpg.agent import DDPGAgent
 
 __all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "read_checkpoint_meta",
            "shipped_policies", "resolve_policy", "POLICY_DIR", "FORMAT", "FORMAT_VERSION"]

@@ -12,7 +12,7 @@
   1 x 1 residual;
 - :class:`STBlock`, one ST component of them.
 
-The encoder that stacks them is :mod:`controllers.ddpg.astgcn`; the shapes,
+The encoder that stacks them is :mod:`twin.controllers.ddpg.astgcn`; the shapes,
 softmax axes and scalings chosen where the paper is loose, and what each
 speed choice costs: docs/astgcn.md.
 """

@@ -73,7 +73,7 @@ class IPConfig:
     max_iter: int = 100
     """IPOPT iterations per solve at most."""
     reserve_margin: float = 0.1
-    """Commitment reserve over the residual load (:func:`controllers.nominal.commitment`)."""
+    """Commitment reserve over the residual load (:func:`twin.controllers.nominal.commitment`)."""
     print_level: int = 0
     """IPOPT's output level, 0 (silent) to 12."""
     linear_solver: str = "mumps"

@@ -1,10 +1,10 @@
 """The ``ip`` controller: each hour, the AC optimal power flow of every scenario, solved by IPOPT.
 
 Each hour and scenario it commits the thermal units by the rule every built-in
-controller uses (:func:`controllers.nominal.commitment`), solves the hour's
+controller uses (:func:`twin.controllers.nominal.commitment`), solves the hour's
 term of Eq. (optimization_obj) subject to Eqs. (cons_active_power_balance) to
 (cons_branch_flow) as one smooth nonlinear program
-(:class:`controllers.ip.problem.HourNLP`), and returns each unit's solved
+(:class:`twin.controllers.ip.problem.HourNLP`), and returns each unit's solved
 ``p`` and the solved voltage at its bus as its ``v`` setpoint (Eq. action).
 Where IPOPT fails or the hour has no feasible point it never raises: it scores
 the candidates (IPOPT's last iterate, the previous action, the nominal action,
@@ -21,10 +21,10 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from controllers.ip.config import (ACCEPTABLE, ELASTIC_VARIANTS, NO_ROOM, SOFT_CLASSES,
+from twin.controllers.ip.config import (ACCEPTABLE, ELASTIC_VARIANTS, NO_ROOM, SOFT_CLASSES,
                                    SUCCESS, IPConfig, import_cyipopt)
-from controllers.ip.problem import HourNLP
-from controllers.nominal import NominalController, commitment, residual_load
+from twin.controllers.ip.problem import HourNLP
+from twin.controllers.nominal import NominalController, commitment, residual_load
 from twin.control import Action, Controller, Observation
 from twin.grid import Network
 
@@ -43,7 +43,7 @@ class InteriorPointController(Controller):
     max_iter : int
         IPOPT iterations per solve at most, default 100.
     reserve_margin : float
-        Commitment reserve over the residual load (:func:`controllers.nominal.commitment`).
+        Commitment reserve over the residual load (:func:`twin.controllers.nominal.commitment`).
     print_level : int
         IPOPT's output level, 0 (silent) to 12.
     linear_solver : str

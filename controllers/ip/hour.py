@@ -17,8 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from controllers.ip.config import INF, Q_MARGIN, S_MARGIN, SOFT_CLASSES, VM_MARGIN, VM_WIDE
-from controllers.ip.structure import Structure
+from twin.controllers.ip.config import INF, Q_MARGIN, S_MARGIN, SOFT_CLASSES, VM_MARGIN, VM_WIDE
+from twin.controllers.ip.structure import Structure
 from twin.control import Observation
 
 

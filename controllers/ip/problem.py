@@ -11,8 +11,8 @@ ratings of Eq. (cons_branch_flow), the capability circles of Eqs.
 (cons_gen_reactive_power_*), the mismatch-cost lines of Eqs.
 (wind_reserve_cost)-(solar-penalty-cost) and ``z^2 >= sum_L (1 - vm)^2 +
 eps``. Every vector is read and written through the named blocks of
-:class:`controllers.ip.structure.Structure` (variables, rows, nonzeros) and
-of the hour's :class:`controllers.ip.hour.HourData`. The derivatives'
+:class:`twin.controllers.ip.structure.Structure` (variables, rows, nonzeros) and
+of the hour's :class:`twin.controllers.ip.hour.HourData`. The derivatives'
 complex matrix forms are derived in ``docs/ip.md``, *Derivatives*.
 """
 
@@ -23,10 +23,10 @@ from typing import Mapping
 
 import numpy as np
 
-from controllers.ip.config import EPS_VOL, SOFT_CLASSES
-from controllers.ip.hour import HourData
-from controllers.ip.structure import Structure
-from controllers.layout import Layout
+from twin.controllers.ip.config import EPS_VOL, SOFT_CLASSES
+from twin.controllers.ip.hour import HourData
+from twin.controllers.ip.structure import Structure
+from twin.controllers.layout import Layout
 from twin.control import Observation
 from twin.grid import Network
 
@@ -47,7 +47,7 @@ class HourNLP:
         self.rho = float(elastic_penalty)
         self.structure = Structure(net, model, n_quantiles, elastic=elastic)
         self.var: Layout = self.structure.var
-        """The decision vector's blocks (:class:`controllers.ip.structure.Structure`)."""
+        """The decision vector's blocks (:class:`twin.controllers.ip.structure.Structure`)."""
         self.hour: HourData | None = None
         self._key = None
         self.iterations = 0

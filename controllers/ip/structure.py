@@ -1,23 +1,23 @@
 """What the ``ip`` problem of one network keeps from hour to hour: index maps, layouts, sparsity.
 
 :class:`Structure` names the blocks of the decision vector and of the
-constraint vector (:mod:`controllers.layout`), and computes once the sparsity
+constraint vector (:mod:`twin.controllers.layout`), and computes once the sparsity
 of the constraint Jacobian and of the Lagrangian's Hessian, both as named
-blocks of nonzeros, so that :mod:`controllers.ip.problem` fills values by
+blocks of nonzeros, so that :mod:`twin.controllers.ip.problem` fills values by
 name. The rows are the balances of Eqs. (cons_active_power_balance) and
 (cons_reactive_power_balance), the J_vol epigraph of Eq.
 (voltage_flcutuation_editor_comment2), the branch ratings of Eq.
 (cons_branch_flow) and the capability circles of Eqs.
 (cons_gen_reactive_power_*); the epigraph lines of the mismatch costs, Eqs.
 (wind_reserve_cost)-(solar-penalty-cost), change with the hour and follow
-(:class:`controllers.ip.hour.HourData`). ``docs/ip.md`` has the derivations.
+(:class:`twin.controllers.ip.hour.HourData`). ``docs/ip.md`` has the derivations.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from controllers.layout import Layout, SparsePattern
+from twin.controllers.layout import Layout, SparsePattern
 from twin.grid import Network
 
 

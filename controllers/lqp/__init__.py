@@ -9,20 +9,20 @@ limits of Eqs. (cons_load_voltage) to (cons_branch_flow), and sends the
 optimum's active powers and the voltages at the units' buses as the setpoints
 ``[p, v]`` (Eq. action).
 
-- :mod:`controllers.lqp.config`: the options (:class:`LQPConfig`), constants
+- :mod:`twin.controllers.lqp.config`: the options (:class:`LQPConfig`), constants
   and the import of HiGHS;
-- :mod:`controllers.lqp.feeder`: the tree, its branches, shunts and units,
+- :mod:`twin.controllers.lqp.feeder`: the tree, its branches, shunts and units,
   once per network;
-- :mod:`controllers.lqp.programme`: the LP's named column and row blocks, its
+- :mod:`twin.controllers.lqp.programme`: the LP's named column and row blocks, its
   matrix and fixed bounds, and what each hour changes;
-- :mod:`controllers.lqp.controller`: :class:`LinDistFlowController`, the
+- :mod:`twin.controllers.lqp.controller`: :class:`LinDistFlowController`, the
   passes, the HiGHS bases and the setpoints.
 
 The model, the objective term by term, the constraints, the solver and the
 measurements behind the defaults are in ``docs/lqp.md``.
 """
 
-from controllers.lqp.config import LQPConfig
-from controllers.lqp.controller import LinDistFlowController
+from twin.controllers.lqp.config import LQPConfig
+from twin.controllers.lqp.controller import LinDistFlowController
 
 __all__ = ["LinDistFlowController", "LQPConfig"]

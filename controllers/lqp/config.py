@@ -81,7 +81,7 @@ class LQPConfig:
     """The ``lqp`` controller's parameters; a bad value raises ``ValueError`` naming it."""
 
     reserve_margin: float = 0.1
-    """Thermal commitment reserve (:func:`controllers.nominal.commitment`)."""
+    """Thermal commitment reserve (:func:`twin.controllers.nominal.commitment`)."""
     loss_correction: bool = True
     """Hold the branch losses at last hour's (then the previous pass's) values."""
     passes: int = 3

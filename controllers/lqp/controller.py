@@ -1,8 +1,8 @@
 """The ``lqp`` controller: each hour, the LinDistFlow programme of every scenario, solved by HiGHS.
 
 Each hour and scenario it commits the thermal units by the rule every built-in
-controller uses (:func:`controllers.nominal.commitment`), loads the hour's
-bounds and costs into the programme (:class:`controllers.lqp.programme.Programme`),
+controller uses (:func:`twin.controllers.nominal.commitment`), loads the hour's
+bounds and costs into the programme (:class:`twin.controllers.lqp.programme.Programme`),
 solves it ``passes`` times (each pass re-touches the J_vol surrogate at the
 previous pass's voltages and takes the losses from its flows), and sends the
 optimum's active powers and the voltages at the units' buses as the setpoints
@@ -20,11 +20,11 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from controllers.lqp.config import (INF, P_TINY, THERMAL_PIECES, TOL_ELASTIC, LQPConfig,
+from twin.controllers.lqp.config import (INF, P_TINY, THERMAL_PIECES, TOL_ELASTIC, LQPConfig,
                                     import_highspy, quiet_stdout)
-from controllers.lqp.feeder import Feeder
-from controllers.lqp.programme import Programme
-from controllers.nominal import NominalController, commitment, residual_load
+from twin.controllers.lqp.feeder import Feeder
+from twin.controllers.lqp.programme import Programme
+from twin.controllers.nominal import NominalController, commitment, residual_load
 from twin.nominal import device_injection_mw, storage_first
 from twin import metrics
 from twin.control import Action, Controller, Observation
@@ -37,7 +37,7 @@ class LinDistFlowController(Controller):
     net : Network
         A radial network (LinDistFlow is a tree model).
     reserve_margin : float
-        Thermal commitment reserve, as :func:`controllers.nominal.commitment`
+        Thermal commitment reserve, as :func:`twin.controllers.nominal.commitment`
         (default 0.1, the nominal controller's).
     loss_correction : bool
         Hold the branch losses at last hour's (then the previous pass's)

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from controllers.lqp.config import INF
+from twin.controllers.lqp.config import INF
 from twin.grid import Network
 
 

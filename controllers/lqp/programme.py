@@ -1,6 +1,6 @@
 """The ``lqp`` linear programme's layout: named column and row blocks, the matrix, fixed bounds.
 
-:class:`Programme` writes LinDistFlow of a :class:`controllers.lqp.feeder.Feeder`
+:class:`Programme` writes LinDistFlow of a :class:`twin.controllers.lqp.feeder.Feeder`
 as one LP: the balances of Eqs. (cons_active_power_balance) and
 (cons_reactive_power_balance) and the voltage drops, row by row; the J_vol
 surrogate of Eq. (voltage_flcutuation_editor_comment2) as pieces of U per bus;
@@ -20,9 +20,9 @@ from typing import NamedTuple
 import numpy as np
 from scipy import sparse
 
-from controllers.layout import Layout
-from controllers.lqp.config import INF, THERMAL_PIECES, V_BREAKS, VOLTAGE_WEIGHT, LQPConfig
-from controllers.lqp.feeder import Feeder
+from twin.controllers.layout import Layout
+from twin.controllers.lqp.config import INF, THERMAL_PIECES, V_BREAKS, VOLTAGE_WEIGHT, LQPConfig
+from twin.controllers.lqp.feeder import Feeder
 
 
 class Weights(NamedTuple):

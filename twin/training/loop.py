@@ -37,10 +37,10 @@ class TrainOptions:
     eval_episodes: int = 4
     """Fixed evaluation episodes (drawn from the seed), stepped together through the twin."""
     encoder: dict[str, Any] = field(default_factory=dict)
-    """:class:`controllers.ddpg.astgcn.EncoderConfig` fields other than N and F'."""
+    """:class:`twin.controllers.ddpg.astgcn.EncoderConfig` fields other than N and F'."""
     ddpg: dict[str, Any] = field(default_factory=dict)
-    """:class:`controllers.ddpg.config.DDPGConfig` fields; ``reward_scale`` defaults to
-    :func:`controllers.ddpg.config.default_reward_scale` of the scenario."""
+    """:class:`twin.controllers.ddpg.config.DDPGConfig` fields; ``reward_scale`` defaults to
+    :func:`twin.controllers.ddpg.config.default_reward_scale` of the scenario."""
     vol_shaping: float = 0.0
     """Reward units per percent of the hour's alpha_vol (100 J_vol / N_L) taken off the reward
     the agent learns from (:func:`learning_reward`); 0: Eq. reward_func alone."""
@@ -87,13 +87,13 @@ def train(scenario: Scenario | str | os.PathLike, *, out: str | os.PathLike | No
     The files: docs/training.md. ``command`` goes into the
     checkpoint's metadata (the CLI passes its command line).
     """
-    from controllers.ddpg.agent import DDPGAgent
-    from controllers.ddpg.astgcn import EncoderConfig
-    from controllers.ddpg.buffer import feature_mask
-    from controllers.ddpg.config import DDPGConfig, default_reward_scale
-    from controllers.ddpg.hourstate import HourNormaliser
-    from controllers.ddpg.networks import Normaliser
-    from controllers.ddpg.policyfile import CheckpointError, load_checkpoint, save_checkpoint
+    from twin.controllers.ddpg.agent import DDPGAgent
+    from twin.controllers.ddpg.astgcn import EncoderConfig
+    from twin.controllers.ddpg.buffer import feature_mask
+    from twin.controllers.ddpg.config import DDPGConfig, default_reward_scale
+    from twin.controllers.ddpg.hourstate import HourNormaliser
+    from twin.controllers.ddpg.networks import Normaliser
+    from twin.controllers.ddpg.policyfile import CheckpointError, load_checkpoint, save_checkpoint
     from twin.env import TwinEnv, TwinVectorEnv
 
     opts = options or TrainOptions()
