@@ -70,6 +70,7 @@ class Graph(nn.Module):
         self._buffer("cheb_ball", (c * size[None, :, None]).astype(np.float32))
         self._buffer("cheb_all", (c * n).astype(np.float32))
         self._buffer("ball", ball)
+        self._buffer("outside_ball", ~ball)          # the dense path's mask, not rebuilt per call
         self._buffer("nbr", nbr)
         self._buffer("valid", valid)
         self._buffer("ball_flat", (np.arange(n)[:, None] * n + nbr).ravel())
@@ -196,7 +197,7 @@ class _SpatialAttention(nn.Module):
         if dense:
             v, bias = self._dense_params(graph)
             logits = v * torch.sigmoid(torch.bmm(lhs, rhs.transpose(1, 2)) + bias)
-            return None, torch.softmax(logits.masked_fill(~graph.ball, float("-inf")), dim=-1)
+            return None, torch.softmax(logits.masked_fill(graph.outside_ball, float("-inf")), dim=-1)
         if t * graph.d <= n:                                 # logits on the ball only
             p = (lhs[:, :, None, :] * rhs[:, graph.nbr]).sum(-1)
         else:                                                # cheaper as one product, then gathered
