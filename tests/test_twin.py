@@ -360,3 +360,30 @@ def test_the_scenarios_controller_parameters_go_to_its_controller_only(short33):
     sc = short33.replace(controller=short33.controller.__class__("gwo", {"n_pop": 5}))
     assert build(sc).controller.n_pop == 5
     assert isinstance(build(sc, controller="nominal").controller, NominalController)
+
+
+def test_the_protocol_beside_the_year_gives_what_it_gives_after_it(short33, tmp_path):
+    """The evaluation protocol in a second process (the default on two CPUs) and in this one
+    after the year (``--serial``) write the same summary, timings aside; a protocol that fails
+    in the second process comes back named."""
+    import dataclasses
+    import json
+
+    from twin import run as twin_run
+
+    sc = dataclasses.replace(short33, hours=24)
+    timing = ("wall_s", "controller_s_per_step", "controller_s_per_batch_step")
+    got = {}
+    for serial in (True, False):
+        out = tmp_path / f"serial_{serial}"
+        twin_run.run_scenario(sc, out, progress=False, plots=False, serial=serial)
+        ev = json.loads((out / "summary.json").read_text())["evaluation"]
+        got[serial] = {k: v for k, v in ev.items() if k not in timing}
+    assert got[True]["n_episodes"] == 8
+    assert got[True] == got[False]
+
+    bad = dataclasses.replace(sc, controller=dataclasses.replace(sc.controller,
+                                                                 name="tests.test_twin:Gone"))
+    with pytest.raises(twin_run.RunError, match="evaluation protocol: .*Gone"):
+        # the second process's error comes back as text, named
+        twin_run._Beside(bad).result()

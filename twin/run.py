@@ -11,6 +11,10 @@ Writes into the results folder (``--out``, default ``results/<scenario name>``):
 - ``events.csv``: the faults that happened, and when; ``timing.csv``: each
   hour's wall time of the controller, the power flow and the other components.
 
+The evaluation protocol's episodes do not depend on the year, so where two or more CPUs are
+free to the process they run in a second process while the year steps (``--serial``: after
+it, in this one); the two give the same numbers.
+
 Every file is written to a temporary name and moved into place. A
 checkpoint is saved every ``outputs.checkpoint_every_h`` hours; ``--resume``
 continues an interrupted run from it (or from the one before, where the
@@ -33,6 +37,7 @@ import sys
 import time
 from importlib import metadata
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -56,8 +61,12 @@ class RunError(TwinError, RuntimeError):
 
 def run_scenario(scenario: Scenario, out_dir: str | Path, *, resume: bool = False,
                  progress: bool = True, evaluate: bool = True, plots: bool | None = None,
-                 log=print) -> dict:
-    """Run ``scenario`` and write its results folder; returns the summary."""
+                 log=print, serial: bool | None = None) -> dict:
+    """Run ``scenario`` and write its results folder; returns the summary.
+
+    ``serial``: run the evaluation protocol after the year in this process; None (default)
+    does so only where fewer than two CPUs are free to the process, else the protocol runs
+    beside the year in a second process (:class:`_Beside`)."""
     out = Path(out_dir)
     twin = build(scenario)
     ckpt_dir = out / "checkpoint"
@@ -73,6 +82,9 @@ def run_scenario(scenario: Scenario, out_dir: str | Path, *, resume: bool = Fals
             log(f"resuming {scenario.name or scenario.source} at hour {rec.filled} of "
                 f"{scenario.hours}")
         every = scenario.outputs.checkpoint_every_h or scenario.hours
+        beside = None
+        if evaluate and not (_cpus() < 2 if serial is None else serial):
+            beside = _Beside(scenario)
         bar = _progress(progress, scenario, rec.filled)
         observers = [rec] + ([lambda t, o: bar.update(1)] if bar is not None else [])
         t_start = time.perf_counter()
@@ -89,13 +101,23 @@ def run_scenario(scenario: Scenario, out_dir: str | Path, *, resume: bool = Fals
         finally:
             if bar is not None:
                 bar.close()
+            if beside is not None and sys.exc_info()[0] is not None:
+                beside.stop()                    # the year failed or was interrupted
         wall = time.perf_counter() - t_start
         tables = _write_tables(rec, out, scenario)
         summary = _summary(twin, rec, scenario, wall)
         if notes(scenario):
             summary["notes"] = notes(scenario)
-        if evaluate:
-            summary["evaluation"] = evaluate_protocol(scenario, progress=progress)
+        try:
+            if beside is not None:
+                if progress and not beside.ready():
+                    log("waiting for the evaluation protocol (running beside the year)")
+                summary["evaluation"] = beside.result()
+            elif evaluate:
+                summary["evaluation"] = evaluate_protocol(scenario, progress=progress)
+        except BaseException:
+            _write_json(out / "summary.json", summary)          # the year's, kept
+            raise
         _write_json(out / "summary.json", summary)
         _write_events(out / "events.csv", twin)
         if (scenario.outputs.plots if plots is None else plots):
@@ -188,6 +210,59 @@ def evaluate_protocol(scenario: Scenario, *, controller: str | None = None,
 
 
 # -- pieces ----------------------------------------------------------------------------------
+def _cpus() -> int:
+    """CPUs this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:                                  # not on every platform
+        return os.cpu_count() or 1
+
+
+def _protocol_worker(scenario: Scenario) -> tuple[str, Any]:
+    """:func:`evaluate_protocol` in the second process: its result, or its error as text (an
+    exception of twin's own does not always survive the way back between processes)."""
+    try:
+        return "ok", evaluate_protocol(scenario)
+    except Exception as exc:                                # noqa: BLE001 (reported whole)
+        return "error", f"{type(exc).__name__}: {exc}"
+
+
+def _ignore_interrupt() -> None:
+    # Ctrl-C reaches the whole process group: the run's own process reports it and stops this
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+class _Beside:
+    """The evaluation protocol in a second process (``spawn``: a fresh interpreter, no state
+    shared with this one), started before the year's first hour. The scenario travels to it
+    whole; it writes nothing, and its numbers are those :func:`evaluate_protocol` gives here.
+    """
+
+    def __init__(self, scenario: Scenario) -> None:
+        import multiprocessing
+
+        self._pool = multiprocessing.get_context("spawn").Pool(1, initializer=_ignore_interrupt)
+        self._job = self._pool.apply_async(_protocol_worker, (scenario,))
+
+    def ready(self) -> bool:
+        return self._job.ready()
+
+    def result(self) -> dict:
+        try:
+            status, value = self._job.get()
+        finally:
+            self._pool.close()
+            self._pool.join()
+        if status != "ok":
+            raise RunError(f"evaluation protocol: {value}")
+        return value
+
+    def stop(self) -> None:
+        self._pool.terminate()
+        self._pool.join()
+
 def _progress(enabled: bool, scenario: Scenario, done: int):
     if not enabled:
         return None
@@ -385,6 +460,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     ap.add_argument("--no-eval", action="store_true",
                     help="skip the paper's evaluation protocol in the summary")
+    ap.add_argument("--serial", action="store_true",
+                    help="run the evaluation protocol after the year in this process (default: "
+                         "beside the year in a second process where two CPUs are free)")
     ap.add_argument("--no-plots", action="store_true", help="write no PNG plots")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
@@ -400,6 +478,7 @@ def main(argv: list[str] | None = None) -> int:
         summary = run_scenario(scenario, out, resume=args.resume, progress=not args.quiet,
                                evaluate=not args.no_eval,
                                plots=False if args.no_plots else None,
+                               serial=True if args.serial else None,
                                log=lambda s: print(s, file=sys.stderr))
     except (ScenarioError, ResultsError) as exc:
         print(f"error: {exc}", file=sys.stderr)

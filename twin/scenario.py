@@ -37,14 +37,13 @@ from __future__ import annotations
 import dataclasses
 import re
 from pathlib import Path
-from types import MappingProxyType
 from typing import Any, Mapping
 
 from twin.wiring import model_class, plant_problems, resolve_component
 from twin.checks import check_keywords, check_references
 from twin.grid import SHIPPED_SYSTEMS
 from twin.safeyaml import YamlError, load_yaml
-from twin.schema import (BUILDER_ARGS, COMPONENT_MODELS, MAX_HOURS, TABLES, ComparisonSpec,
+from twin.schema import (BUILDER_ARGS, COMPONENT_MODELS, MAX_HOURS, TABLES, ComparisonSpec, FrozenMap,
                          ControllerSpec, CostSpec, EvaluationSpec, FaultSpec, ModelSpec,
                          OutputSpec, PlantComponentSpec, PlantLinkSpec, PlantSpec,
                          PowerFlowSpec, RewardSpec, Scenario, ScenarioError, ThermalSpec,
@@ -176,7 +175,7 @@ def _model_spec(section: str, raw: Any, problems: list[str]) -> ModelSpec | None
                         f"{', '.join(models)}")
         return None
     check_keywords(section, model_class(section, model), raw, problems, skip=BUILDER_ARGS)
-    return ModelSpec(model, MappingProxyType(raw))
+    return ModelSpec(model, FrozenMap(raw))
 
 
 _NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
@@ -223,7 +222,7 @@ def _plant_spec(raw: Any, problems: list[str]) -> PlantSpec | None:  # noqa: C90
             problems.append(f"{path}.model: {exc}")
             continue
         check_keywords(f"{path}.params", cls, params, problems, skip=PLANT_BUILDER_ARGS)
-        comps.append(PlantComponentSpec(name, entry["model"], MappingProxyType(dict(params))))
+        comps.append(PlantComponentSpec(name, entry["model"], FrozenMap(params)))
     links = []
     raw_links = raw.get("connections") or []
     if not isinstance(raw_links, list):
@@ -298,7 +297,7 @@ def _resolve_checkpoint(values: dict, base_dir: Path | None) -> None:
         return
     if Path(ckpt).suffix or "/" in ckpt or "\\" in ckpt:
         params = {**ctrl.params, "checkpoint": str(base_dir / ckpt)}
-        values["controller"] = dataclasses.replace(ctrl, params=MappingProxyType(params))
+        values["controller"] = dataclasses.replace(ctrl, params=FrozenMap(params))
 
 
 def notes(scenario: Scenario) -> list[str]:

@@ -16,8 +16,7 @@ import math
 import re
 import typing
 from dataclasses import dataclass, field
-from types import MappingProxyType
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Iterator, Mapping
 
 from twin.errors import TwinError
 
@@ -32,6 +31,33 @@ class ScenarioError(TwinError, ValueError):
         n = len(self.problems)
         super().__init__(f"{head}{n} problem{'s' if n != 1 else ''} in the scenario:\n"
                          + "\n".join(f"  - {p}" for p in self.problems))
+
+
+class FrozenMap(Mapping[str, Any]):
+    """A read-only mapping (a scenario's parameters): a view that cannot be written through,
+    equal to any mapping with the same items, and picklable, so that a scenario can be handed
+    to another process (the evaluation protocol beside the year, :func:`twin.run.run_scenario`).
+    """
+
+    __slots__ = ("_data",)
+
+    def __init__(self, data: Mapping[str, Any] | None = None) -> None:
+        self._data = dict(data or {})
+
+    def __getitem__(self, key: str) -> Any:
+        return self._data[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._data)
+
+    def __len__(self) -> int:
+        return len(self._data)
+
+    def __repr__(self) -> str:
+        return f"FrozenMap({self._data!r})"
+
+    def __reduce__(self):
+        return FrozenMap, (self._data,)
 
 
 # -- checks of one value, named in the field declarations ---------------------------------------
@@ -112,14 +138,14 @@ class ModelSpec:
     """A component section: which model, and the keyword arguments it gets."""
 
     model: str
-    params: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
+    params: Mapping[str, Any] = field(default_factory=lambda: FrozenMap())
 
 
 @dataclass(frozen=True)
 class ControllerSpec:
     name: str = _doc("alias (nominal, ...) or 'module:Class'", "nominal")
     params: Mapping[str, Any] = _doc("keyword arguments of the controller",
-                                     default_factory=lambda: MappingProxyType({}))
+                                     default_factory=lambda: FrozenMap())
 
 
 @dataclass(frozen=True)
@@ -202,7 +228,7 @@ class PlantComponentSpec:
     """Its role: the name connections use (``battery``); a default role's name replaces it."""
     model: str
     """A registered alias (:data:`PLANT_MODELS`) or ``"module:Class"``."""
-    params: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
+    params: Mapping[str, Any] = field(default_factory=lambda: FrozenMap())
     """Keyword arguments of its constructor (``name`` and ``net`` are the builder's)."""
 
 
@@ -348,8 +374,8 @@ def _convert(hint, value, where: str, problems: list[str]):
     if origin in (Mapping, dict) or hint is Mapping:
         if not isinstance(value, dict):
             problems.append(f"{where}: expected a mapping, got {show(value)}")
-            return MappingProxyType({})
-        return MappingProxyType(dict(value))
+            return FrozenMap()
+        return FrozenMap(value)
     if hint is bool:
         if not isinstance(value, bool):
             problems.append(f"{where}: expected true or false, got {show(value)}")
