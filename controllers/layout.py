@@ -23,7 +23,7 @@ layout for a reader or a debugger.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Iterator
+from typing import TYPE_CHECKING, Iterator
 
 import numpy as np
 
@@ -64,6 +64,11 @@ class Layout:
             start = block.stop
         self.size = start
         """Entries of the whole vector."""
+
+    if TYPE_CHECKING:
+        # the blocks are attributes set by name in __init__: a type checker is told so here,
+        # and only here (at run time an unknown name is an AttributeError as for any object)
+        def __getattr__(self, name: str) -> Block: ...
 
     def __getitem__(self, name: str) -> Block:
         return self.blocks[name]

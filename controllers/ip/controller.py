@@ -169,10 +169,11 @@ class InteriorPointController(Controller):
                 x, info = nlp.solve(x0)
             msg = info["status_msg"]
             msg = msg.decode() if isinstance(msg, bytes) else str(msg)
-            out = {"x": np.asarray(x, float), "status": int(info["status"]), "msg": msg,
-                   "obj": float(info["obj_val"]), "mult_g": np.asarray(info["mult_g"], float),
-                   "zl": np.asarray(info["mult_x_L"], float),
-                   "zu": np.asarray(info["mult_x_U"], float)}
+            out: dict[str, Any] = {
+                "x": np.asarray(x, float), "status": int(info["status"]), "msg": msg,
+                "obj": float(info["obj_val"]), "mult_g": np.asarray(info["mult_g"], float),
+                "zl": np.asarray(info["mult_x_L"], float),
+                "zu": np.asarray(info["mult_x_U"], float)}
         except Exception as exc:  # a failed solve: the fallback takes over
             out = {"x": np.array(x0, float), "status": -199, "obj": math.nan,
                    "msg": f"{type(exc).__name__}: {exc}"}

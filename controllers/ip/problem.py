@@ -48,15 +48,23 @@ class HourNLP:
         self.structure = Structure(net, model, n_quantiles, elastic=elastic)
         self.var: Layout = self.structure.var
         """The decision vector's blocks (:class:`twin.controllers.ip.structure.Structure`)."""
-        self.hour: HourData | None = None
-        self._key = None
+        self._hour: HourData | None = None
+        self._key: np.ndarray | None = None
+        self._cache: tuple[np.ndarray, ...]           # _state's, for x == _key
         self.iterations = 0
 
     def set_hour(self, obs: Observation, b: int, commit: np.ndarray,
                  soft: tuple[str, ...] = SOFT_CLASSES) -> None:
         """Load scenario ``b``'s hour with thermal ``commit`` (N_T,) (see :class:`HourData`)."""
         self._key = None
-        self.hour = HourData(self.structure, self.model, obs, b, commit, soft)
+        self._hour = HourData(self.structure, self.model, obs, b, commit, soft)
+
+    @property
+    def hour(self) -> HourData:
+        """The hour loaded by :meth:`set_hour` (every callback needs one)."""
+        if self._hour is None:
+            raise RuntimeError("HourNLP: no hour loaded (call set_hour first)")
+        return self._hour
 
     @property
     def n_x(self) -> int:
