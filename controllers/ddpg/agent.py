@@ -30,7 +30,7 @@ from __future__ import annotations
 import copy
 import json
 import math
-from typing import Any, Mapping
+from typing import Any, Mapping, cast
 
 import numpy as np
 import torch
@@ -79,7 +79,9 @@ class DDPGAgent:
                              f"environment's {tuple(grains)}")
         self.net, self.config, self.encoder_config = net, config, encoder_config
         self.seed = int(seed)
-        self.grains, self.n_d = tuple(int(g) for g in grains), int(n_d)
+        # three lengths, as annotated (int() of each: numpy integers from a file come in)
+        self.grains = cast("tuple[int, int, int]", tuple(int(g) for g in grains))
+        self.n_d = int(n_d)
         self.keep = feature_mask(net)
         self.action_dim = 2 * net.n_gen
         ss = np.random.SeedSequence(self.seed)
@@ -159,8 +161,8 @@ class DDPGAgent:
         """The action of an observation (one, or a batch): pi(s_t), plus N(0, sigma) clipped to
         [-1, 1] with ``explore``. ``record``: s_t is the buffer's current hour (training), whose
         y_t goes into the embedding cache."""
-        wins = as_windows(obs)
-        x, y = self.policy.state_features(*wins, hour=self._hour_tensor(obs))
+        recent, daily, weekly = as_windows(obs)
+        x, y = self.policy.state_features(recent, daily, weekly, hour=self._hour_tensor(obs))
         a = self.actor(x, y).numpy().astype(np.float64)
         if record and self.cached:
             self.buffer.store_current(y[0].numpy(), None)
@@ -222,7 +224,7 @@ class DDPGAgent:
         b = self.buffer.sample(cfg.batch_size) if batch is None else batch
         n = len(b)
         train_enc = self.n_updates % cfg.encoder_every == 0
-        fresh = n if not self.cached else (min(int(cfg.encoder_batch), n) if train_enc else 0)
+        fresh = n if cfg.encoder_batch is None else (min(int(cfg.encoder_batch), n) if train_enc else 0)
         fk = self.policy.flat_keep
         x = self.normaliser.packed(torch.from_numpy(self.buffer.node_states(b.slot, b.t)), fk)
         xn = self.normaliser.packed(torch.from_numpy(self.buffer.node_states(b.slot, b.next)), fk)
@@ -269,7 +271,7 @@ class DDPGAgent:
                 eps = torch.maximum(torch.minimum(z * std, ratio * std), -ratio * std)
                 a_next = (a_next + eps).clamp(-1.0, 1.0)
             q_next = self.critic_target(xn, yn, a_next)
-            if self.critic2 is not None:
+            if self.critic2_target is not None:
                 q_next = torch.minimum(q_next, self.critic2_target(xn, yn, a_next))
             q_t = r + cfg.gamma * torch.where(done, torch.zeros_like(q_next), q_next)
         critic_loss = torch.mean((self.critic(x, y, a) - q_t) ** 2)
@@ -299,7 +301,7 @@ class DDPGAgent:
             self.actor_opt.step()
 
             soft_update(self.critic_target, self.critic, cfg.rho)
-            if self.critic2 is not None:
+            if self.critic2 is not None and self.critic2_target is not None:
                 soft_update(self.critic2_target, self.critic2, cfg.rho)
             soft_update(self.actor_target, self.actor, cfg.rho)
             soft_update(self.encoder_target, self.encoder, cfg.rho)
@@ -314,7 +316,7 @@ class DDPGAgent:
         mods = {"encoder": self.encoder, "actor": self.actor, "critic": self.critic,
                 "normaliser": self.normaliser, "encoder_target": self.encoder_target,
                 "actor_target": self.actor_target, "critic_target": self.critic_target}
-        if self.critic2 is not None:
+        if self.critic2 is not None and self.critic2_target is not None:
             mods.update(critic2=self.critic2, critic2_target=self.critic2_target)
         if self.policy.hour is not None:
             mods["hour"] = self.policy.hour
@@ -332,7 +334,7 @@ class DDPGAgent:
         u0 = torch.as_tensor(np.arctanh(a), dtype=torch.float32)
         with torch.no_grad():
             for actor in (self.actor, self.actor_target):
-                actor.net[-1].bias.copy_(u0)
+                cast(nn.Linear, actor.net[-1]).bias.copy_(u0)       # _mlp ends in a Linear
                 actor.prior.copy_(u0)
 
     def start_from(self, policy: "Policy") -> None:

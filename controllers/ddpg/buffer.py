@@ -40,7 +40,7 @@ computed yet".
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, Mapping, cast
 
 import numpy as np
 
@@ -195,7 +195,9 @@ class ReplayBuffer:
         self.action_dim = int(action_dim)
         self.embed_dim = int(embed_dim)
         self.hour_dim = int(hour_dim)
-        self.grains, self.n_d = tuple(int(g) for g in grains), int(n_d)
+        # three lengths, as annotated (int() of each: numpy integers from a file come in)
+        self.grains = cast("tuple[int, int, int]", tuple(int(g) for g in grains))
+        self.n_d = int(n_d)
         self.offsets = window_offsets(self.grains, self.n_d)
         self.lookback = int(max(int(o[0]) for o in self.offsets))
         self.rng = np.random.default_rng(seed)

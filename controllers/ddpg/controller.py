@@ -148,6 +148,7 @@ class DDPGController(Controller):
         """[X_t (B, K), recent, daily, weekly (B, N, F', T)], normalised: the history holds
         normalised hours, so each hour costs one gather and one scatter onto (N, F')."""
         now = self._filled - 1
+        assert self._hist is not None                                        # act fills it first
         b = self._hist.shape[0]
         n, f = self.policy.keep.shape
         pos = np.maximum(now - self._offsets_all, 0) % self.span            # oldest X pads the start
@@ -173,8 +174,8 @@ class DDPGController(Controller):
         windows = self._windows()
         hour = self.policy.hour
         if hour is not None:
-            z = hour_features(self.net, obs, hour.n_quantiles).astype(np.float32)
-            windows[0] = torch.cat([windows[0], hour(torch.from_numpy(z))], dim=-1)
+            z_t = hour_features(self.net, obs, hour.n_quantiles).astype(np.float32)
+            windows[0] = torch.cat([windows[0], hour(torch.from_numpy(z_t))], dim=-1)
         a = self._forward(windows).numpy().astype(np.float64)
         self.last_action = a
         self.mapping.pending = snap_bounds(a.copy(), self._renewable, self.snap)
@@ -193,7 +194,7 @@ class DDPGController(Controller):
         5.7x slower. One thread is also the same arithmetic on every machine."""
         if self.threads is None:
             return
-        want = (self.threads if self.threads != "auto"
+        want = (self.threads if isinstance(self.threads, int)
                 else 1 if batch < 16 else max(1, min(8, os.cpu_count() or 1)))
         if torch.get_num_threads() != want:
             torch.set_num_threads(want)

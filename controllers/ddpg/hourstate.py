@@ -23,6 +23,10 @@ __all__ = ["HourNormaliser"]
 class HourNormaliser(nn.Module):
     """Z_t (B, N, F_h) -> its kept entries standardised, (B, K_h), clipped to [-clip, clip]."""
 
+    keep: torch.Tensor              # buffers (register_buffer), named for a type checker
+    mean: torch.Tensor
+    scale: torch.Tensor
+
     def __init__(self, keep: np.ndarray | torch.Tensor, mean: np.ndarray | torch.Tensor,
                  scale: np.ndarray | torch.Tensor, *, n_bus: int,
                  n_quantiles: int = HOUR_QUANTILES, clip: float = 10.0) -> None:

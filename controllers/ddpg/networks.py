@@ -52,6 +52,9 @@ class Normaliser(nn.Module):
     a positive scale, so they stay exactly 0.
     """
 
+    mean: torch.Tensor              # buffers (register_buffer), named for a type checker
+    scale: torch.Tensor
+
     def __init__(self, mean: np.ndarray | torch.Tensor, scale: np.ndarray | torch.Tensor,
                  clip: float = CLIP) -> None:
         super().__init__()
@@ -76,21 +79,21 @@ class Normaliser(nn.Module):
         mean[:, 0], scale[:, 0] = 1.0, V_BAND_PU            # |V|: the physical band
         return cls(mean, scale, clip)
 
-    def _apply(self, x: torch.Tensor, mean: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    def _standardise(self, x: torch.Tensor, mean: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
         z = (x - mean) / scale
         return torch.nan_to_num(z, nan=0.0, posinf=self.clip, neginf=-self.clip).clamp_(-self.clip, self.clip)
 
     def nodes(self, x: torch.Tensor) -> torch.Tensor:
         """(..., N, F') node feature matrices."""
-        return self._apply(x, self.mean, self.scale)
+        return self._standardise(x, self.mean, self.scale)
 
     def windows(self, x: torch.Tensor) -> torch.Tensor:
         """(..., N, F', T) windows."""
-        return self._apply(x, self.mean[..., None], self.scale[..., None])
+        return self._standardise(x, self.mean[..., None], self.scale[..., None])
 
     def packed(self, x: torch.Tensor, flat_keep: torch.Tensor) -> torch.Tensor:
         """(..., K) stored entries (``flat_keep`` indexes the flattened (N, F'))."""
-        return self._apply(x, self.mean.reshape(-1)[flat_keep], self.scale.reshape(-1)[flat_keep])
+        return self._standardise(x, self.mean.reshape(-1)[flat_keep], self.scale.reshape(-1)[flat_keep])
 
 
 def _mlp(n_in: int, hidden: Sequence[int], n_out: int) -> nn.Sequential:
@@ -109,6 +112,8 @@ def _mlp(n_in: int, hidden: Sequence[int], n_out: int) -> nn.Sequential:
 
 class Actor(nn.Module):
     """pi_theta(s): [X_t (K), y_t (D)] -> tanh action in [-1, 1]^(2 n_gen)."""
+
+    prior: torch.Tensor             # a buffer (register_buffer), named for a type checker
 
     def __init__(self, n_state: int, hidden: Sequence[int], n_action: int) -> None:
         super().__init__()
@@ -131,6 +136,8 @@ class Critic(nn.Module):
     narrow (``DDPGConfig.critic_scale_v``); not a parameter, not saved.
     """
 
+    action_scale: torch.Tensor      # a buffer (register_buffer), named for a type checker
+
     def __init__(self, n_state: int, hidden: Sequence[int], n_action: int,
                  action_scale: torch.Tensor | None = None) -> None:
         super().__init__()
@@ -152,6 +159,8 @@ class Policy(nn.Module):
     With ``hour`` (:class:`~twin.controllers.ddpg.hourstate.HourNormaliser`) the state also holds
     Z_t, the hour the action is for (:func:`twin.features.hour_features`), passed as ``hour``
     (B, N, F_h): the actor reads [X_t, Z_t, y_t]."""
+
+    flat_keep: torch.Tensor         # a buffer (register_buffer), named for a type checker
 
     def __init__(self, encoder: MGASTGCN, actor: Actor, normaliser: Normaliser,
                  keep: np.ndarray, hour: HourNormaliser | None = None) -> None:
