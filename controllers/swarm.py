@@ -33,11 +33,11 @@ the issue's timing target).
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from typing import Any, Callable, ClassVar, Mapping
 
 import numpy as np
 
-from twin.controllers.metaheuristics import grey_wolf, harris_hawks
+from twin.controllers.metaheuristics import OptimizeResult, grey_wolf, harris_hawks
 from twin.controllers.nominal import NominalController
 from twin.control import Action, Controller, Observation
 
@@ -49,7 +49,8 @@ DIVERGED = 1e6
 class _SwarmController(Controller):
     """Common part of the population-based controllers (see the module docstring)."""
 
-    optimizer = None
+    optimizer: ClassVar[Callable[..., OptimizeResult]]
+    """Each algorithm's (a staticmethod of the subclass)."""
 
     def __init__(self, net, *, n_pop: int = 30, n_iter: int = 50, warm_start: bool = True,
                  reserve_margin: float = 0.1, screen_max_iter: int = 8) -> None:
@@ -99,8 +100,9 @@ class _SwarmController(Controller):
                 lo[th] = np.where(fixed, p_fix, lo[th])
                 hi[th] = np.where(fixed, p_fix, hi[th])
             init = [np.concatenate([base.p_mw[b], base.vm_pu[b]])]
-            if self.warm_start and self._best[b] is not None:
-                init.insert(0, self._best[b])
+            best = self._best[b]
+            if self.warm_start and best is not None:
+                init.insert(0, best)
             c_b = None if commit is None else commit[b]
             # The search runs in box coordinates z in [-1, 1] (0 = the box's centre): both
             # algorithms' moves scale positions about the origin (HHO's soft besiege,
