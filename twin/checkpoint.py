@@ -81,7 +81,8 @@ def save_state(directory: str | Path, state: Any, *, keep_previous: bool = False
                               "the run ends\n", encoding="utf-8")
     arrays: dict[str, np.ndarray] = {}
     tree = _split(state, arrays, "")
-    np.savez(tmp / "arrays.npz", **arrays)
+    # numpy's stub gives savez a keyword allow_pickle: bool, which a **dict of arrays "could" fill
+    np.savez(tmp / "arrays.npz", **arrays)  # type: ignore[arg-type]
     (tmp / "state.json").write_text(json.dumps(tree), encoding="utf-8")
     if directory.exists():
         remove_own(old)

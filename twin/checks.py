@@ -76,7 +76,7 @@ def check_like(path: str, value: Any, default: Any, problems: list[str]) -> None
         ok = isinstance(value, int) and not isinstance(value, bool)
         want = "an integer"
     elif isinstance(default, float):
-        ok = number(value) or (isinstance(value, list) and value and all(map(number, value)))
+        ok = number(value) or bool(isinstance(value, list) and value and all(map(number, value)))
         want = "a number or a list of numbers"
     elif isinstance(default, str):
         ok, want = isinstance(value, str), "a string"

@@ -52,7 +52,7 @@ def incidence(net: Network) -> tuple[np.ndarray, np.ndarray]:
 
 def _incidence(net: Network) -> tuple[np.ndarray, np.ndarray]:
     lists: list[list[tuple[int, float]]] = [[] for _ in range(net.n_bus)]
-    for k in np.flatnonzero(net.in_service):
+    for k in np.flatnonzero(net.in_service).tolist():
         lists[int(net.f_bus[k])].append((int(k), 1.0))
         lists[int(net.t_bus[k])].append((int(k), -1.0))
     width = max((len(x) for x in lists), default=0)

@@ -65,13 +65,14 @@ __all__ = ["thermal_cost", "mismatch_costs", "hourly_metrics",
            "evaluation_summary", "reward_bounds"]
 
 
-def thermal_cost(p_mw: np.ndarray, a: float = 0.0175, b: float = 1.75, c: float = 0.0,
-                 *, on: np.ndarray | None = None) -> np.ndarray:
+def thermal_cost(p_mw: np.ndarray, a: float | np.ndarray = 0.0175, b: float | np.ndarray = 1.75,
+                 c: float | np.ndarray = 0.0, *, on: np.ndarray | None = None) -> np.ndarray:
     """Fuel cost ``a p^2 + b p + c`` of each thermal unit, Eq. (thermal_gen_cost).
 
     ``p_mw`` is the actual output, any shape (e.g. (B, N_T)); ``on`` (same
     shape, bool) marks committed units: a unit that is off costs 0, no-load
-    cost ``c`` included. Defaults are Table (parameters).
+    cost ``c`` included. ``a``, ``b``, ``c``: one for all or one per unit; defaults are
+    Table (parameters).
     """
     p = np.asarray(p_mw, dtype=float)
     cost = (a * p + b) * p + c

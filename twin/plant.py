@@ -18,7 +18,7 @@ scores what the run then records for it, bit for bit (``tests/test_plant.py``).
 
 from __future__ import annotations
 
-from typing import Iterable, Mapping
+from typing import Any, Iterable, Mapping
 
 import numpy as np
 
@@ -28,7 +28,7 @@ __all__ = ["POWER_FLOW_DEFAULTS", "GRADED_GRID_PORTS", "GRID_RESULTS", "bound_se
            "thermal_request", "dispatch", "solve_hour", "next_start", "flat_start",
            "split_start", "join_start", "grid_outputs"]
 
-POWER_FLOW_DEFAULTS = {"method": "auto", "tol_mva": 1e-8, "max_iter": 20,
+POWER_FLOW_DEFAULTS: dict[str, Any] = {"method": "auto", "tol_mva": 1e-8, "max_iter": 20,
                        "enforce_q_limits": False}
 """The power flow's options where a scenario gives none (``power_flow:``, Table parameters)."""
 

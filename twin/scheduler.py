@@ -147,8 +147,8 @@ class Scheduler:
                 problems.append(f"input {con.dst}.{con.dst_port} is fed twice")
             fed[key] = con
         for ev in self.events:
-            comp = self.components.get(ev.component)
-            if comp is None or ev.port not in comp.input_names:
+            target = self.components.get(ev.component)
+            if target is None or ev.port not in target.input_names:
                 problems.append(f"event at t = {ev.t_h:g} h: no input {ev.component}.{ev.port}")
             elif (ev.component, ev.port) in fed:
                 problems.append(f"event at t = {ev.t_h:g} h: input {ev.component}.{ev.port} "
@@ -221,7 +221,7 @@ class Scheduler:
         self._failure = None
         self._pause_before = pause_before
         self._pause_hour = target
-        self._paused_at: float | None = None
+        self._paused_at = None
         try:
             env.run(until=end)
         finally:

@@ -333,7 +333,7 @@ def read_fields(cls, raw: Any, path: str, problems: list[str], skip=frozenset(),
 
 def _convert(hint, value, where: str, problems: list[str]):
     origin = typing.get_origin(hint)
-    if dataclasses.is_dataclass(hint):
+    if dataclasses.is_dataclass(hint) and isinstance(hint, type):
         inner: set[str] = set()
         values = read_fields(hint, value if value is not None else {}, where, problems, bad=inner)
         if inner:

@@ -144,7 +144,7 @@ class Load(Component):
     )
 
     def __init__(self, name: str, p_peak_mw: Sequence[float], q_peak_mvar: Sequence[float], *,
-                 profile: str | Sequence[float] = "rts79", peak_scale: float = 1.0,
+                 profile: str | Sequence[float] | np.ndarray = "rts79", peak_scale: float = 1.0,
                  noise_std: float = 0.0, noise_autocorr: float = 0.9,
                  power_factor: str = "case") -> None:
         super().__init__(name)

@@ -20,6 +20,7 @@ import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -351,7 +352,8 @@ class _Walk:
                ast.Div: np.divide, ast.Pow: np.power}
     _UNARY = {ast.UAdd: np.positive, ast.USub: np.negative}
 
-    def __init__(self, names: dict[str, object], funcs: dict[str, object], expr: str) -> None:
+    def __init__(self, names: dict[str, object], funcs: Mapping[str, Callable[[np.ndarray], Any]],
+                 expr: str) -> None:
         self.names = names
         self.funcs = funcs
         self.expr = expr

@@ -15,6 +15,7 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import Any
 
 import numpy as np
 
@@ -141,6 +142,8 @@ class Network:
     gens: Generators = field(default_factory=Generators.empty)
     notes: dict = field(default_factory=dict)
     """Free-form provenance (system file, rating rule, ...)."""
+    topology: Topology = field(init=False, repr=False)
+    """The tree from the slack (or the loops), built from the branches on construction."""
 
     def __post_init__(self) -> None:
         _freeze_fields(self)
@@ -269,7 +272,7 @@ class Network:
                             file=src, table="branch", row=int(neg[0]) + 1)
         g = self.gens
         for i in range(len(g)):
-            where = dict(file=src, table="generators", row=i + 1)
+            where: dict[str, Any] = dict(file=src, table="generators", row=i + 1)
             if g.kind[i] not in GENERATOR_KINDS:
                 raise CaseError(f"generator {g.name[i]!r}: kind {g.kind[i]!r} is not one of "
                                 f"{', '.join(GENERATOR_KINDS)}", **where)
@@ -300,7 +303,7 @@ def _topology(net: Network) -> Topology:
     """Breadth-first tree from the slack over in-service branches; islands are an error."""
     n = net.n_bus
     adj: list[list[tuple[int, int]]] = [[] for _ in range(n)]
-    for k in np.flatnonzero(net.in_service):
+    for k in np.flatnonzero(net.in_service).tolist():
         f, t = int(net.f_bus[k]), int(net.t_bus[k])
         if f == t:
             raise CaseError("branch connects a bus to itself", file=net.source,
@@ -325,8 +328,7 @@ def _topology(net: Network) -> Topology:
                 order.append(v)
                 queue.append(v)
     extra: list[int] = []
-    for k in np.flatnonzero(net.in_service):
-        k = int(k)
+    for k in np.flatnonzero(net.in_service).tolist():
         if k in tree_edge:
             continue
         f, t = int(net.f_bus[k]), int(net.t_bus[k])
