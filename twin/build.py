@@ -18,7 +18,7 @@ becomes two input events (failure, repair) on the failing unit's component and o
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -101,7 +101,7 @@ def build(scenario: Scenario, *, seeds: Sequence[int] | None = None,
     idx["renewable"] = np.concatenate([idx["wind"], idx["pv"]])
     plant, problems = plant_of(scenario)
     ctx = BuildContext(scenario, net, idx)
-    comps: dict[str, Component | None] = {}
+    comps: dict[str, Component] = {}
     ctrl = None
     for role in plant.roles:
         if role.make is None:                       # the controller stage
@@ -114,6 +114,7 @@ def build(scenario: Scenario, *, seeds: Sequence[int] | None = None,
                             else f"{SECTIONS.get(role.name, role.name)}: {exc}")
     if problems:
         raise ScenarioError(problems, scenario.source or None)
+    assert ctrl is not None        # every plant has the controller role; no controller came with a problem
     comps["controller"] = ControllerStage("controller", net, ctrl, devices=plant.devices)
     if len(seeds) > 1:
         lonely = [n for n, c in comps.items() if not c.can_batch]
@@ -136,7 +137,7 @@ def build(scenario: Scenario, *, seeds: Sequence[int] | None = None,
 
 
 def _controller(scenario: Scenario, net: Network, name: str | None,
-                controller_params: dict | None, problems: list[str]) -> Controller | None:
+                controller_params: Mapping[str, Any] | None, problems: list[str]) -> Controller | None:
     """The run's controller, bound to the scenario's hour model; None (and problems) if unusable."""
     name = name or scenario.controller.name
     if controller_params is None:

@@ -31,13 +31,13 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, cast
 
 import numpy as np
 
 from twin.build import build
 from twin.components.base import HOURS_PER_YEAR
-from twin.control import Action
+from twin.control import Action, ControllerStage
 from twin.env import ExternalController, check_action_mode, history_lookback, window_offsets
 from twin.features import (HOUR_QUANTILES, hour_feature_size, hour_features,
                            node_feature_size, node_features)
@@ -133,7 +133,7 @@ def collect(scenario: Scenario, *, teacher: str = "qsens", rows: int = 16, hours
                  controller=teacher, controller_params=params, net=net)
     twin.setup()
     net = twin.net
-    stage = twin.components["controller"]
+    stage = cast(ControllerStage, twin.components["controller"])
     mapping = ExternalController(net, action_mode=action_mode)
     b, n, g = int(rows), net.n_bus, net.n_gen
     history = np.zeros((b, span, n, node_feature_size(net)), dtype=np.float32)
@@ -153,6 +153,7 @@ def collect(scenario: Scenario, *, teacher: str = "qsens", rows: int = 16, hours
         j = k - (lookback + 1)
         if j >= 0:
             obs = stage.last_observation
+            assert obs is not None                     # the stage has stepped this hour
             hour_arr[:, j] = hour_features(net, obs, HOUR_QUANTILES)
             p = np.asarray(grid["gen_p_mw"], float)
             done = Action(p_mw=p, vm_pu=np.asarray(grid["vm_pu"])[:, net.gens.bus])

@@ -28,7 +28,7 @@ from typing import Any, ClassVar, Mapping, Sequence
 
 import numpy as np
 
-from twin.components.base import Component, Port
+from twin.components.base import Component, Port, device_of
 from twin.errors import TwinError
 from twin.grid import Network
 from twin.hour import HourModel
@@ -109,7 +109,7 @@ class Controller:
         self.thermal = np.flatnonzero(self.kind == "thermal")
         self.messages: list[str] = []
         """What the last :meth:`act` has to tell the user; they go to the run's event log."""
-        self._model = None
+        self._model: HourModel | None = None
 
     @property
     def model(self):
@@ -182,7 +182,7 @@ _G, _T = ("gen",), ("thermal",)
 class ControllerStage(Component):
     """The controller inside the scheduler: observation in, bounded setpoints out."""
 
-    ports = (
+    ports: ClassVar[tuple[Port, ...]] = (
         Port("p_load_mw", "MW", "input", ("bus",)), Port("q_load_mvar", "MVAr", "input", ("bus",)),
         Port("wind_p_avail_mw", "MW", "input", ("wind",)),
         Port("solar_p_avail_mw", "MW", "input", ("pv",)),
@@ -210,12 +210,13 @@ class ControllerStage(Component):
     def __init__(self, name: str, net: Network, controller: Controller,
                  devices: Mapping[str, type[Component]] = MappingProxyType({})) -> None:
         super().__init__(name)
+        # the instance narrows the class's can_batch and ports (Component declares them ClassVar)
         if not controller.can_batch:
-            self.can_batch = False
+            self.can_batch = False  # type: ignore[misc]
         self.net = net
         self.controller = controller
-        self.devices = {n: cls.device for n, cls in devices.items()}
-        self.ports = type(self).ports + self.device_ports(devices)
+        self.devices = {n: device_of(cls) for n, cls in devices.items()}
+        self.ports = type(self).ports + self.device_ports(devices)  # type: ignore[misc]
         kind = np.array(net.gens.kind)
         self.idx = {k: np.flatnonzero(kind == k) for k in ("thermal", "wind", "pv")}
         self.last_observation: Observation | None = None
@@ -226,7 +227,7 @@ class ControllerStage(Component):
         output (an input here) and each settable input (an output here), with its unit."""
         out = []
         for name, cls in devices.items():
-            dev = cls.device
+            dev = device_of(cls)
             for port in cls.ports:
                 if port.causality == "output" and port.name in dev.observe:
                     out.append(Port(f"{name}.{port.name}", port.unit, "input", port.shape,

@@ -59,6 +59,7 @@ step after they end.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import cast
 
 import gymnasium as gym
 import numpy as np
@@ -66,7 +67,8 @@ from gymnasium import spaces
 
 from twin.build import Twin, build
 from twin.components.base import HOURS_PER_YEAR
-from twin.control import Action, Controller, Observation
+from twin.components.reward import HourlyMetrics
+from twin.control import Action, Controller, ControllerStage, Observation
 from twin.features import hour_feature_size, hour_features, node_feature_size, node_features
 from twin.nominal import NominalController
 from twin.reactive import q_window, v_setpoints
@@ -195,14 +197,14 @@ class _Cohort:
                           controller="twin.env:ExternalController",
                           controller_params={"action_mode": env.action_mode}, net=env.net)
         self.twin.setup()
-        self.controller: ExternalController = self.twin.controller
+        self.controller = cast(ExternalController, self.twin.controller)   # built by name above
         self.controller.pending = None
         self.net, self.offsets = env.net, env.offsets
         b, n, f = len(starts), env.net.n_bus, env.n_features
         self.hist = np.zeros((b, warmup + env.episode_hours, n, f), dtype=np.float32)
         self.filled = 0
         self.last: dict[str, np.ndarray] = {}
-        self.stage = self.twin.components["controller"]
+        self.stage = cast(ControllerStage, self.twin.components["controller"])
         # the warm-up, then the first episode hour up to the controller's step: the agent sees
         # the hour it acts for (Z_t) before it acts
         self.twin.run(warmup, [lambda t, out: self._push(out)], pause_before="controller")
@@ -230,7 +232,7 @@ class _Cohort:
             p_load_mw=out["load"]["p_load_mw"], q_load_mvar=out["load"]["q_load_mvar"],
             branch_p_mw=grid["branch_p_mw"], branch_q_mvar=grid["branch_q_mvar"])
         self.filled += 1
-        load_bus = self.twin.components["metrics"].load_bus
+        load_bus = cast(HourlyMetrics, self.twin.components["metrics"]).load_bus
         self.last = {**out["metrics"], "converged": grid["converged"],
                      "branch_loading_max_percent": np.max(grid["branch_loading_percent"], axis=1),
                      "vm_dev_max_pu": np.max(np.abs(grid["vm_pu"][:, load_bus] - 1.0), axis=1)}
@@ -252,6 +254,7 @@ class TwinEnv(gym.Env):
     """One scenario of the twin, an hour per step (see the module docstring)."""
 
     metadata = {"render_modes": []}
+    action_space: spaces.Box                 # gymnasium declares a Space; this one is a Box
 
     def __init__(self, scenario: str | Path | Scenario = "scenarios/year_33.yaml", *,
                  episode_hours: int = 128, grains: tuple[int, int, int] = (32, 16, 4),
@@ -261,9 +264,10 @@ class TwinEnv(gym.Env):
         if episode_hours < 1:
             raise ValueError(f"episode_hours must be >= 1, got {episode_hours}")
         self.episode_hours = int(episode_hours)
-        self.grains = tuple(int(g) for g in grains)
-        if len(self.grains) != 3 or min(self.grains) < 1:
+        lengths = tuple(int(g) for g in grains)
+        if len(lengths) != 3 or min(lengths) < 1:
             raise ValueError(f"grains must be three lengths >= 1 (T_r, T_d, T_w), got {grains}")
+        self.grains = lengths          # three, after the check (a type checker sees it too)
         self.n_d = int(n_d)
         self.offsets = window_offsets(self.grains, n_d)
         self.lookback = history_lookback(self.grains, n_d)
@@ -276,8 +280,9 @@ class TwinEnv(gym.Env):
         n, f, g = self.net.n_bus, node_feature_size(self.net), self.net.n_gen
         self.n_features = f
         self.action_space = spaces.Box(-1.0, 1.0, (2 * g,), dtype=np.float32)
-        spaces_ = {name: spaces.Box(-np.inf, np.inf, (n, f, len(o)), dtype=np.float32)
-                   for name, o in zip(GRAINS, self.offsets)}
+        spaces_: dict[str, spaces.Space] = {
+            name: spaces.Box(-np.inf, np.inf, (n, f, len(o)), dtype=np.float32)
+            for name, o in zip(GRAINS, self.offsets)}
         spaces_[HOUR] = spaces.Box(-np.inf, np.inf, (n, hour_feature_size()), dtype=np.float32)
         self.observation_space = spaces.Dict(spaces_)
         self._cohort: _Cohort | None = None
@@ -354,6 +359,7 @@ class TwinVectorEnv(gym.vector.VectorEnv):
     """
 
     metadata = {"render_modes": [], "autoreset_mode": gym.vector.AutoresetMode.NEXT_STEP}
+    single_action_space: spaces.Box          # gymnasium declares a Space; this one is a Box
 
     def __init__(self, scenario: str | Path | Scenario = "scenarios/year_33.yaml",
                  num_envs: int = 8, *, episode_hours: int = 128,

@@ -33,6 +33,7 @@ import sys
 import time
 from importlib import metadata
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 
@@ -41,6 +42,7 @@ from twin.build import Twin, build, episode_plan
 from twin.checkpoint import CheckpointError, load_state, remove_checkpoints, save_state
 from twin.control import resolve_controller
 from twin.components.base import ComponentError
+from twin.components.reward import HourlyMetrics
 from twin.errors import TwinError
 from twin.recorder import Recorder
 from twin.results import ResultsError, ResultsFolder
@@ -142,7 +144,8 @@ def evaluate_protocol(scenario: Scenario, *, controller: str | None = None,
     # one batch of all episodes; episode by episode for a controller that cannot batch
     groups = ([list(range(len(seeds)))] if resolve_controller(name).can_batch
               else [[i] for i in range(len(seeds))])
-    arrays = {k: [] for k in ("reward", "j_vol", "j_rer", "power_balance", "n_violated")}
+    arrays: dict[str, list[np.ndarray]] = {k: [] for k in ("reward", "j_vol", "j_rer", "power_balance",
+                                                           "n_violated")}
     wall = ctrl_s = 0.0
     messages = []
     bar = None
@@ -171,9 +174,9 @@ def evaluate_protocol(scenario: Scenario, *, controller: str | None = None,
         if bar is not None:
             bar.close()
     a = {k: np.concatenate(v, axis=1) for k, v in arrays.items()}
-    m = twin.components["metrics"]
-    res = twin_metrics.evaluation_summary(a["reward"], a["j_vol"], a["j_rer"], m.n_load,
-                                          m.n_renewable)
+    m = cast(HourlyMetrics, twin.components["metrics"])
+    res: dict[str, Any] = twin_metrics.evaluation_summary(a["reward"], a["j_vol"], a["j_rer"],
+                                                          m.n_load, m.n_renewable)
     res.pop("episode_scores")
     res.update(seed=ev.seed, controller=name,
                non_converged_hours=int(a["power_balance"].sum()), wall_s=wall,
@@ -320,7 +323,7 @@ def _write_events(path: Path, twin: Twin) -> None:
 
 
 def _versions() -> dict:
-    out = {"python": sys.version.split()[0]}
+    out: dict[str, str | None] = {"python": sys.version.split()[0]}
     for pkg in PACKAGES:
         try:
             out[pkg] = metadata.version(pkg)
@@ -331,10 +334,10 @@ def _versions() -> dict:
 
 def _summary(twin: Twin, rec: Recorder, scenario: Scenario, wall: float) -> dict:
     a = {k[1]: v[:rec.filled] for k, v in rec.arrays.items() if k[0] == "metrics"}
-    m = twin.components["metrics"]
+    m = cast(HourlyMetrics, twin.components["metrics"])
     hours = rec.filled
-    ev = twin_metrics.evaluation_summary(a["reward"], a["j_vol"], a["j_rer"], m.n_load,
-                                         m.n_renewable)
+    ev: dict[str, Any] = twin_metrics.evaluation_summary(a["reward"], a["j_vol"], a["j_rer"],
+                                                         m.n_load, m.n_renewable)
     share = {k: float(np.mean(a[k])) for k in ("load_voltage", "gen_q", "branch_rating",
                                                "power_balance")}
     share["any_violation"] = float(np.mean(a["n_violated"] > 0))

@@ -37,7 +37,7 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-from twin.components.base import Component, Port
+from twin.components.base import Component, Port, device_of
 from twin.components.grid import GridPowerFlow
 from twin.components.reward import HourlyMetrics
 from twin.components.thermal import ThermalUnits
@@ -75,7 +75,7 @@ class Role:
     """None for the controller stage, which :func:`twin.build.build` makes with its controller."""
     path: str = ""
     """Where the scenario defines it (``plant.components.battery``); "" for a default role."""
-    params: Mapping = None
+    params: Mapping | None = None
     extra_ports: tuple[Port, ...] = ()
     """Ports beyond the class's: the controller stage's ports of the plant's devices."""
 
@@ -137,15 +137,15 @@ def model_class(section: str, model: str) -> type[Component]:
 # -- the paper's plant -----------------------------------------------------------------------
 def _load(ctx: BuildContext) -> Component:
     spec, net = ctx.scenario.load, ctx.net
-    return model_class("load", spec.model)(name="load", p_peak_mw=net.p_load_mw,
-                                           q_peak_mvar=net.q_load_mvar, **spec.params)
+    make: Callable[..., Component] = model_class("load", spec.model)     # the model's own keywords
+    return make(name="load", p_peak_mw=net.p_load_mw, q_peak_mvar=net.q_load_mvar, **spec.params)
 
 
 def _renewable(section: str, kind: str) -> Callable[[BuildContext], Component]:
     def make(ctx: BuildContext) -> Component:
         spec = getattr(ctx.scenario, section)
-        return model_class(section, spec.model)(
-            name=section, p_rated_mw=ctx.net.gens.p_max_mw[ctx.index[kind]], **spec.params)
+        model: Callable[..., Component] = model_class(section, spec.model)   # its own keywords
+        return model(name=section, p_rated_mw=ctx.net.gens.p_max_mw[ctx.index[kind]], **spec.params)
     return make
 
 
@@ -286,8 +286,9 @@ def device_connections(devices: Mapping[str, type[Component]]) -> list[Connectio
     settable inputs from it (``<device>.<port>`` on the stage)."""
     cons = []
     for name, cls in devices.items():
-        cons += [C(name, p, "controller", f"{name}.{p}", delayed=True) for p in cls.device.observe]
-        cons += [C("controller", f"{name}.{p}", name, p) for p in cls.device.settable]
+        dev = device_of(cls)
+        cons += [C(name, p, "controller", f"{name}.{p}", delayed=True) for p in dev.observe]
+        cons += [C("controller", f"{name}.{p}", name, p) for p in dev.settable]
     return cons
 
 

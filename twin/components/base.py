@@ -204,6 +204,13 @@ class Component:
         pass
 
 
+def device_of(cls: type[Component]) -> Device:
+    """``cls.device`` of a plant's device class; a component that is none is a wiring bug."""
+    if cls.device is None:
+        raise ValueError(f"component class {cls.__name__} is not a device (its device is None)")
+    return cls.device
+
+
 def component_rng(seed: int, name: str) -> np.random.Generator:
     """The generator of component ``name`` in the scenario with ``seed``.
 
