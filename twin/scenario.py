@@ -35,6 +35,7 @@ above them all. The schema's classes are importable from here as well.
 from __future__ import annotations
 
 import dataclasses
+import os
 import re
 from pathlib import Path
 from types import MappingProxyType
@@ -56,7 +57,7 @@ __all__ = ["load_scenario", "parse_scenario", "notes", "Scenario", "ScenarioErro
            "COMPONENT_MODELS"]
 
 
-def load_scenario(path: str | Path, *, cli: Mapping[str, tuple[str, Any]] | None = None,
+def load_scenario(path: str | os.PathLike, *, cli: Mapping[str, tuple[str, Any]] | None = None,
                   **overrides: Any) -> Scenario:
     """Read and validate a scenario file.
 
@@ -116,7 +117,7 @@ def parse_scenario(data: Mapping, *, base_dir: Path | None = None, source: str =
     problems: list[str] = []
     bad: set[str] = set()                   # top-level keys with a problem
     data = dict(data)
-    sections = {}
+    sections: dict[str, ModelSpec | PlantSpec | None] = {}
     for key in ("load", "wind", "solar"):
         if key in data:
             n = len(problems)
@@ -241,7 +242,8 @@ def _plant_spec(raw: Any, problems: list[str]) -> PlantSpec | None:  # noqa: C90
                 problems.append(unknown_key(f"{path}.{key}", str(key), ("from", "to", "delayed")))
         ends = []
         for side in ("from", "to"):
-            m = _END.fullmatch(entry.get(side)) if isinstance(entry.get(side), str) else None
+            end = entry.get(side)
+            m = _END.fullmatch(end) if isinstance(end, str) else None
             if m is None:
                 problems.append(f"{path}.{side}: expected 'component.port', got "
                                 f"{show(entry.get(side))}")
@@ -249,8 +251,9 @@ def _plant_spec(raw: Any, problems: list[str]) -> PlantSpec | None:  # noqa: C90
         delayed = entry.get("delayed", False)
         if not isinstance(delayed, bool):
             problems.append(f"{path}.delayed: expected true or false, got {show(delayed)}")
-        elif all(ends):
-            links.append(PlantLinkSpec(*ends[0].groups(), *ends[1].groups(), delayed))
+        elif ends[0] is not None and ends[1] is not None:
+            (src, src_port), (dst, dst_port) = ends[0].groups(), ends[1].groups()   # _END's two
+            links.append(PlantLinkSpec(src, src_port, dst, dst_port, delayed))
     return PlantSpec(tuple(comps), tuple(links))
 
 

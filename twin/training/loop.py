@@ -218,7 +218,7 @@ def train(scenario: Scenario | str | os.PathLike, *, out: str | os.PathLike | No
                 row["wall_s"] += t_reset                   # its reset ran before the agent existed
             first_obs = None
             row.update(eval_reward=math.nan, eval_alpha_vol=math.nan, eval_learning=math.nan)
-            if eval_env is not None and (e + 1) % opts.eval_every == 0:
+            if eval_env is not None and reference is not None and (e + 1) % opts.eval_every == 0:
                 ev = evaluate_policy(agent, eval_env, opts.seed, opts.vol_shaping)
                 row.update(eval_reward=ev["reward"], eval_alpha_vol=ev["alpha_vol"],
                            eval_learning=ev["learning"])

@@ -10,7 +10,7 @@ import os
 import sys
 import tempfile
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -48,7 +48,7 @@ def _replace_text(path: Path, text: str) -> None:
         raise
 
 
-def _write_log(path: Path, rows: list[Mapping[str, Any]]) -> None:
+def _write_log(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=LOG_COLUMNS, lineterminator="\n")
     w.writeheader()
@@ -77,7 +77,7 @@ def _evaluations(ax, episodes, values, reference, label: str, reference_label: s
                    label=reference_label)
 
 
-def reward_plot(rows: list[Mapping[str, Any]], path: str | os.PathLike, *, title: str = "",
+def reward_plot(rows: Sequence[Mapping[str, Any]], path: str | os.PathLike, *, title: str = "",
                 reference: float | None = None,
                 reference_alpha_vol: float | None = None) -> Path:
     """Episode rewards and their average over 100 episodes (min(100, n)); paper Fig. att_train_res.
