@@ -186,6 +186,15 @@ def test_soft_update_moves_targets_one_percent(env):
         assert moved > 0
 
 
+def test_a_normaliser_casts_like_any_module():
+    """Its scaling method was once called _apply, the hook nn.Module's .to() and .double()
+    call on every submodule: casting a Normaliser, or a Policy holding one, raised."""
+    norm = Normaliser(np.zeros((2, 3)), np.full((2, 3), 2.0))
+    assert norm.double() is norm and norm.mean.dtype == torch.float64
+    x = torch.ones((2, 3), dtype=torch.float64)
+    torch.testing.assert_close(norm.nodes(x), torch.full((2, 3), 0.5, dtype=torch.float64))
+
+
 def test_cached_embeddings_are_what_the_encoders_give_for_the_stored_hours(env):
     agent = _agent(env, encoder_batch=4)
     _play(env, agent, 3)
