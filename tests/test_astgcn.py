@@ -181,7 +181,7 @@ def test_messages_are_a_sparse_product():
 def test_graph_convolution_is_local(net33):
     """Without attention (S uniform), a change at bus j reaches exactly the buses within K-1 hops."""
     torch.manual_seed(0)
-    enc = encoder_for(net33, attention=False)
+    enc = encoder_for(net33, attention=False, n_blocks=3)
     block = enc.blocks["daily"][1]
     x = torch.randn(2, 33, 4, enc.config.time_filters)
     j = 5
@@ -200,7 +200,7 @@ def test_block_is_permutation_equivariant(net33, path, scope):
     """Renumbering the buses in the input, the polynomials and the bus-indexed weights renumbers
     the block's per-bus output: the graph enters through the polynomials only."""
     torch.manual_seed(0)
-    enc = encoder_for(net33, attention_scope=scope).double()
+    enc = encoder_for(net33, attention_scope=scope, n_blocks=3).double()
     perm = torch.randperm(33, generator=torch.Generator().manual_seed(3))
     graph = enc.graph
     graph_p = Graph(enc.cheb[:, perm][:, :, perm]).double()

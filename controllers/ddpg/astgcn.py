@@ -70,8 +70,10 @@ class EncoderConfig:
     """Segment lengths T_r, T_d, T_w (Table tab:parameters)."""
     k: int = 3
     """Chebyshev order K: polynomials T_0 .. T_{K-1} (Eq. spatial_graph_conv_rewrite)."""
-    n_blocks: int = 3
-    """ST components stacked per grain (Sec. IV-A: 3)."""
+    n_blocks: int = 1
+    """ST components stacked per grain. Sec. IV-A: "the number of ST components inside our
+    MG-ASTGCN is 3", read as 3 in all, one per grain (the shipped policies); 3 per grain, as
+    ASTGCN stacks them, is the other reading (docs/astgcn.md: its cost)."""
     cheb_filters: int = 4
     """Output channels of every graph convolution (theta_k: F_in -> cheb_filters)."""
     time_filters: int = 8
