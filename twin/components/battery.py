@@ -128,8 +128,21 @@ class Battery(Component):
         self._publish(np.zeros(b), np.zeros(b), np.zeros(b), np.zeros(b))
 
     def _step(self, t_h: float, dt_h: float) -> None:
-        inp = self._in
-        e = self._e
+        out, loss = self.hour(self._e, self._in, dt_h)
+        self._e = out["e_mwh"].copy()
+        t = self._totals
+        t["charge_mwh"] = t["charge_mwh"] + out["p_charge_mw"] * dt_h
+        t["discharge_mwh"] = t["discharge_mwh"] + out["p_discharge_mw"] * dt_h
+        t["self_discharge_mwh"] = t["self_discharge_mwh"] + loss
+        self._out = out
+
+    def hour(self, e_mwh: np.ndarray, inp: Mapping, dt_h: float = 1.0
+             ) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """One hour from the stored energy ``e_mwh`` (B,) and the inputs ``inp`` (this
+        component's input ports): its outputs (the stored energy after the hour among them)
+        and the hour's self-discharge, MWh. Changes nothing: the step and the optimizers'
+        hour model (:meth:`device_hour`) both run the hour with it."""
+        e = np.asarray(e_mwh, dtype=float)
         loss, c_min, c_max, d_max = self.window(e, dt_h)
         e0 = e - loss
         # a controller's setpoint where it gives one (not NaN), else the battery's own rule
@@ -138,17 +151,20 @@ class Battery(Component):
         p = np.clip(want, -c_max, d_max)
         p = np.where(c_min > 0, -np.maximum(c_min, -p), p)          # make up self-discharge
         charge, discharge = np.maximum(-p, 0.0), np.maximum(p, 0.0)
-        self._e = e0 + self.eta_charge * charge * dt_h - discharge * dt_h / self.eta_discharge
-        self._e = np.clip(self._e, self.e_min_mwh, self.e_hi_mwh)    # rounding only
-        t = self._totals
-        t["charge_mwh"] = t["charge_mwh"] + charge * dt_h
-        t["discharge_mwh"] = t["discharge_mwh"] + discharge * dt_h
-        t["self_discharge_mwh"] = t["self_discharge_mwh"] + loss
+        e_new = e0 + self.eta_charge * charge * dt_h - discharge * dt_h / self.eta_discharge
+        e_new = np.clip(e_new, self.e_min_mwh, self.e_hi_mwh)       # rounding only
         q_room = np.sqrt(np.maximum(self.s_max_mva ** 2 - p ** 2, 0.0))
         q_given = np.broadcast_to(np.asarray(inp.get("q_set_mvar", np.nan), float), e.shape)
         q_want = np.where(np.isnan(q_given), self.q_mvar, q_given)
-        self._publish(p, np.clip(q_want, -q_room, q_room), charge, discharge,
-                      loss / dt_h)
+        out = self._outputs(e_new, p, np.clip(q_want, -q_room, q_room), charge, discharge,
+                            loss / dt_h)
+        return out, loss
+
+    def device_hour(self, seen: Mapping, inp: Mapping, dt_h: float = 1.0
+                    ) -> dict[str, np.ndarray]:
+        """The hour's outputs from what it showed the controller (``seen``: its stored energy
+        ``e_mwh``) and the inputs ``inp``: :meth:`hour`, for :class:`twin.hour.HourModel`."""
+        return self.hour(seen["e_mwh"], inp, dt_h)[0]
 
     def window(self, e_mwh: np.ndarray, dt_h: float = 1.0):
         """The hour's self-discharge (MWh) and charge and discharge limits (MW, AC side) from
@@ -173,22 +189,25 @@ class Battery(Component):
         return np.where(import_mw < 0, import_mw,
                         np.maximum(import_mw - self.peak_import_mw, 0.0))
 
-    def _publish(self, p, q, charge, discharge, self_loss_mw=None) -> None:
-        b, n = self.n_scenarios, self.net.n_bus
+    def _publish(self, p, q, charge, discharge) -> None:
+        self._out = self._outputs(self._e, p, q, charge, discharge, np.zeros(self.n_scenarios))
+
+    def _outputs(self, e, p, q, charge, discharge, self_loss_mw) -> dict[str, np.ndarray]:
+        """The output ports of an hour that leaves the stored energy ``e`` (B,)."""
+        b, n = e.shape[0], self.net.n_bus
         bus_p, bus_q = np.zeros((b, n)), np.zeros((b, n))
         bus_p[:, self.bus_index] = p
         bus_q[:, self.bus_index] = q
-        self._out = {"p_mw": p, "q_mvar": q, "bus_p_mw": bus_p, "bus_q_mvar": bus_q,
-                     "p_charge_mw": charge, "p_discharge_mw": discharge,
-                     "self_discharge_mw": np.zeros(b) if self_loss_mw is None else self_loss_mw,
-                     "e_mwh": self._e.copy(), "soc": self._e / self.e_max_mwh,
-                     **self._next_window()}
+        return {"p_mw": p, "q_mvar": q, "bus_p_mw": bus_p, "bus_q_mvar": bus_q,
+                "p_charge_mw": charge, "p_discharge_mw": discharge,
+                "self_discharge_mw": self_loss_mw, "e_mwh": e.copy(),
+                "soc": e / self.e_max_mwh, **self._next_window(e)}
 
-    def _next_window(self) -> dict[str, np.ndarray]:
-        """The next hour's reachable injection: [-c_max, d_max], or -c_min at most where it
-        must charge."""
-        _, c_min, c_max, d_max = self.window(self._e)
-        at = np.zeros((self.n_scenarios, self.net.n_bus))
+    def _next_window(self, e) -> dict[str, np.ndarray]:
+        """The next hour's reachable injection from the stored energy ``e``: [-c_max, d_max],
+        or -c_min at most where it must charge."""
+        _, c_min, c_max, d_max = self.window(e)
+        at = np.zeros((e.shape[0], self.net.n_bus))
         at[:, self.bus_index] = 1.0
         return {"p_lo_mw": -c_max, "p_hi_mw": np.where(c_min > 0, -c_min, d_max), "at_bus": at}
 
