@@ -140,3 +140,51 @@ def test_a_state_without_the_grid_s_start_is_refused_by_name():
     with pytest.raises(SchedulerError, match=r"lacks the outputs grid\.v_start_im_pu, "
                                              r"grid\.v_start_re_pu"):
         tw.scheduler.set_state(state)
+
+
+def _battery_run(controller: dict, hours: int = 240):
+    """``hours`` of battery_33 (a 2 MWh battery at bus 18): each hour's observation, the stage's
+    outputs, and the metrics, grid and battery outputs."""
+    sc = load_scenario(SCENARIOS / "battery_33.yaml", hours=hours)
+    sc = sc.replace(controller=type(sc.controller)(**controller))
+    tw = build(sc)
+    tw.setup()
+    stage = tw.components["controller"]
+    seen = []
+    tw.run(hours, [lambda t_h, out: seen.append(
+        (t_h, stage.last_observation, dict(out["controller"]), dict(out["metrics"]),
+         dict(out["grid"]), dict(out["battery"])))])
+    return tw, seen
+
+
+@pytest.mark.parametrize("controller, set_by_controller", [
+    ({"name": "nominal"}, False),                              # the battery's own rule
+    ({"name": "nominal", "params": {"storage": True}}, True),  # storage first sets it
+])
+def test_the_hour_model_runs_the_battery_s_hour_as_the_run_does(controller, set_by_controller):
+    """With a battery in the plant a candidate scores what the run records, bit for bit: the
+    battery's hour is run by the function its step runs (its own rule where the candidate sets
+    nothing), and its injection reaches the power flow as it reaches the grid's."""
+    tw, seen = _battery_run(controller)
+    model = tw.controller.model
+    p_bat = np.array([bat["p_mw"][0] for *_, bat in seen])
+    soc = np.array([bat["soc"][0] for *_, bat in seen])
+    # hours of every kind: charging, discharging, at soc_min (charging its self-discharge)
+    # and, on its own rule, at soc_max
+    assert (p_bat < 0).sum() >= 10 and (p_bat > 0).sum() >= 10
+    assert np.isclose(soc, 0.1).sum() >= 5
+    assert set_by_controller or np.isclose(soc, 0.9).sum() >= 5
+    for t_h, obs, ctrl, met, grid, bat in seen:
+        request = ctrl["battery.p_set_mw"]
+        assert np.all(np.isfinite(request)) == set_by_controller
+        # the candidate sets the battery as the controller did; on its own rule it says nothing
+        given = {"devices": {"battery": {"p_set_mw": request}}} if set_by_controller else {}
+        got = model.evaluate(obs, ctrl["gen_p_mw"], ctrl["gen_vm_pu"], ctrl["commit_request"][0],
+                             **given)
+        for key in OUTPUTS:
+            np.testing.assert_array_equal(got[key], met[key], err_msg=f"{key} at {t_h} h")
+        for key in ("converged", "vm_pu", "gen_p_mw", "gen_q_mvar"):
+            np.testing.assert_array_equal(got[key], grid[key], err_msg=f"grid {key} at {t_h} h")
+        for port, value in bat.items():
+            np.testing.assert_array_equal(got["devices"]["battery"][port], value,
+                                          err_msg=f"battery {port} at {t_h} h")

@@ -114,13 +114,15 @@ def build(scenario: Scenario, *, seeds: Sequence[int] | None = None,
                             else f"{SECTIONS.get(role.name, role.name)}: {exc}")
     if problems:
         raise ScenarioError(problems, scenario.source or None)
-    comps["controller"] = ControllerStage("controller", net, ctrl, devices=plant.devices)
+    comps["controller"] = ControllerStage("controller", net, ctrl, devices=plant.devices,
+                                          device_inputs=plant.device_inputs)
     if len(seeds) > 1:
         lonely = [n for n, c in comps.items() if not c.can_batch]
         if lonely:
             raise ScenarioError([f"{n}: cannot run {len(seeds)} scenarios at once (it does not "
                                  "batch); use scenarios: 1" for n in lonely],
                                 scenario.source or None)
+    ctrl.model.add_plant(plant.connections, comps)     # its devices in the candidates' hour
     components = [comps[r.name] for r in plant.roles]
     connections = plant.connections
     n_g = net.n_gen

@@ -78,6 +78,11 @@ class Observation:
         default_factory=lambda: MappingProxyType({}))
     """What each device of the plant shows (:class:`twin.components.base.Device`), by device
     and port: last hour's values (a battery's ``soc``, its reachable ``p_lo_mw``..``p_hi_mw``)."""
+    device_inputs: Mapping[str, Mapping[str, np.ndarray]] = field(
+        default_factory=lambda: MappingProxyType({}))
+    """By device and input port, what a device reads of last hour from the rest of the plant
+    (its delayed inputs: a battery's ``p_loss_mw``), the values its step gets this hour: what
+    the hour model runs the device's own rule with."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -208,22 +213,29 @@ class ControllerStage(Component):
     )
 
     def __init__(self, name: str, net: Network, controller: Controller,
-                 devices: Mapping[str, type[Component]] = MappingProxyType({})) -> None:
+                 devices: Mapping[str, type[Component]] = MappingProxyType({}),
+                 device_inputs: Mapping[str, Sequence[Port]] = MappingProxyType({})) -> None:
         super().__init__(name)
         if not controller.can_batch:
             self.can_batch = False
         self.net = net
         self.controller = controller
         self.devices = {n: cls.device for n, cls in devices.items()}
-        self.ports = type(self).ports + self.device_ports(devices)
+        self.device_inputs = {n: tuple(p.name for p in ports)
+                              for n, ports in device_inputs.items()}
+        self.ports = type(self).ports + self.device_ports(devices, device_inputs)
         kind = np.array(net.gens.kind)
         self.idx = {k: np.flatnonzero(kind == k) for k in ("thermal", "wind", "pv")}
         self.last_observation: Observation | None = None
 
     @staticmethod
-    def device_ports(devices: Mapping[str, type[Component]]) -> tuple[Port, ...]:
+    def device_ports(devices: Mapping[str, type[Component]],
+                     device_inputs: Mapping[str, Sequence[Port]] = MappingProxyType({})
+                     ) -> tuple[Port, ...]:
         """The stage's ports of the plant's devices: ``<device>.<port>`` for each observed
-        output (an input here) and each settable input (an output here), with its unit."""
+        output (an input here) and each settable input (an output here), with its unit, and
+        for each of ``device_inputs`` (a device's input ports that read last hour's value of
+        another component: inputs here too, fed the same, :attr:`Observation.device_inputs`)."""
         out = []
         for name, cls in devices.items():
             dev = cls.device
@@ -234,6 +246,9 @@ class ControllerStage(Component):
                 if port.causality == "input" and port.name in dev.settable:
                     out.append(Port(f"{name}.{port.name}", port.unit, "output", port.shape,
                                     f"setpoint of {name}'s {port.name} (NaN: its own rule)"))
+        out += [Port(f"{name}.{port.name}", port.unit, "input", port.shape,
+                     f"what {name}'s {port.name} reads, last hour")
+                for name, ports in device_inputs.items() for port in ports]
         return tuple(out)
 
     def _setup(self) -> None:
@@ -282,7 +297,10 @@ class ControllerStage(Component):
             gen_q_mvar=inp.get("gen_q_mvar"),
             devices=MappingProxyType({n: MappingProxyType({p: inp[f"{n}.{p}"] for p in d.observe
                                                            if f"{n}.{p}" in inp})
-                                      for n, d in self.devices.items()}))
+                                      for n, d in self.devices.items()}),
+            device_inputs=MappingProxyType({n: MappingProxyType({p: inp[f"{n}.{p}"] for p in ports
+                                                                 if f"{n}.{p}" in inp})
+                                            for n, ports in self.device_inputs.items()}))
 
     def _step(self, t_h: float, dt_h: float) -> None:
         obs = self.observe(t_h)

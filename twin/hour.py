@@ -9,11 +9,16 @@ with the same options:
    (:func:`twin.plant.bound_setpoints`, :func:`twin.plant.thermal_request`);
 2. the thermal unit rules (:func:`twin.components.thermal.thermal_response`),
    from the window and flags the units published last hour;
-3. the units' dispatch and the batched AC power flow with the scenario's
+3. the plant's devices (a battery): each runs its hour with the function its step runs
+   (:meth:`~twin.components.base.Component.device_hour`), from the state it showed the
+   controller, with the candidate's device setpoints (NaN or none: its own rule) and the
+   inputs its step gets, as the plant wires them (:meth:`HourModel.add_plant`);
+4. the units' dispatch and the batched AC power flow with the scenario's
    ``power_flow`` options (:func:`twin.plant.dispatch`, :func:`twin.plant.solve_hour`),
    from the voltages the grid published as this hour's start (the observation's
-   ``v_start_pu``, the rule of :func:`twin.plant.next_start`);
-4. the metrics component's grading (:meth:`twin.components.reward.HourlyMetrics.grade`)
+   ``v_start_pu``, the rule of :func:`twin.plant.next_start`), the devices' injections
+   taken as the grid takes its ``bus_p_inj_mw`` / ``bus_q_inj_mvar``: a negative load;
+5. the metrics component's grading (:meth:`twin.components.reward.HourlyMetrics.grade`)
    of the grid's outputs it reads: the reward of Eq. (reward_func) with its -10
    penalties and the hour's term of Eq. (optimization_obj).
 
@@ -26,7 +31,7 @@ optimization problem (``ip``, ``lqp``).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Mapping
 
 import numpy as np
 
@@ -42,7 +47,15 @@ if TYPE_CHECKING:
     from twin.control import Observation
     from twin.schema import Scenario
 
-__all__ = ["HourModel"]
+__all__ = ["HourModel", "HOUR_INPUTS"]
+
+HOUR_INPUTS = {("controller", "gen_p_mw"): "p", ("controller", "gen_vm_pu"): "v",
+               ("controller", "p_avail_mw"): "p_avail", ("thermal", "p_mw"): "p_th",
+               ("thermal", "on"): "on_th"}
+"""The same-hour outputs a device may read that the model derives for each candidate: the
+stage's bounded setpoints, the thermal units' output and commitment."""
+INJECTIONS = {"bus_p_inj_mw": "p_load_mw", "bus_q_inj_mvar": "q_load_mvar"}
+"""The grid's injection inputs and the load each counts against (as a negative load)."""
 
 
 class HourModel:
@@ -76,6 +89,12 @@ class HourModel:
         self.n_evaluations = 0
         """Candidates evaluated so far (each is one AC power flow)."""
         self._cache = None
+        self.devices: tuple = ()
+        """The plant's devices as the model runs them: (name, component, {input: source})."""
+        self.injections: dict[str, tuple[str, str]] = {}
+        """The grid's injection inputs the plant wires: the device and port that feed each."""
+        self.device_problems: list[str] = []
+        """What of the plant's devices the model cannot run (refused by :meth:`evaluate`)."""
 
     @classmethod
     def from_scenario(cls, scenario: "Scenario", net: Network) -> "HourModel":
@@ -86,6 +105,69 @@ class HourModel:
                    cost_b=th.cost_b, cost_c=th.cost_c,
                    pf_options=dict(method=pf.method, tol_mva=pf.tol_mva, max_iter=pf.max_iter,
                                    enforce_q_limits=pf.enforce_q_limits))
+
+    def add_plant(self, connections, components: Mapping) -> None:
+        """Run the plant's devices (``components`` with a ``device`` declaration, in the plant's
+        order) in every candidate's hour, each input read where ``connections`` wire it from.
+
+        What the model gives a device's input: the hour's load (what the stage reads of the
+        same output), the stage's bounded setpoints and the device setpoints of the candidate,
+        the thermal units' output and commitment (:data:`HOUR_INPUTS`), an earlier device's
+        output of the hour, and last hour's value of any other output
+        (:attr:`twin.control.Observation.device_inputs`). A device's output may feed the
+        grid's injection inputs, the stage and other devices. Anything else is a problem in
+        :attr:`device_problems`, and :meth:`evaluate` refuses to score the hour without it.
+        """
+        devices = {n: c for n, c in components.items() if getattr(c, "device", None)}
+        if not devices:
+            return
+        cons = list(connections)
+        stage = {(c.src, c.src_port): c.dst_port for c in cons
+                 if c.dst == "controller" and not c.delayed}
+        problems, runs, done = [], [], set()
+        for name, comp in devices.items():
+            sources = {}
+            for c in (c for c in cons if c.dst == name):
+                sources[c.dst_port] = self._source(c, stage, devices, done)
+                if sources[c.dst_port] is None:
+                    when = "last hour's " if c.delayed else ""
+                    problems.append(f"{name}.{c.dst_port}: the hour model cannot give it "
+                                    f"{when}{c.src}.{c.src_port}")
+            runs.append((name, comp, sources))
+            done.add(name)
+        for c in cons:
+            if c.src in devices and not (
+                    (c.dst == "controller" and c.delayed) or c.dst in devices
+                    or (c.dst == "grid" and c.dst_port in INJECTIONS and not c.delayed)):
+                problems.append(f"{c.src}.{c.src_port} -> {c.dst}.{c.dst_port}: the hour model "
+                                f"does not run {c.dst} with a device's output")
+        injections = {c.dst_port: (c.src, c.src_port) for c in cons
+                      if c.dst == "grid" and c.dst_port in INJECTIONS}
+        for port, (src, src_port) in injections.items():
+            if src not in devices:
+                problems.append(f"grid.{port}: the hour model cannot give it {src}.{src_port}"
+                                " (a device's output of the hour only)")
+        self.devices, self.injections, self.device_problems = tuple(runs), injections, problems
+
+    @staticmethod
+    def _source(c, stage: Mapping, devices: Mapping, done: set) -> tuple | None:
+        """Where the model takes connection ``c``'s value for a device's input: ``("hour",
+        key)`` of :data:`HOUR_INPUTS`, ``("obs", field)``, ``("set", device, port)`` (the
+        candidate's setpoint), ``("last", device, port)`` (:attr:`Observation.device_inputs`),
+        ``("device", name, port)`` (an earlier device's output); None: nowhere."""
+        if c.delayed:
+            return None if c.src == "controller" else ("last", c.dst, c.dst_port)
+        if (c.src, c.src_port) in HOUR_INPUTS:
+            return ("hour", HOUR_INPUTS[c.src, c.src_port])
+        if c.src == "controller":
+            dev, _, port = c.src_port.partition(".")
+            settable = dev in devices and port in devices[dev].device.settable
+            return ("set", dev, port) if settable else None
+        if stage.get((c.src, c.src_port)) in ("p_load_mw", "q_load_mvar"):
+            return ("obs", stage[c.src, c.src_port])
+        if c.src in done:
+            return ("device", c.src, c.src_port)
+        return None
 
     @property
     def n_load(self) -> int:
@@ -107,7 +189,8 @@ class HourModel:
 
     def evaluate(self, obs: Observation, p_mw: np.ndarray, vm_pu: np.ndarray,
                  commit: np.ndarray | None = None, *, scenario: int | np.ndarray = 0,
-                 max_iter: int | None = None) -> dict[str, np.ndarray]:
+                 max_iter: int | None = None, devices: Mapping | None = None
+                 ) -> dict[str, np.ndarray]:
         """Score P candidate setpoints (``p_mw``, ``vm_pu``: (P, n_gen)) of this hour.
 
         ``scenario`` is the observation row each candidate belongs to (one int
@@ -122,6 +205,11 @@ class HourModel:
         screening many candidates: one that converges within it scores what the run
         would record (the iterates are the same); one that needs more counts as not
         converged, a conservative verdict on a point close to voltage collapse.
+
+        ``devices``: the candidates' device setpoints as in :attr:`twin.control.Action.devices`
+        (by device and port, one value or (P,)); a device or port left out, or NaN, follows
+        the device's own rule. With devices in the plant (:meth:`add_plant`) the result also
+        has ``devices``: each device's outputs of the hour, by device and port.
         """
         net = self.net
         p_mw = np.atleast_2d(np.asarray(p_mw, dtype=float))
@@ -146,10 +234,20 @@ class HourModel:
             def row(a):
                 return np.asarray(a)[s]
         p, v = bound_setpoints(net, row(obs.p_lo_mw), row(obs.p_hi_mw), p_mw, vm_pu)
-        gen_p, in_service, c_th = self._units(obs, s, p, row(obs.gen_available), commit)
+        gen_p, in_service, c_th, p_th, on_th = self._units(obs, s, p, row(obs.gen_available),
+                                                           commit)
+        load = {"p_load_mw": row(obs.p_load_mw), "q_load_mvar": row(obs.q_load_mvar)}
+        hours = None
+        if self.devices or devices:
+            known = {"p": p, "v": v, "p_avail": row(obs.p_avail_mw), "p_th": p_th,
+                     "on_th": on_th}
+            hours = self._device_hours(obs, row, n_p, known, devices or {})
+            for port, (name, src_port) in self.injections.items():
+                # as the grid takes it: a negative load
+                load[INJECTIONS[port]] = load[INJECTIONS[port]] - hours[name][src_port]
         options = (self.pf_options if max_iter is None
                    else {**self.pf_options, "max_iter": min(max_iter, self.pf_options["max_iter"])})
-        res = solve_hour(net, p_load_mw=row(obs.p_load_mw), q_load_mvar=row(obs.q_load_mvar),
+        res = solve_hour(net, p_load_mw=load["p_load_mw"], q_load_mvar=load["q_load_mvar"],
                          gen_p_mw=gen_p, gen_vm_pu=v, gen_in_service=in_service,
                          v_start=row(obs.v_start_pu), options=options)
         self.n_evaluations += n_p
@@ -165,7 +263,39 @@ class HourModel:
             "p_load_mw": row(obs.p_load_mw)})
         graded.update(converged=grid["converged"], vm_pu=grid["vm_pu"],
                       gen_p_mw=grid["gen_p_mw"], gen_q_mvar=res.gen_q_mvar)
+        if hours is not None:
+            graded["devices"] = hours
         return graded
+
+    def _device_hours(self, obs: Observation, row, n_p: int, known: Mapping,
+                      setpoints: Mapping) -> dict[str, dict[str, np.ndarray]]:
+        """Every device's outputs of the hour for the candidates (see :meth:`add_plant`)."""
+        if self.device_problems:
+            raise ValueError("the hour model cannot run this plant's devices: "
+                             + "; ".join(self.device_problems))
+        unknown = sorted(set(setpoints) - {name for name, *_ in self.devices})
+        if unknown:
+            raise ValueError(f"devices: the plant has no device {', '.join(unknown)} (devices: "
+                             f"{', '.join(n for n, *_ in self.devices) or 'none'})")
+        out: dict[str, dict[str, np.ndarray]] = {}
+        for name, comp, sources in self.devices:
+            inp = {}
+            for port, (kind, *where) in sources.items():
+                if kind == "hour":
+                    inp[port] = known[where[0]]
+                elif kind == "obs":
+                    inp[port] = row(getattr(obs, where[0]))
+                elif kind == "last":
+                    inp[port] = row(obs.device_inputs[where[0]][where[1]])
+                elif kind == "device":
+                    inp[port] = out[where[0]][where[1]]
+                else:                     # the candidate's setpoint, as the stage sends it
+                    given = setpoints.get(where[0], {}).get(where[1])
+                    inp[port] = (np.full(n_p, np.nan) if given is None else
+                                 np.broadcast_to(np.asarray(given, float), (n_p,)).copy())
+            seen = {k: row(v) for k, v in obs.devices[name].items()}
+            out[name] = comp.device_hour(seen, inp)
+        return out
 
     def unit_output(self, obs: Observation, p_mw: np.ndarray, commit: np.ndarray | None = None
                     ) -> tuple[np.ndarray, np.ndarray]:
@@ -175,7 +305,7 @@ class HourModel:
         rows = np.arange(np.shape(obs.p_lo_mw)[0])
         p, _ = bound_setpoints(self.net, obs.p_lo_mw, obs.p_hi_mw, np.asarray(p_mw, float),
                                np.ones_like(np.asarray(p_mw, float)))
-        p, in_service, _ = self._units(obs, rows, p, obs.gen_available, commit)
+        p, in_service, *_ = self._units(obs, rows, p, obs.gen_available, commit)
         return p, in_service
 
     def warm_start(self, obs: Observation) -> np.ndarray:
@@ -185,18 +315,19 @@ class HourModel:
 
     def _units(self, obs, s, p, available, commit):
         """Bounded setpoints ``p`` to what the power flow takes: every unit's output and
-        service flag (:func:`twin.plant.dispatch`), and the thermal fuel cost."""
+        service flag (:func:`twin.plant.dispatch`), the thermal fuel cost, and the thermal
+        units' output and commitment."""
         th = self.index["thermal"]
         c_th = np.zeros((p.shape[0], th.size))
         if not th.size:
-            return dispatch(p, None, None, available, th) + (c_th,)
+            return dispatch(p, None, None, available, th) + (c_th, c_th, c_th > 0)
         on = np.asarray(obs.thermal_on, bool)[s]
         keep = on if commit is None else np.broadcast_to(np.asarray(commit, bool), on.shape)
         request = thermal_request(p[:, th], keep, self.net.gens.p_max_mw[th])
         p_th, on_th = self.thermal_output(obs, s, request, keep)
         c_th = metrics.thermal_cost(p_th, self.cost_a, self.cost_b, self.cost_c, on=on_th)
         gen_p, in_service = dispatch(p, p_th, on_th, available, th)
-        return gen_p, in_service, c_th
+        return gen_p, in_service, c_th, p_th, on_th
 
     def _quantiles(self, obs: Observation, rows) -> dict[str, np.ndarray]:
         """The renewables' forecast points of these observation rows, split by kind: what

@@ -105,6 +105,9 @@ class Plant:
 
     roles: tuple[Role, ...]
     links: tuple[Link, ...]
+    device_inputs: Mapping[str, tuple[Port, ...]] = dataclasses.field(default_factory=dict)
+    """Each device's inputs that read last hour's value of another component, which the
+    controller stage is fed too (:func:`mirror_device_inputs`)."""
 
     @property
     def connections(self) -> list[Connection]:
@@ -258,9 +261,6 @@ def collect_plant(scenario: Scenario) -> tuple[Plant, list[str]]:
                                 path, comp.params)
     devices = {n: r.cls for n, r in roles.items() if r.cls.device is not None}
     problems += _device_problems(roles, devices)
-    if devices and not problems:
-        roles["controller"] = dataclasses.replace(
-            roles["controller"], extra_ports=ControllerStage.device_ports(devices))
     links = [Link(c) for c in default_connections() + device_connections(devices)]
     given: dict[tuple[str, str], str] = {}
     for i, ln in enumerate(spec.connections):
@@ -275,7 +275,13 @@ def collect_plant(scenario: Scenario) -> tuple[Plant, list[str]]:
         links = [lk for lk in links if lk.path or (lk.connection.dst, lk.connection.dst_port)
                  != key]
         links.append(Link(C(ln.src, ln.src_port, ln.dst, ln.dst_port, ln.delayed), path))
-    plant = Plant(tuple(roles.values()), tuple(links))
+    inputs: dict[str, tuple[Port, ...]] = {}
+    if devices and not problems:
+        inputs, mirrors = mirror_device_inputs(links, roles, devices)
+        links += mirrors
+        roles["controller"] = dataclasses.replace(
+            roles["controller"], extra_ports=ControllerStage.device_ports(devices, inputs))
+    plant = Plant(tuple(roles.values()), tuple(links), inputs)
     if not problems:
         problems += wiring_problems(plant)
     return plant, problems
@@ -289,6 +295,32 @@ def device_connections(devices: Mapping[str, type[Component]]) -> list[Connectio
         cons += [C(name, p, "controller", f"{name}.{p}", delayed=True) for p in cls.device.observe]
         cons += [C("controller", f"{name}.{p}", name, p) for p in cls.device.settable]
     return cons
+
+
+def mirror_device_inputs(links: list[Link], roles: Mapping[str, Role],
+                         devices: Mapping[str, type[Component]]
+                         ) -> tuple[dict[str, tuple[Port, ...]], list[Link]]:
+    """Each device's inputs that read last hour's value of another component (delayed, not
+    from the controller stage: a battery's ``grid.p_loss_mw``), and the same connections into
+    the stage's ``<device>.<port>``: the controller, and with it the hour model, sees what the
+    device's step reads this hour (:attr:`twin.control.Observation.device_inputs`)."""
+    inputs: dict[str, list[Port]] = {}
+    mirrors = []
+    for link in links:
+        con = link.connection
+        if con.dst not in devices or not con.delayed or con.src == "controller":
+            continue
+        if con.dst_port in devices[con.dst].device.settable:
+            continue
+        port = _port(roles[con.dst], con.dst_port, "input")
+        src = _port(roles[con.src], con.src_port, "output") if con.src in roles else None
+        if port is None or src is None or src.unit != port.unit or not _shapes_agree(
+                src.shape, port.shape):
+            continue                          # wiring_problems names it, once
+        inputs.setdefault(con.dst, []).append(port)
+        mirrors.append(Link(C(con.src, con.src_port, "controller", f"{con.dst}.{con.dst_port}",
+                              delayed=True), link.path))
+    return {n: tuple(p) for n, p in inputs.items()}, mirrors
 
 
 def _device_problems(roles: Mapping[str, Role], devices: Mapping[str, type[Component]]

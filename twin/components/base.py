@@ -172,6 +172,14 @@ class Component:
             rng.bit_generator.state = s
         self._set_state({k: v for k, v in state.items() if k != "rngs"})
 
+    def device_hour(self, seen: Mapping, inp: Mapping, dt_h: float = 1.0
+                    ) -> dict[str, np.ndarray]:
+        """A device's outputs of one hour from what it showed the controller (``seen``, its
+        entry of :attr:`twin.control.Observation.devices`) and the hour's inputs ``inp``,
+        changing nothing: what :class:`twin.hour.HourModel` runs the device's hour with, the
+        function its step runs. A device without one is refused by the hour model by name."""
+        raise NotImplementedError(f"component {self.name!r} has no hour for the hour model")
+
     def summary(self) -> dict:
         """What the run's summary reports of this component (a battery's energy totals);
         {} (nothing) by default."""
