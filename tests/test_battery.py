@@ -193,3 +193,32 @@ def test_the_devices_table_records_the_battery_and_closes_its_balance(tmp_path):
              - df["battery_self_discharge_mw"].sum())
     assert abs(change - flows) < 1e-6 and abs(bat["stored_change_mwh"] - change) < 1e-9
     assert summary["energy_per_scenario"]["storage_charge_mwh"] == bat["charge_mwh"]
+
+
+@pytest.mark.skipif(importlib.util.find_spec("highspy") is None,
+                    reason="highspy is not installed")
+def test_lqp_optimises_the_battery_inside_the_hours_window_and_keeps_its_energy():
+    """``storage: optimise``: the battery's injection is a column of the programme inside the
+    hour's window, its stored energy valued (storage_value): it charges and discharges, and
+    does not simply empty. ``storage: rule`` is ``storage: true`` (the default stays off)."""
+    base = load_scenario(SCENARIOS / "battery_33.yaml", hours=96)
+    spec = type(base.controller)
+    twin, seen = run_twin(base.replace(controller=spec("lqp", {"storage": "optimise"})))
+    request = series(seen, "controller", "battery.p_set_mw")
+    lo = np.concatenate([[-np.inf], series(seen, "battery", "p_lo_mw")[:-1]])
+    hi = np.concatenate([[np.inf], series(seen, "battery", "p_hi_mw")[:-1]])
+    p, soc = series(seen, "battery", "p_mw"), series(seen, "battery", "soc")
+    assert np.all(np.isfinite(request))
+    assert np.all(request >= lo) and np.all(request <= hi)
+    np.testing.assert_allclose(p, request, atol=1e-12)
+    assert (p < 0).sum() >= 5 and (p > 0).sum() >= 5
+    assert soc.min() > 0.3                               # the stored energy is worth keeping
+    assert np.all(series(seen, "grid", "converged"))
+    _, by_name = run_twin(base.replace(hours=24, controller=spec("lqp", {"storage": "rule"})))
+    _, by_flag = run_twin(base.replace(hours=24, controller=spec("lqp", {"storage": True})))
+    for a, b in zip(by_name, by_flag, strict=True):
+        for port, value in a["battery"].items():
+            np.testing.assert_array_equal(value, b["battery"][port])
+    from twin.controllers.lqp import LinDistFlowController
+    with pytest.raises(ValueError, match="storage must be false, true, 'rule' or 'optimise'"):
+        LinDistFlowController(twin.net, storage="optimize")

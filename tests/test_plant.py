@@ -5,6 +5,7 @@ repairs; after an hour that did not converge both start the power flow flat."""
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -157,23 +158,29 @@ def _battery_run(controller: dict, hours: int = 240):
     return tw, seen
 
 
+_HIGHS = pytest.mark.skipif(importlib.util.find_spec("highspy") is None,
+                            reason="highspy is not installed")
+
+
 @pytest.mark.parametrize("controller, set_by_controller", [
     ({"name": "nominal"}, False),                              # the battery's own rule
     ({"name": "nominal", "params": {"storage": True}}, True),  # storage first sets it
+    pytest.param({"name": "lqp", "params": {"storage": "optimise"}}, True, marks=_HIGHS),
 ])
 def test_the_hour_model_runs_the_battery_s_hour_as_the_run_does(controller, set_by_controller):
     """With a battery in the plant a candidate scores what the run records, bit for bit: the
     battery's hour is run by the function its step runs (its own rule where the candidate sets
     nothing), and its injection reaches the power flow as it reaches the grid's."""
-    tw, seen = _battery_run(controller)
+    tw, seen = _battery_run(controller, 240 if controller["name"] == "nominal" else 120)
     model = tw.controller.model
     p_bat = np.array([bat["p_mw"][0] for *_, bat in seen])
     soc = np.array([bat["soc"][0] for *_, bat in seen])
     # hours of every kind: charging, discharging, at soc_min (charging its self-discharge)
     # and, on its own rule, at soc_max
     assert (p_bat < 0).sum() >= 10 and (p_bat > 0).sum() >= 10
-    assert np.isclose(soc, 0.1).sum() >= 5
+    assert controller["name"] == "lqp" or np.isclose(soc, 0.1).sum() >= 5
     assert set_by_controller or np.isclose(soc, 0.9).sum() >= 5
+    assert controller["name"] != "lqp" or np.isclose(soc, 0.9).sum() >= 5
     for t_h, obs, ctrl, met, grid, bat in seen:
         request = ctrl["battery.p_set_mw"]
         assert np.all(np.isfinite(request)) == set_by_controller

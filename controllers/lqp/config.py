@@ -104,6 +104,9 @@ class LQPConfig:
     """Forecast points the programme is built for."""
     time_limit_s: float = 1.0
     """HiGHS time limit per solve, s."""
+    storage_value: float = 0.2
+    """Value of a MWh of stored energy, $/MWh (``storage: optimise``,
+    :mod:`twin.controllers.lqp.storage`)."""
 
     def __post_init__(self) -> None:
         def need(ok: bool, name: str, what: str) -> None:
@@ -132,10 +135,11 @@ class LQPConfig:
              "an integer >= 1")
         need(_number(self.time_limit_s) and self.time_limit_s > 0, "time_limit_s",
              "a number > 0")
+        need(_number(self.storage_value), "storage_value", "a finite number")
         for name, kind in (("reserve_margin", float), ("loss_correction", bool),
                            ("passes", int), ("branch_sides", int), ("capability_sides", int),
                            ("elastic_penalty", float), ("voltage_margin_pu", float),
                            ("q_margin", float), ("rating_margin", float),
                            ("j_vol_floor", float), ("n_quantiles", int),
-                           ("time_limit_s", float)):
+                           ("time_limit_s", float), ("storage_value", float)):
             object.__setattr__(self, name, kind(getattr(self, name)))

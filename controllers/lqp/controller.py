@@ -24,6 +24,7 @@ from twin.controllers.lqp.config import (INF, P_TINY, THERMAL_PIECES, TOL_ELASTI
                                     import_highspy, quiet_stdout)
 from twin.controllers.lqp.feeder import Feeder
 from twin.controllers.lqp.programme import Programme
+from twin.controllers.lqp.storage import setpoints, storage_devices, storage_mode, window
 from twin.controllers.nominal import NominalController, commitment, residual_load
 from twin.nominal import device_injection_mw, storage_first
 from twin import metrics
@@ -85,12 +86,20 @@ class LinDistFlowController(Controller):
     time_limit_s : float
         HiGHS time limit per solve (default 1.0 s); a solve that does not end
         optimal falls back to the nominal setpoints, with a message.
-    storage : bool
+    storage : bool or str
         Set the plant's storage devices (default False: they follow their own
-        rule): storage first inside each device's window for the hour
-        (:func:`twin.nominal.storage_first`), its injection then a negative load
-        at its bus in the programme. A rule, not an optimum: the programme has
-        one hour and no stored-energy value.
+        rule). True or ``"rule"``: storage first inside each device's window for
+        the hour (:func:`twin.nominal.storage_first`), its injection then a
+        negative load at its bus in the programme; a rule, not an optimum.
+        ``"optimise"``: each device's injection is a column of the programme,
+        inside its window, its stored energy worth ``storage_value``
+        (:mod:`twin.controllers.lqp.storage`); a device at the slack bus, and a
+        scenario whose solve falls back to the nominal setpoints, follow the
+        device's own rule.
+    storage_value : float
+        Value of a MWh of stored energy under ``storage: optimise``, $/MWh,
+        weighted as the fuel costs are (default 0.2: a discharge pays it, a
+        charge earns it; :mod:`twin.controllers.lqp.storage` has the measurements).
     """
 
     alias = "lqp"
@@ -105,15 +114,16 @@ class LinDistFlowController(Controller):
                  rating_margin: float = LQPConfig.rating_margin,
                  j_vol_floor: float = LQPConfig.j_vol_floor,
                  n_quantiles: int = LQPConfig.n_quantiles,
-                 time_limit_s: float = LQPConfig.time_limit_s, storage: bool = False) -> None:
+                 time_limit_s: float = LQPConfig.time_limit_s, storage: bool | str = False,
+                 storage_value: float = LQPConfig.storage_value) -> None:
         super().__init__(net)
-        self.storage = bool(storage)
+        self.storage = storage_mode(storage)
         self.config = LQPConfig(
             reserve_margin=reserve_margin, loss_correction=loss_correction, passes=passes,
             branch_sides=branch_sides, capability_sides=capability_sides,
             elastic_penalty=elastic_penalty, voltage_margin_pu=voltage_margin_pu,
             q_margin=q_margin, rating_margin=rating_margin, j_vol_floor=j_vol_floor,
-            n_quantiles=n_quantiles, time_limit_s=time_limit_s)
+            n_quantiles=n_quantiles, time_limit_s=time_limit_s, storage_value=storage_value)
         if not net.topology.is_radial:
             raise ValueError(f"lqp: LinDistFlow needs a radial feeder; {net.name} has "
                              f"{len(net.topology.loops)} loop(s) of in-service branches "
@@ -121,6 +131,9 @@ class LinDistFlowController(Controller):
         self._hs = import_highspy()
         self._nominal = NominalController(net, reserve_margin=self.config.reserve_margin)
         self.feeder = Feeder(net)
+        self._storage_names: list[str] = []
+        """The storage devices the programme has columns for (``storage: optimise``)."""
+        self._sp = np.zeros((0, 0))
         self._build(self.config.n_quantiles)
         self._j0 = np.zeros(0)
         self._basis: list = []
@@ -140,9 +153,13 @@ class LinDistFlowController(Controller):
         return self.programme.a_matrix
 
     # -- the programme, once per forecast size ---------------------------------------------
-    def _build(self, n_q: int) -> None:
-        """The programme for ``n_q`` forecast points, passed to a fresh HiGHS once."""
-        self.programme = prog = Programme(self.feeder, self.thermal, self.config, n_q)
+    def _build(self, n_q: int, storage_bus: np.ndarray | None = None) -> None:
+        """The programme for ``n_q`` forecast points (and storage at ``storage_bus``: the
+        last programme's by default), passed to a fresh HiGHS once."""
+        if storage_bus is None and hasattr(self, "programme"):
+            storage_bus = self.programme.storage_bus
+        self.programme = prog = Programme(self.feeder, self.thermal, self.config, n_q,
+                                          storage_bus)
         self.cost, self.weights = prog.costs(self.model)
         hs, a_mat = self._hs, prog.a_matrix
         with quiet_stdout():
@@ -197,13 +214,15 @@ class LinDistFlowController(Controller):
         if obs.p_quantiles_mw.shape[-1] != self.programme.n_q:
             self._build(int(obs.p_quantiles_mw.shape[-1]))
             self._basis = [None] * n_b
+        if self.storage == "optimise":
+            self._storage_columns(obs, n_b)
         th = self.thermal
         commit = commitment(obs, th, residual_load(obs, self.feeder.renewable_all),
                             self.config.reserve_margin)
         p_th, on_th = self.model.thermal_output(obs, np.arange(n_b), obs.p_lo_mw[:, th],
                                                 commit)
         devices = None
-        if self.storage and obs.devices:
+        if self.storage == "rule" and obs.devices:
             # storage first, inside each device's window for the hour; the programme then
             # sees its injection as negative load at its bus
             floor = np.where(on_th, obs.p_lo_mw[:, th], 0.0).sum(axis=1)
@@ -215,7 +234,25 @@ class LinDistFlowController(Controller):
         vm = np.ones_like(p)
         for b in range(n_b):
             p[b], vm[b] = self._solve(obs, b, commit[b], p_th[b], on_th[b])
+        if self.storage == "optimise":
+            devices = {n: {"p_set_mw": self._sp[:, k].copy()}
+                       for k, n in enumerate(self._storage_names)}
         return Action(p_mw=p, vm_pu=vm, commit=commit, devices=devices)
+
+    def _storage_columns(self, obs: Observation, n_b: int) -> None:
+        """``storage: optimise``: the programme with a column for each storage device the
+        observation shows (rebuilt when they change; a basis of another programme is
+        dropped), and this hour's setpoints NaN (their own rule) until a solve sets them."""
+        names, buses = storage_devices(obs, self.net.slack)
+        prog = self.programme
+        if names != self._storage_names or not np.array_equal(buses, prog.storage_bus):
+            self._storage_names = names
+            self._build(prog.n_q, buses)
+            prog = self.programme
+            self._basis = [bs if bs is not None and len(bs.col_status) == prog.n_col
+                           and len(bs.row_status) == prog.n_row else None
+                           for bs in self._basis]
+        self._sp = np.full((n_b, len(names)), np.nan)
 
     # -- one scenario's hour ---------------------------------------------------------------
     def _hour_columns(self, obs: Observation, b: int, dispatch, in_service, p_th):
@@ -263,6 +300,10 @@ class LinDistFlowController(Controller):
                           t=np.repeat(t_w / base, THERMAL_PIECES), v=u_w, xq=xq_hi,
                           s_lo=s_room, s_hi=s_room)
         self._highs.changeColsBounds(prog.hour_cols.size, prog.hour_cols, var_lo, var_hi)
+        if "sp" in col:                        # storage: inside each device's window
+            s_lo, s_hi = window(obs, b, self._storage_names, base)
+            sp = np.arange(col.sp.start, col.sp.stop, dtype=np.int32)
+            self._highs.changeColsBounds(sp.size, sp, s_lo, s_hi)
         cost = self.cost.copy()
         # accommodation, -w_RER/N_R p/p_avail; a unit with next to nothing available (night
         # PV: 1e-55 MW) is fixed at it instead, its cost coefficient would be 1e55
@@ -397,6 +438,8 @@ class LinDistFlowController(Controller):
             "objective": self._model_objective(obs, b, vbus, p_gen, in_service),
             "s_lo": s_lo, "s_hi": s_hi, "e": e, "q_excess_mvar": xq[0] + xq[1], "x": x}
         self._report_elastic(obs, b, vbus, ub, xq[0] + xq[1], e, flow)
+        if "sp" in col:
+            self._sp[b] = setpoints(x[col.sp.slice], obs, b, self._storage_names, base)
         return p, vm
 
     def _report_elastic(self, obs, b, vbus, ub, excess, e, flow) -> None:

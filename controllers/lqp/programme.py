@@ -42,7 +42,9 @@ class Programme:
     renewable unit), ``t`` (fuel-cost pieces per thermal unit), ``v`` (J_vol
     pieces per child bus), ``xq`` (q beyond a unit's limits, above then
     below), ``s_lo``, ``s_hi`` (a load-bus U beyond its limits), ``e`` (a
-    rated branch's flow beyond its rating: +P, -P, +Q, -Q).
+    rated branch's flow beyond its rating: +P, -P, +Q, -Q); with ``storage_bus``
+    (``storage: optimise``), ``sp``: each storage device's injection, + discharging,
+    in its bus's balance as a unit's output is.
 
     Rows: ``pb``, ``qb`` (balances), ``drop`` (voltage drops), ``vdev`` (U =
     its pieces), ``th`` (thermal output = its pieces), ``share`` (q sharing at
@@ -52,8 +54,11 @@ class Programme:
     """
 
     def __init__(self, feeder: Feeder, thermal: np.ndarray, config: LQPConfig,
-                 n_q: int) -> None:
+                 n_q: int, storage_bus: np.ndarray | None = None) -> None:
         self.feeder, self.thermal, self.config = feeder, thermal, config
+        self.storage_bus = np.zeros(0, dtype=np.int64) if storage_bus is None else (
+            np.asarray(storage_bus, dtype=np.int64))
+        """Bus (position) of each storage column ``sp``; none without ``storage: optimise``."""
         fd = feeder
         n, m, g = fd.net.n_bus, fd.child.size, fd.n_gen
         ren, inv, th = fd.renewable, fd.inverter, thermal
@@ -65,6 +70,8 @@ class Programme:
         self.col = Layout(("u", n), ("p", m), ("q", m), ("pg", g), ("qg", g),
                           ("d", n_r * n_seg), ("t", n_t * THERMAL_PIECES), ("v", m * k_v),
                           ("xq", 2 * g), ("s_lo", m), ("s_hi", m), ("e", 4 * rated.size))
+        if self.storage_bus.size:
+            self.col = self.col.extend(("sp", self.storage_bus.size))
         self.row = Layout(("pb", m), ("qb", m), ("drop", m), ("vdev", m), ("th", n_t),
                           ("share", fd.share_pairs.shape[0]), ("br", self.kb * rated.size),
                           ("ren", n_r), ("cap", self.kc * inv.size))
@@ -75,7 +82,7 @@ class Programme:
         self.hour_cols = np.arange(span.start, span.stop, dtype=np.int32)
         span = self.row.span("pb", "br")
         self.hour_rows = np.arange(span.start, span.stop, dtype=np.int32)
-        span = self.col.span("pg", "e")
+        span = self.col.span("pg", "sp" if "sp" in self.col else "e")
         self.cost_cols = np.arange(span.start, span.stop, dtype=np.int32)
         """The columns whose costs are set each solve (those before cost nothing)."""
 
@@ -154,6 +161,8 @@ class Programme:
             r0 = row.cap.at(j * kc + np.arange(kc))
             put(r0, col.pg.at(gi), ca)
             put(r0, col.qg.at(gi), sa)
+        if "sp" in col:                       # storage injects into its bus's balance
+            put(row.pb.at(fd.pos[self.storage_bus]), col.sp.at(np.arange(col.sp.size)), 1.0)
         rr, cc, vv = (np.concatenate(x) for x in (ri, ci, vi))
         keep = vv != 0.0
         a_mat = sparse.csc_matrix((vv[keep], (rr[keep], cc[keep])), shape=(self.n_row,
@@ -196,6 +205,8 @@ class Programme:
         seg = np.arange(self.n_q + 1)
         slope = (model.c_reserve * seg - model.c_penalty * (self.n_q - seg)) / self.n_q
         cost[col.d.slice] = np.tile(w.k_gen * slope * self.feeder.base, n_r)
+        if "sp" in col:                       # a MW discharged costs the stored energy's value
+            cost[col.sp.slice] = w.k_gen * cfg.storage_value * self.feeder.base
         return cost, w
 
     # -- what each hour changes -----------------------------------------------------------
