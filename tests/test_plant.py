@@ -195,3 +195,20 @@ def test_the_hour_model_runs_the_battery_s_hour_as_the_run_does(controller, set_
         for port, value in bat.items():
             np.testing.assert_array_equal(got["devices"]["battery"][port], value,
                                           err_msg=f"battery {port} at {t_h} h")
+
+
+def test_a_device_input_the_hour_model_cannot_give_is_refused_by_name():
+    """The model runs a device only from what it can give every candidate; a wiring it cannot
+    follow is named, and no candidate of such a plant is scored."""
+    from twin.scheduler import Connection
+    tw, seen = _battery_run({"name": "nominal"}, hours=2)
+    model = tw.controller.model
+    cons = [c for c in tw.scheduler.connections if (c.dst, c.dst_port) != ("battery",
+                                                                           "p_load_mw")]
+    cons.append(Connection("solar", "p_avail_mw", "battery", "p_load_mw"))
+    model.add_plant(cons, tw.components)
+    assert model.device_problems == ["battery.p_load_mw: the hour model cannot give it "
+                                     "solar.p_avail_mw"]
+    _, obs, ctrl, *_ = seen[-1]
+    with pytest.raises(ValueError, match="cannot run this plant's devices: battery.p_load_mw"):
+        model.evaluate(obs, ctrl["gen_p_mw"], ctrl["gen_vm_pu"])

@@ -155,8 +155,9 @@ class HourModel:
         key)`` of :data:`HOUR_INPUTS`, ``("obs", field)``, ``("set", device, port)`` (the
         candidate's setpoint), ``("last", device, port)`` (:attr:`Observation.device_inputs`),
         ``("device", name, port)`` (an earlier device's output); None: nowhere."""
-        if c.delayed:
-            return None if c.src == "controller" else ("last", c.dst, c.dst_port)
+        if c.delayed:                          # the stage is fed the same (wiring.py)
+            mirrored = c.src != "controller" and c.dst_port not in devices[c.dst].device.settable
+            return ("last", c.dst, c.dst_port) if mirrored else None
         if (c.src, c.src_port) in HOUR_INPUTS:
             return ("hour", HOUR_INPUTS[c.src, c.src_port])
         if c.src == "controller":
