@@ -24,6 +24,10 @@ it charges from an export (what the feeder would otherwise send upstream), and d
 what the import exceeds ``peak_import_mw`` (the feeder's import peak); Q is ``q_mvar``.
 The energy totals (charge, discharge, self-discharge) are its state, saved in checkpoints,
 and :meth:`Battery.summary` gives them to the run's summary.
+
+The hour is one function, :meth:`Battery.hour`, which changes nothing: the step runs it, and
+so does the optimizers' hour model (:meth:`Battery.device_hour`, from the stored energy the
+battery showed the controller), so that a candidate scores what the run records.
 """
 
 from __future__ import annotations
