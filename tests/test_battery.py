@@ -212,8 +212,11 @@ def test_lqp_optimises_the_battery_inside_the_hours_window_and_keeps_its_energy(
     assert np.all(request >= lo) and np.all(request <= hi)
     np.testing.assert_allclose(p, request, atol=1e-12)
     assert (p < 0).sum() >= 5 and (p > 0).sum() >= 5
-    assert soc.min() > 0.3                               # the stored energy is worth keeping
     assert np.all(series(seen, "grid", "converged"))
+    # the stored energy's value keeps more of it than a programme that gives it none
+    _, worthless = run_twin(base.replace(controller=spec("lqp", {"storage": "optimise",
+                                                                 "storage_value": 0.0})))
+    assert soc.mean() > series(worthless, "battery", "soc").mean() + 0.01
     _, by_name = run_twin(base.replace(hours=24, controller=spec("lqp", {"storage": "rule"})))
     _, by_flag = run_twin(base.replace(hours=24, controller=spec("lqp", {"storage": True})))
     for a, b in zip(by_name, by_flag, strict=True):

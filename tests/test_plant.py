@@ -178,9 +178,8 @@ def test_the_hour_model_runs_the_battery_s_hour_as_the_run_does(controller, set_
     # hours of every kind: charging, discharging, at soc_min (charging its self-discharge)
     # and, on its own rule, at soc_max
     assert (p_bat < 0).sum() >= 10 and (p_bat > 0).sum() >= 10
-    assert controller["name"] == "lqp" or np.isclose(soc, 0.1).sum() >= 5
+    assert np.isclose(soc, 0.1).sum() >= 5
     assert set_by_controller or np.isclose(soc, 0.9).sum() >= 5
-    assert controller["name"] != "lqp" or np.isclose(soc, 0.9).sum() >= 5
     for t_h, obs, ctrl, met, grid, bat in seen:
         request = ctrl["battery.p_set_mw"]
         assert np.all(np.isfinite(request)) == set_by_controller

@@ -104,7 +104,7 @@ class LQPConfig:
     """Forecast points the programme is built for."""
     time_limit_s: float = 1.0
     """HiGHS time limit per solve, s."""
-    storage_value: float = 0.2
+    storage_value: float = 0.05
     """Value of a MWh of stored energy, $/MWh (``storage: optimise``,
     :mod:`twin.controllers.lqp.storage`)."""
 

@@ -98,7 +98,7 @@ class LinDistFlowController(Controller):
         device's own rule.
     storage_value : float
         Value of a MWh of stored energy under ``storage: optimise``, $/MWh,
-        weighted as the fuel costs are (default 0.2: a discharge pays it, a
+        weighted as the fuel costs are (default 0.05: a discharge pays it, a
         charge earns it; :mod:`twin.controllers.lqp.storage` has the measurements).
     """
 

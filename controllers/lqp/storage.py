@@ -14,12 +14,24 @@ weighted as the fuel costs are (``w_gen / N``): a MW discharged costs it, a MW c
 Efficiencies and self-discharge are the battery's: its window and its step account for them,
 the programme values AC power.
 
-The value decides what the battery is for. On the first 200 hours of ``battery_33`` (2 MWh,
-0.5 MW at bus 18): 0 (no value) cycles it between soc_min and soc_max wherever a discharge
-helps the voltages, and leaves it at soc_min; 0.05 does the same; 0.2 (the default) keeps the
-state of charge in 0.43..0.9 and lowers the import peak from 2.04 to 1.96 MW; 0.5 and above
-(the thermal units' fuel cost, 1.75, among them) fill it and keep it full, since charging
-from the free import then always pays.
+The value decides what the battery is for. A year of ``battery_33`` (2 MWh, 0.5 MW at bus 18;
+``python -m twin.run``, evaluation 100 x 100 h), against ``storage: rule``: import 5822 MWh,
+peak import 2.516 MW, curtailment 12.2 MWh, SCORE 3292.84:
+
+=====  ===========  ========  ===========  =======  ==========================================
+value  import, MWh  peak, MW  curtailment  SCORE    the battery
+=====  ===========  ========  ===========  =======  ==========================================
+0      5884         2.516     3.9 MWh      3293.18  cycles, mean state of charge 0.19
+0.05   5881         2.516     5.1 MWh      3293.16  cycles most (345 MWh charged), mean 0.26
+0.2    5966         2.865     7.6 MWh      3292.20  kept full (mean 0.89); 9 violation hours
+=====  ===========  ========  ===========  =======  ==========================================
+
+The default is 0.05: a value (the stored energy is not free to spend) at which the battery
+still cycles, and SCORE is that of no value within its score_std (0.38). Above some
+0.2 charging from the free import pays in every hour: the battery fills and stays full, and
+the programme charges up to the feeder's limits, where its model error left gen_q and branch
+rating violations in 9 hours of the year. The fuel cost's 1.75 fills it in the first
+hours and holds it full (the first 200 hours: state of charge 0.74..0.9).
 """
 
 from __future__ import annotations
