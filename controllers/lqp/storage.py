@@ -27,7 +27,7 @@ value  import, MWh  peak, MW  curtailment  SCORE    the battery
 =====  ===========  ========  ===========  =======  ==========================================
 
 The default is 0.05: a value (the stored energy is not free to spend) at which the battery
-still cycles, and SCORE is that of no value within its score_std (0.38). Above some
+still cycles, and SCORE is that of no value within its score_std (0.38). From about
 0.2 charging from the free import pays in every hour: the battery fills and stays full, and
 the programme charges up to the feeder's limits, where its model error left gen_q and branch
 rating violations in 9 hours of the year. The fuel cost's 1.75 fills it in the first
