@@ -26,8 +26,9 @@ What it measures, in one process (``time.perf_counter``, medians), on the
   ``--clone-hours`` hours after the 505-hour history, batched) and of one epoch
   of :func:`twin.clone.fit` per 1000 decision hours (batch 128); a full stage of
   R years x H hours x E epochs costs about collect x R x H + fit x E x R x H / 1000;
-- **main job** (``--main-job``): ``python -m twin.run scenarios/year_118.yaml``
-  in a subprocess, wall time, target 60 s.
+- **main job** (``--main-job``, or ``--main-job-only``): ``python -m twin.run
+  scenarios/year_118.yaml`` in a subprocess, wall time, target 60 s; as it runs by default
+  (the evaluation protocol beside the year) and with ``--serial``.
 
 Run from the repository root::
 
@@ -211,15 +212,31 @@ def clone_stage(system: str, teacher: str, rows: int, hours: int) -> dict:
             "fit_per_1000": 1000 * fit_s / n, "teacher_reward": float(data.reward.mean())}
 
 
-def main_job() -> float:
+def main_job(*extra: str) -> float:
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         proc = subprocess.run([sys.executable, "-m", "twin.run", "scenarios/year_118.yaml",
-                               "--out", tmp, "--quiet"], cwd=ROOT, capture_output=True, text=True)
+                               "--out", tmp, "--quiet", *extra], cwd=ROOT, capture_output=True,
+                              text=True)
         wall = time.perf_counter() - t0
     if proc.returncode:
         raise RuntimeError(f"twin.run failed ({proc.returncode}): {proc.stderr[-2000:]}")
     return wall
+
+
+def _print_main_job() -> None:
+    """The main job as it runs (the protocol beside the year where two CPUs are free) and with
+    ``--serial`` (the protocol after the year), each between two yardstick readings."""
+    for label, extra in (("", ()), (" --serial", ("--serial",))):
+        before = yardstick_ms()
+        wall = main_job(*extra)
+        after = yardstick_ms()
+        text = f"\nmain job, python -m twin.run scenarios/year_118.yaml{label}: {wall:.1f} s"
+        if before is not None and after is not None:
+            mid = (before + after) / 2
+            text += (f", yardstick {before:.1f} / {after:.1f} ms before / after: "
+                     f"{wall * REFERENCE_MS / mid:.1f} s at the reference speed")
+        print(f"{text} (target {TARGET_MAIN_JOB_S:g} s at the reference speed)", flush=True)
 
 
 def main(argv=None) -> int:
@@ -232,12 +249,18 @@ def main(argv=None) -> int:
     ap.add_argument("--clone-rows", type=int, default=4)
     ap.add_argument("--clone-hours", type=int, default=200)
     ap.add_argument("--main-job", action="store_true",
-                    help="also time python -m twin.run scenarios/year_118.yaml")
+                    help="also time python -m twin.run scenarios/year_118.yaml (and with --serial)")
+    ap.add_argument("--main-job-only", action="store_true", help="time the main job only")
     args = ap.parse_args(argv)
     systems = [s.strip() for s in args.systems.split(",")]
     print(f"machine: {machine()}")
     print(yardstick_line("before") + "\n")
     watch = CpuWatch()
+    if args.main_job_only:
+        _print_main_job()
+        print(f"\n{watch.text()}")
+        print(yardstick_line("after"))
+        return 0
     print("training, 128-step episode with one update per step (s)")
     print(f"{'system':>7} {'twin':>8} {'paper':>7} {'paper/twin':>10} {'target':>7} "
           f"{'update':>8} {'env step':>9} {'reset':>7} {'policy params':>13}")
@@ -273,15 +296,7 @@ def main(argv=None) -> int:
             r = clone_stage(s, args.clone, args.clone_rows, args.clone_hours)
             print(f"{s:>7} {r['collect_per_h']:>29.4f} {r['fit_per_1000']:>24.1f}", flush=True)
     if args.main_job:
-        before = yardstick_ms()
-        wall = main_job()
-        after = yardstick_ms()
-        text = f"\nmain job, python -m twin.run scenarios/year_118.yaml: {wall:.1f} s"
-        if before is not None and after is not None:
-            mid = (before + after) / 2
-            text += (f", yardstick {before:.1f} / {after:.1f} ms before / after: "
-                     f"{wall * REFERENCE_MS / mid:.1f} s at the reference speed")
-        print(f"{text} (target {TARGET_MAIN_JOB_S:g} s at the reference speed)")
+        _print_main_job()
     print(f"\n{watch.text()}")
     print(yardstick_line("after"))
     return 0

@@ -311,7 +311,7 @@ def mirror_device_inputs(links: list[Link], roles: Mapping[str, Role],
         con = link.connection
         if con.dst not in devices or not con.delayed or con.src == "controller":
             continue
-        if con.dst_port in devices[con.dst].device.settable:
+        if con.dst_port in device_of(devices[con.dst]).settable:
             continue
         port = _port(roles[con.dst], con.dst_port, "input")
         src = _port(roles[con.src], con.src_port, "output") if con.src in roles else None
