@@ -23,7 +23,7 @@ resolved: docs/astgcn.md.
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
-from typing import Any, Mapping
+from typing import Any, Mapping, cast
 
 import numpy as np
 import torch
@@ -168,6 +168,8 @@ class MGASTGCN(nn.Module):
     S (B, N, N) rows sum to 1, E (B, T, T) columns sum to 1 (X~ = X E).
     """
 
+    cheb: torch.Tensor              # a buffer (register_buffer), named for a type checker
+
     def __init__(self, config: EncoderConfig, cheb: np.ndarray | torch.Tensor) -> None:
         super().__init__()
         if not isinstance(config, EncoderConfig):
@@ -212,7 +214,7 @@ class MGASTGCN(nn.Module):
             # channels-last inside: features and channels are mixed by flat matrix products
             h = x.to(self.cheb.dtype).transpose(2, 3).contiguous()
             attention[name] = []
-            for block in self.blocks[name]:
+            for block in cast(nn.ModuleList, self.blocks[name]):
                 h, s, e = block(h, self.graph, attention=keep)
                 if keep:
                     attention[name].append((s.detach(), e.detach()))

@@ -50,6 +50,19 @@ class Graph(nn.Module):
     they follow from the (saved) polynomials.
     """
 
+    cheb: torch.Tensor              # buffers (register_buffer, via _buffer), named for a type checker
+    cheb_ball: torch.Tensor
+    cheb_all: torch.Tensor
+    ball: torch.Tensor
+    outside_ball: torch.Tensor
+    nbr: torch.Tensor
+    valid: torch.Tensor
+    ball_flat: torch.Tensor
+    ball_size: torch.Tensor
+    self_slot: torch.Tensor
+    valid_slots: torch.Tensor
+    valid_flat: torch.Tensor
+
     def __init__(self, cheb: torch.Tensor, *, rtol: float = 1e-9) -> None:
         super().__init__()
         c = cheb.detach().cpu().double().numpy()
@@ -270,6 +283,7 @@ class _ChebConv(nn.Module):
             if not theta_first:
                 term = term.view(-1, f) @ self.theta[j]
             out = term if out is None else out + term
+        assert out is not None                                   # order 0 (T_0 = I) gives a term
         return torch.relu(out.reshape(b, n, t, c))
 
     @staticmethod
@@ -304,6 +318,8 @@ class _TimeConv(nn.Module):
     matrix products. Its T / 3-fold zeros are cheap at the short T after a
     strided first block.
     """
+
+    taps: torch.Tensor              # a buffer (register_buffer, kernel 3), named for a type checker
 
     def __init__(self, n_steps: int, in_channels: int, out_channels: int, *, stride: int) -> None:
         super().__init__()
@@ -404,7 +420,7 @@ class STBlock(nn.Module):
         elif self.s_att is not None:
             e = x.new_ones(x.shape[0], 1, 1)
         dense = graph.prefers_dense(x.shape[0])
-        scale = 1.0
+        scale: float | torch.Tensor = 1.0
         if self.s_att is not None:
             s_ball, s_dense = self.s_att(x_att, graph, dense=dense)
             scale = float(graph.n) if self.scope == "all" else graph.ball_size
