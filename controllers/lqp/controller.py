@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -103,6 +103,8 @@ class LinDistFlowController(Controller):
     """
 
     alias = "lqp"
+    programme: Programme
+    """The LinDistFlow programme, built by :meth:`_build` (the constructor calls it)."""
 
     def __init__(self, net, *, reserve_margin: float = LQPConfig.reserve_margin,
                  loss_correction: bool = LQPConfig.loss_correction,
@@ -341,9 +343,11 @@ class LinDistFlowController(Controller):
         losses = self._losses_from_voltages(obs, b)
         share_lo = np.where(np.isnan(share), -INF, share)
         share_hi = np.where(np.isnan(share), INF, share)
-        x = status = None
+        x: np.ndarray | None = None
+        status = None
         for k in range(cfg.passes):
             if k > 0 and cfg.loss_correction:
+                assert x is not None                          # an optimal pass came before
                 losses = self.feeder.losses_at_flows(x[col.p.slice], x[col.q.slice],
                                                      x[col.u.slice])
             lp, lq, dv2 = losses
@@ -486,8 +490,9 @@ class LinDistFlowController(Controller):
 
     def _fallback(self, obs: Observation, b: int) -> tuple[np.ndarray, np.ndarray]:
         """The nominal controller's setpoints for scenario b."""
-        one = Observation(**{f: (v[b:b + 1] if isinstance(v, np.ndarray) and v.ndim else v)
-                             for f, v in vars(obs).items()})
+        rows: dict[str, Any] = {f: (v[b:b + 1] if isinstance(v, np.ndarray) and v.ndim else v)
+                                for f, v in vars(obs).items()}
+        one = Observation(**rows)
         act = self._nominal.act(one)
         return act.p_mw[0], act.vm_pu[0]
 
