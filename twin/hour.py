@@ -31,7 +31,7 @@ optimization problem (``ip``, ``lqp``).
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
 
@@ -88,7 +88,7 @@ class HourModel:
         self.pf_options = {**POWER_FLOW_DEFAULTS, **(pf_options or {})}
         self.n_evaluations = 0
         """Candidates evaluated so far (each is one AC power flow)."""
-        self._cache = None
+        self._cache: tuple[Observation, Any, dict[str, np.ndarray]] | None = None
         self.devices: tuple = ()
         """The plant's devices as the model runs them: (name, component, {input: source})."""
         self.injections: dict[str, tuple[str, str]] = {}
@@ -124,7 +124,7 @@ class HourModel:
         cons = list(connections)
         stage = {(c.src, c.src_port): c.dst_port for c in cons
                  if c.dst == "controller" and not c.delayed}
-        problems, runs, done = [], [], set()
+        problems, runs, done = [], [], set[str]()
         for name, comp in devices.items():
             sources = {}
             for c in (c for c in cons if c.dst == name):
@@ -191,7 +191,7 @@ class HourModel:
     def evaluate(self, obs: Observation, p_mw: np.ndarray, vm_pu: np.ndarray,
                  commit: np.ndarray | None = None, *, scenario: int | np.ndarray = 0,
                  max_iter: int | None = None, devices: Mapping | None = None
-                 ) -> dict[str, np.ndarray]:
+                 ) -> dict[str, Any]:
         """Score P candidate setpoints (``p_mw``, ``vm_pu``: (P, n_gen)) of this hour.
 
         ``scenario`` is the observation row each candidate belongs to (one int
@@ -258,7 +258,7 @@ class HourModel:
             q_w = np.broadcast_to(q_w, (n_p,) + q_w.shape[1:])
             q_s = np.broadcast_to(q_s, (n_p,) + q_s.shape[1:])
         grid = grid_outputs(res, GRADED_GRID_PORTS)
-        graded = self.metrics.grade({
+        graded: dict[str, Any] = self.metrics.grade({
             **grid, "p_avail_mw": row(obs.p_avail_mw), "wind_p_quantiles_mw": q_w,
             "solar_p_quantiles_mw": q_s, "thermal_cost_per_h": c_th,
             "p_load_mw": row(obs.p_load_mw)})
