@@ -369,6 +369,7 @@ def test_the_protocol_beside_the_year_gives_what_it_gives_after_it(short33, tmp_
     import dataclasses
     import json
 
+    from twin import protocol as twin_protocol
     from twin import run as twin_run
 
     sc = dataclasses.replace(short33, hours=24)
@@ -386,4 +387,4 @@ def test_the_protocol_beside_the_year_gives_what_it_gives_after_it(short33, tmp_
                                                                  name="tests.test_twin:Gone"))
     with pytest.raises(twin_run.RunError, match="evaluation protocol: .*Gone"):
         # the second process's error comes back as text, named
-        twin_run._Beside(bad).result()
+        twin_protocol.Beside(bad).result()

@@ -40,3 +40,7 @@ class CaseError(TwinError, ValueError):
 
 class TopologyError(CaseError):
     """The network's graph does not suit the request: an island, or a loop given to a radial method."""
+
+
+class RunError(TwinError, RuntimeError):
+    """A run stopped; what was computed up to then has been written."""

@@ -42,22 +42,22 @@ from typing import Any, cast
 import numpy as np
 
 from twin import metrics as twin_metrics
-from twin.build import Twin, build, episode_plan
+from twin.build import Twin, build
 from twin.checkpoint import CheckpointError, load_state, remove_checkpoints, save_state
-from twin.control import resolve_controller
 from twin.components.base import ComponentError
 from twin.components.reward import HourlyMetrics
-from twin.errors import TwinError
+from twin.errors import RunError
+from twin.protocol import Beside, cpus, evaluate_protocol
 from twin.recorder import Recorder
 from twin.results import ResultsError, ResultsFolder
 from twin.scenario import Scenario, ScenarioError, load_scenario, notes
+
+__all__ = ["run_scenario", "evaluate_protocol", "RunError", "main"]
 
 PACKAGES = ("twin", "numpy", "scipy", "numba", "simpy", "pandas", "pyyaml", "pyarrow",
             "matplotlib")
 
 
-class RunError(TwinError, RuntimeError):
-    """A run stopped; what was computed up to then has been written."""
 
 
 def run_scenario(scenario: Scenario, out_dir: str | Path, *, resume: bool = False,
@@ -67,7 +67,7 @@ def run_scenario(scenario: Scenario, out_dir: str | Path, *, resume: bool = Fals
 
     ``serial``: run the evaluation protocol after the year in this process; None (default)
     does so only where fewer than two CPUs are free to the process, else the protocol runs
-    beside the year in a second process (:class:`_Beside`)."""
+    beside the year in a second process (:class:`twin.protocol.Beside`)."""
     out = Path(out_dir)
     twin = build(scenario)
     ckpt_dir = out / "checkpoint"
@@ -84,8 +84,8 @@ def run_scenario(scenario: Scenario, out_dir: str | Path, *, resume: bool = Fals
                 f"{scenario.hours}")
         every = scenario.outputs.checkpoint_every_h or scenario.hours
         beside = None
-        if evaluate and not (_cpus() < 2 if serial is None else serial):
-            beside = _Beside(scenario)
+        if evaluate and not (cpus() < 2 if serial is None else serial):
+            beside = Beside(scenario)
         bar = _progress(progress, scenario, rec.filled)
         observers = [rec] + ([lambda t, o: bar.update(1)] if bar is not None else [])
         t_start = time.perf_counter()
@@ -145,126 +145,7 @@ def _recorder(twin: Twin, scenario: Scenario, log) -> Recorder:
                             scenario.source or None) from None
 
 
-def evaluate_protocol(scenario: Scenario, *, controller: str | None = None,
-                      controller_params: dict | None = None, progress: bool | str = False
-                      ) -> dict:
-    """SCORE, alpha_vol and alpha_RER under the paper's protocol (Sec. IV-A-2).
-
-    N_eval episodes of T_end hours from random start hours (``evaluation`` of
-    the scenario), stepped together as one batch; every controller gets the
-    same episodes. ``progress``: a progress bar (a string is its label).
-    Returns the summary of :func:`twin.metrics.evaluation_summary` and
-    ``hourly_reward`` (T_end,), the reward at each hour of the episodes
-    averaged over them (paper Fig. eval_res), ``controller_s_per_step`` (the
-    controller's wall time per decision of one episode) and ``messages``
-    (what the controller reported, e.g. hours it could not serve).
-    """
-    ev = scenario.evaluation
-    starts, seeds = episode_plan(scenario)
-    name = controller or scenario.controller.name
-    # one batch of all episodes; episode by episode for a controller that cannot batch
-    groups = ([list(range(len(seeds)))] if resolve_controller(name).can_batch
-              else [[i] for i in range(len(seeds))])
-    arrays: dict[str, list[np.ndarray]] = {k: [] for k in ("reward", "j_vol", "j_rer", "power_balance",
-                                                           "n_violated")}
-    wall = ctrl_s = 0.0
-    messages = []
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=ev.episode_hours * len(groups), unit="h", mininterval=0.5,
-                   desc=progress if isinstance(progress, str) else name, file=sys.stderr,
-                   dynamic_ncols=True, leave=True)
-    try:
-        for rows in groups:
-            twin = build(scenario, seeds=[seeds[i] for i in rows],
-                         start_hours=[starts[i] for i in rows], controller=name,
-                         controller_params=controller_params)
-            twin.setup()
-            rec = Recorder(twin, ["metrics"], ev.episode_hours)
-            observers = [rec] if bar is None else [rec, lambda t, out: bar.update(1)]
-            t0 = time.perf_counter()
-            twin.run(ev.episode_hours, observers)
-            wall += time.perf_counter() - t0
-            ctrl_s += twin.scheduler.times.per_component["controller"]
-            messages += [f"episode group {rows[0]}: t = {t:g} h: {m}"
-                         for t, m in twin.scheduler.event_log if m.startswith("controller:")]
-            for k in arrays:
-                arrays[k].append(rec.arrays[("metrics", k)])
-    finally:
-        if bar is not None:
-            bar.close()
-    a = {k: np.concatenate(v, axis=1) for k, v in arrays.items()}
-    m = cast(HourlyMetrics, twin.components["metrics"])
-    res: dict[str, Any] = twin_metrics.evaluation_summary(a["reward"], a["j_vol"], a["j_rer"],
-                                                          m.n_load, m.n_renewable)
-    res.pop("episode_scores")
-    res.update(seed=ev.seed, controller=name,
-               non_converged_hours=int(a["power_balance"].sum()), wall_s=wall,
-               episode_hours_with_violations=int((a["n_violated"] > 0).sum()),
-               hourly_reward=a["reward"].mean(axis=1),
-               # a batched step decides for every episode at once: per decision it is
-               # the controller's time over all episode-hours
-               controller_s_per_step=ctrl_s / (ev.episode_hours * len(seeds)),
-               controller_s_per_batch_step=ctrl_s / (ev.episode_hours * len(groups)),
-               batched=len(groups) == 1, messages=messages)
-    return res
-
-
 # -- pieces ----------------------------------------------------------------------------------
-def _cpus() -> int:
-    """CPUs this process may run on."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:                                  # not on every platform
-        return os.cpu_count() or 1
-
-
-def _protocol_worker(scenario: Scenario) -> tuple[str, Any]:
-    """:func:`evaluate_protocol` in the second process: its result, or its error as text (an
-    exception of twin's own does not always survive the way back between processes)."""
-    try:
-        return "ok", evaluate_protocol(scenario)
-    except Exception as exc:                                # noqa: BLE001 (reported whole)
-        return "error", f"{type(exc).__name__}: {exc}"
-
-
-def _ignore_interrupt() -> None:
-    # Ctrl-C reaches the whole process group: the run's own process reports it and stops this
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
-class _Beside:
-    """The evaluation protocol in a second process (``spawn``: a fresh interpreter, no state
-    shared with this one), started before the year's first hour. The scenario travels to it
-    whole; it writes nothing, and its numbers are those :func:`evaluate_protocol` gives here.
-    """
-
-    def __init__(self, scenario: Scenario) -> None:
-        import multiprocessing
-
-        self._pool = multiprocessing.get_context("spawn").Pool(1, initializer=_ignore_interrupt)
-        self._job = self._pool.apply_async(_protocol_worker, (scenario,))
-
-    def ready(self) -> bool:
-        return self._job.ready()
-
-    def result(self) -> dict:
-        try:
-            status, value = self._job.get()
-        finally:
-            self._pool.close()
-            self._pool.join()
-        if status != "ok":
-            raise RunError(f"evaluation protocol: {value}")
-        return value
-
-    def stop(self) -> None:
-        self._pool.terminate()
-        self._pool.join()
-
 def _progress(enabled: bool, scenario: Scenario, done: int):
     if not enabled:
         return None
