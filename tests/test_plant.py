@@ -211,3 +211,68 @@ def test_a_device_input_the_hour_model_cannot_give_is_refused_by_name():
     _, obs, ctrl, *_ = seen[-1]
     with pytest.raises(ValueError, match="cannot run this plant's devices: battery.p_load_mw"):
         model.evaluate(obs, ctrl["gen_p_mw"], ctrl["gen_vm_pu"])
+
+
+def _two_batteries(hours: int):
+    """battery_33 with a second battery (at bus 30, other ratings) wired beside the first: both
+    feed the grid's summed injection inputs."""
+    import yaml
+
+    from twin.scenario import parse_scenario
+
+    data = yaml.safe_load((SCENARIOS / "battery_33.yaml").read_text(encoding="utf-8"))
+    data["hours"] = hours
+    plant = data["plant"]
+    second = dict(plant["components"]["battery"])
+    second["params"] = {**second["params"], "bus": 30, "e_max_mwh": 1.0, "p_charge_max_mw": 0.3,
+                        "p_discharge_max_mw": 0.3, "s_max_mva": 0.4, "soc_initial": 0.3}
+    plant["components"]["battery2"] = second
+    plant["connections"] += [
+        {**c, "from": c["from"].replace("battery.", "battery2."),
+         "to": c["to"].replace("battery.", "battery2.")}
+        for c in plant["connections"] if "battery." in c["from"] + c["to"]]
+    return parse_scenario(data, base_dir=SCENARIOS, source="two batteries")
+
+
+def test_two_batteries_feed_the_grid_s_summed_injections_and_the_hour_model_adds_them_alike():
+    sc = _two_batteries(96)
+    tw = build(sc)
+    tw.setup()
+    grid, stage = tw.components["grid"], tw.components["controller"]
+    seen = []
+
+    def watch(t_h, out):
+        seen.append((t_h, stage.last_observation, dict(out["controller"]), dict(out["metrics"]),
+                     dict(out["grid"]), dict(out["battery"]), dict(out["battery2"]),
+                     {k: np.array(grid._in[k]) for k in ("bus_p_inj_mw", "bus_q_inj_mvar")}))
+    tw.run(96, [watch])
+    both = 0
+    for t_h, obs, ctrl, met, out, b1, b2, inj in seen:
+        # the grid took the two batteries' injections added, not one of them
+        np.testing.assert_array_equal(inj["bus_p_inj_mw"], b1["bus_p_mw"] + b2["bus_p_mw"])
+        np.testing.assert_array_equal(inj["bus_q_inj_mvar"], b1["bus_q_mvar"] + b2["bus_q_mvar"])
+        both += bool(b1["p_mw"][0] != 0 and b2["p_mw"][0] != 0)
+        got = tw.controller.model.evaluate(obs, ctrl["gen_p_mw"], ctrl["gen_vm_pu"],
+                                           ctrl["commit_request"][0])
+        for key in OUTPUTS:
+            np.testing.assert_array_equal(got[key], met[key], err_msg=f"{key} at {t_h} h")
+        np.testing.assert_array_equal(got["vm_pu"], out["vm_pu"], err_msg=f"vm_pu at {t_h} h")
+        for name, bat in (("battery", b1), ("battery2", b2)):
+            for port, value in bat.items():
+                np.testing.assert_array_equal(got["devices"][name][port], value,
+                                              err_msg=f"{name} {port} at {t_h} h")
+    assert both >= 10                              # hours where both inject at once
+
+
+def test_an_input_that_is_not_summed_still_takes_one_connection():
+    import yaml
+
+    from twin.scenario import parse_scenario
+    from twin.schema import ScenarioError
+
+    data = yaml.safe_load((SCENARIOS / "battery_33.yaml").read_text(encoding="utf-8"))
+    data["plant"]["connections"].append({"from": "load.p_load_mw", "to": "battery.p_load_mw"})
+    with pytest.raises(ScenarioError, match=r"plant\.connections\[6\]\.to: input "
+                                            r"battery\.p_load_mw is fed already by "
+                                            r"plant\.connections\[0\]"):
+        build(parse_scenario(data, base_dir=SCENARIOS, source="twice"))

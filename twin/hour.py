@@ -91,8 +91,9 @@ class HourModel:
         self._cache: tuple[Observation, Any, dict[str, np.ndarray]] | None = None
         self.devices: tuple = ()
         """The plant's devices as the model runs them: (name, component, {input: source})."""
-        self.injections: dict[str, tuple[str, str]] = {}
-        """The grid's injection inputs the plant wires: the device and port that feed each."""
+        self.injections: dict[str, list[tuple[str, str]]] = {}
+        """The grid's injection inputs the plant wires: the devices and ports that feed each,
+        in the plant's order (a summed input: the grid adds them in that order)."""
         self.device_problems: list[str] = []
         """What of the plant's devices the model cannot run (refused by :meth:`evaluate`)."""
 
@@ -141,12 +142,15 @@ class HourModel:
                     or (c.dst == "grid" and c.dst_port in INJECTIONS and not c.delayed)):
                 problems.append(f"{c.src}.{c.src_port} -> {c.dst}.{c.dst_port}: the hour model "
                                 f"does not run {c.dst} with a device's output")
-        injections = {c.dst_port: (c.src, c.src_port) for c in cons
-                      if c.dst == "grid" and c.dst_port in INJECTIONS}
-        for port, (src, src_port) in injections.items():
-            if src not in devices:
-                problems.append(f"grid.{port}: the hour model cannot give it {src}.{src_port}"
-                                " (a device's output of the hour only)")
+        injections: dict[str, list[tuple[str, str]]] = {}
+        for c in cons:
+            if c.dst == "grid" and c.dst_port in INJECTIONS:
+                injections.setdefault(c.dst_port, []).append((c.src, c.src_port))
+        for port, feeds in injections.items():
+            for src, src_port in feeds:
+                if src not in devices:
+                    problems.append(f"grid.{port}: the hour model cannot give it {src}."
+                                    f"{src_port} (a device's output of the hour only)")
         self.devices, self.injections, self.device_problems = tuple(runs), injections, problems
 
     @staticmethod
@@ -243,9 +247,12 @@ class HourModel:
             known = {"p": p, "v": v, "p_avail": row(obs.p_avail_mw), "p_th": p_th,
                      "on_th": on_th}
             hours = self._device_hours(obs, row, n_p, known, devices or {})
-            for port, (name, src_port) in self.injections.items():
-                # as the grid takes it: a negative load
-                load[INJECTIONS[port]] = load[INJECTIONS[port]] - hours[name][src_port]
+            for port, feeds in self.injections.items():
+                # as the grid takes it: the sources added in the plant's order, a negative load
+                total = hours[feeds[0][0]][feeds[0][1]]
+                for name, src_port in feeds[1:]:
+                    total = total + hours[name][src_port]
+                load[INJECTIONS[port]] = load[INJECTIONS[port]] - total
         options = (self.pf_options if max_iter is None
                    else {**self.pf_options, "max_iter": min(max_iter, self.pf_options["max_iter"])})
         res = solve_hour(net, p_load_mw=load["p_load_mw"], q_load_mvar=load["q_load_mvar"],

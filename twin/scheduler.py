@@ -130,6 +130,8 @@ class Scheduler:
     def _check(self) -> None:
         problems = []
         fed: dict[tuple[str, str], Connection] = {}
+        summed = {(c.name, p.name) for c in self.components.values() for p in c.ports
+                  if p.summed and p.causality == "input"}
         for con in self.connections:
             for comp, port, kind in ((con.src, con.src_port, "output"),
                                      (con.dst, con.dst_port, "input")):
@@ -143,7 +145,7 @@ class Scheduler:
                                     f"{con.dst_port}: {comp!r} has no {kind} {port!r} "
                                     f"({kind}s: {', '.join(sorted(names)) or 'none'})")
             key = (con.dst, con.dst_port)
-            if key in fed:
+            if key in fed and key not in summed:
                 problems.append(f"input {con.dst}.{con.dst_port} is fed twice")
             fed[key] = con
         for ev in self.events:
@@ -239,9 +241,13 @@ class Scheduler:
 
     def _inputs(self, name: str, previous: dict[str, dict]) -> dict:
         values = dict(self._ext.get(name, {}))
+        fed: set[str] = set()
         for con in self._feeds.get(name, ()):
             source = previous if con.delayed else self._outputs
-            values[con.dst_port] = source[con.src][con.src_port]
+            value = source[con.src][con.src_port]
+            # a summed input fed twice (the only kind that may be): the values added in order
+            values[con.dst_port] = values[con.dst_port] + value if con.dst_port in fed else value
+            fed.add(con.dst_port)
         return values
 
     def _component_process(self, env: simpy.Environment, comp: Component, wait: bool = False):

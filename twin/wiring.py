@@ -266,9 +266,11 @@ def collect_plant(scenario: Scenario) -> tuple[Plant, list[str]]:
     for i, ln in enumerate(spec.connections):
         path = f"plant.connections[{i}]"
         key = (ln.dst, ln.dst_port)
-        if key in given:
+        dst_port = _port(roles[ln.dst], ln.dst_port, "input") if ln.dst in roles else None
+        if key in given and not (dst_port is not None and dst_port.summed):
             problems.append(f"{path}.to: input {ln.dst}.{ln.dst_port} is fed already by "
-                            f"{given[key]}; an input takes one connection")
+                            f"{given[key]}; an input takes one connection (only summed "
+                            "inputs, the grid's bus_p_inj_mw and bus_q_inj_mvar, take several)")
             continue
         given[key] = path
         # a scenario's connection into an input that a default one feeds replaces it

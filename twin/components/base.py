@@ -63,6 +63,8 @@ class Port:
 
     ``shape`` names the per-scenario axes, e.g. ``("unit",)`` for one value per
     unit: the array is then ``(B, n_unit)``; ``()`` is one value per scenario, ``(B,)``.
+    ``summed``: an input that several connections may feed, their values added in the
+    plant's order (the grid's injections from two batteries); any other input takes one.
     """
 
     name: str
@@ -70,6 +72,7 @@ class Port:
     causality: str
     shape: tuple[str, ...] = ()
     description: str = ""
+    summed: bool = False
 
     def __post_init__(self) -> None:
         if self.causality not in CAUSALITIES:

@@ -44,8 +44,10 @@ class GridPowerFlow(Component):
         Port("thermal_p_mw", "MW", "input", ("thermal",), "enforced thermal output"),
         Port("thermal_on", "1", "input", ("thermal",), "thermal commitment"),
         Port("gen_available", "1", "input", _G, "False: unit failed (a fault)"),
-        Port("bus_p_inj_mw", "MW", "input", _N, "other injections per bus (storage; optional)"),
-        Port("bus_q_inj_mvar", "MVAr", "input", _N, "their reactive injections (optional)"),
+        Port("bus_p_inj_mw", "MW", "input", _N, "other injections per bus (storage; optional; "
+             "several are added)", summed=True),
+        Port("bus_q_inj_mvar", "MVAr", "input", _N, "their reactive injections (optional)",
+             summed=True),
         Port("vm_pu", "p.u.", "output", _N), Port("va_rad", "rad", "output", _N),
         Port("converged", "1", "output"), Port("n_iter", "1", "output"),
         Port("p_loss_mw", "MW", "output"), Port("q_loss_mvar", "MVAr", "output"),
