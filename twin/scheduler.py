@@ -107,9 +107,12 @@ class Scheduler:
                          for name, ports in (external or {}).items()}
         self._check()
         self.order = self._order([c.name for c in components])
-        self._feeds: dict[str, list[Connection]] = defaultdict(list)
+        self._feeds: dict[str, list[tuple[Connection, bool]]] = defaultdict(list)
+        fed: set[tuple[str, str]] = set()
         for con in self.connections:
-            self._feeds[con.dst].append(con)
+            # True: a summed input's second or later source, added to what came before
+            self._feeds[con.dst].append((con, (con.dst, con.dst_port) in fed))
+            fed.add((con.dst, con.dst_port))
         self.now_h = 0.0
         self.times = StepTimes()
         self.event_log: list[tuple[float, str]] = []
@@ -241,13 +244,10 @@ class Scheduler:
 
     def _inputs(self, name: str, previous: dict[str, dict]) -> dict:
         values = dict(self._ext.get(name, {}))
-        fed: set[str] = set()
-        for con in self._feeds.get(name, ()):
+        for con, add in self._feeds.get(name, ()):
             source = previous if con.delayed else self._outputs
             value = source[con.src][con.src_port]
-            # a summed input fed twice (the only kind that may be): the values added in order
-            values[con.dst_port] = values[con.dst_port] + value if con.dst_port in fed else value
-            fed.add(con.dst_port)
+            values[con.dst_port] = values[con.dst_port] + value if add else value
         return values
 
     def _component_process(self, env: simpy.Environment, comp: Component, wait: bool = False):
