@@ -35,8 +35,10 @@ above them all. The schema's classes are importable from here as well.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import os
 import re
+from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -50,7 +52,7 @@ from twin.schema import (BUILDER_ARGS, COMPONENT_MODELS, MAX_HOURS, TABLES, Comp
                          PowerFlowSpec, RewardSpec, Scenario, ScenarioError, ThermalSpec,
                          PLANT_BUILDER_ARGS, read_fields, show, unknown_key)
 
-__all__ = ["load_scenario", "parse_scenario", "notes", "Scenario", "ScenarioError", "ModelSpec",
+__all__ = ["load_scenario", "find_scenario", "shipped_scenarios", "parse_scenario", "notes", "Scenario", "ScenarioError", "ModelSpec",
            "ControllerSpec", "ThermalSpec", "CostSpec", "RewardSpec", "PowerFlowSpec",
            "FaultSpec", "EvaluationSpec", "ComparisonSpec", "OutputSpec", "MAX_HOURS", "TABLES",
            "COMPONENT_MODELS"]
@@ -66,9 +68,7 @@ def load_scenario(path: str | os.PathLike, *, cli: Mapping[str, tuple[str, Any]]
     ``controller.name`` from the command line keeps the file's controller
     parameters where it names the same controller (they belong to it) and drops them otherwise.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise ScenarioError([f"scenario file not found: {path}"])
+    path = find_scenario(path)
     try:
         data = load_yaml(path)
     except YamlError as exc:
@@ -87,6 +87,30 @@ def load_scenario(path: str | os.PathLike, *, cli: Mapping[str, tuple[str, Any]]
             _set_path(data, key, value)
             flags[key] = flag
     return parse_scenario(data, base_dir=path.parent, source=str(path), flags=flags)
+
+
+def shipped_scenarios() -> dict[str, Path]:
+    """The scenarios that install with twin (the repository's ``scenarios/`` folder, package
+    ``twin.scenarios``), by name: ``{"year_118": .../year_118.yaml, ...}``."""
+    folder = Path(str(resources.files("twin.scenarios")))
+    return {p.stem: p for p in sorted(folder.glob("*.yaml"))}
+
+
+def find_scenario(name_or_path: str | os.PathLike) -> Path:
+    """The scenario file ``name_or_path`` stands for: a path to a file, or the name of a shipped
+    scenario (``year_118``, with or without ``.yaml``), which a file of that name in the
+    working directory shadows. A ScenarioError lists the shipped names when neither is found."""
+    path = Path(name_or_path)
+    if path.is_file():
+        return path
+    shipped = shipped_scenarios()
+    key = path.name[:-5] if path.name.endswith(".yaml") else path.name
+    if len(path.parts) == 1 and key in shipped:
+        return shipped[key]
+    near = difflib.get_close_matches(key, list(shipped), n=1)
+    hint = f" (did you mean {near[0]!r}?)" if near else ""
+    raise ScenarioError([f"scenario file not found: {path}{hint}; give a path, or a shipped "
+                         f"scenario by name: {', '.join(shipped)}"])
 
 
 def _set_path(data: dict, key: str, value: Any) -> None:
