@@ -58,8 +58,10 @@ def run_hours(scenario, hours=24):
     return twin, seen
 
 
-@pytest.mark.parametrize("path", sorted(SCENARIOS.glob("*.yaml")), ids=lambda p: p.stem)
+@pytest.mark.parametrize("path", sorted(p for p in SCENARIOS.glob("*.yaml")
+                                         if "fmu" not in p.stem), ids=lambda p: p.stem)
 def test_shipped_scenarios_have_a_sound_plant(path):
+    """(battery_fmu_33 needs its FMU built: tests/test_fmu_import.py checks it with the FMU.)"""
     assert plant_problems(load_scenario(path)) == []
 
 

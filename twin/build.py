@@ -65,6 +65,17 @@ class Twin:
         """Step ``hours`` (see :meth:`twin.scheduler.Scheduler.run`); True if it paused."""
         return self.scheduler.run(hours, observers, pause_before=pause_before)
 
+    def close(self) -> None:
+        """Free what the components hold outside Python (an FMU's instances); twice: nothing."""
+        for comp in self.components.values():
+            comp.close()
+
+    def __enter__(self) -> "Twin":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
 
 def scenario_seeds(scenario: Scenario, n: int | None = None) -> tuple[int, ...]:
     """Scenario b of a run uses ``seed + b``: a batch of B equals B runs with those seeds."""

@@ -58,12 +58,13 @@ def evaluate_protocol(scenario: Scenario, *, controller: str | None = None,
             twin = build(scenario, seeds=[seeds[i] for i in rows],
                          start_hours=[starts[i] for i in rows], controller=name,
                          controller_params=controller_params)
-            twin.setup()
-            rec = Recorder(twin, ["metrics"], ev.episode_hours)
-            observers = [rec] if bar is None else [rec, lambda t, out: bar.update(1)]
-            t0 = time.perf_counter()
-            twin.run(ev.episode_hours, observers)
-            wall += time.perf_counter() - t0
+            with twin:                  # an FMU's instances freed after each group
+                twin.setup()
+                rec = Recorder(twin, ["metrics"], ev.episode_hours)
+                observers = [rec] if bar is None else [rec, lambda t, out: bar.update(1)]
+                t0 = time.perf_counter()
+                twin.run(ev.episode_hours, observers)
+                wall += time.perf_counter() - t0
             ctrl_s += twin.scheduler.times.per_component["controller"]
             messages += [f"episode group {rows[0]}: t = {t:g} h: {m}"
                          for t, m in twin.scheduler.event_log if m.startswith("controller:")]

@@ -67,9 +67,17 @@ def run_scenario(scenario: Scenario, out_dir: str | Path, *, resume: bool = Fals
 
     ``serial``: run the evaluation protocol after the year in this process; None (default)
     does so only where fewer than two CPUs are free to the process, else the protocol runs
-    beside the year in a second process (:class:`twin.protocol.Beside`)."""
+    beside the year in a second process (:class:`twin.protocol.Beside`). The twin's components
+    are closed (an FMU's instances freed) when it ends, also after an error or Ctrl-C."""
+    with build(scenario) as twin:
+        return _run_built(twin, scenario, out_dir, resume=resume, progress=progress,
+                          evaluate=evaluate, plots=plots, log=log, serial=serial)
+
+
+def _run_built(twin: Twin, scenario: Scenario, out_dir: str | Path, *, resume: bool,
+               progress: bool, evaluate: bool, plots: bool | None, log, serial: bool | None
+               ) -> dict:
     out = Path(out_dir)
-    twin = build(scenario)
     ckpt_dir = out / "checkpoint"
     twin.setup()
     rec = _recorder(twin, scenario, log)
@@ -194,6 +202,8 @@ def _restore(twin: Twin, rec: Recorder, scenario: Scenario, directory: Path, log
     try:
         twin.scheduler.set_state(state["scheduler"])
         rec.set_state(state["recorder"])
+    except ComponentError as exc:       # a component that cannot restore (an FMU without state)
+        raise RunError(f"--resume: {exc.message}") from None
     except (KeyError, ValueError, TypeError, IndexError) as exc:
         raise RunError(f"--resume: the checkpoint in {directory} does not fit this run "
                        f"({type(exc).__name__}: {exc}); run without --resume to start over") \

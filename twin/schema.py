@@ -311,6 +311,7 @@ COMPONENT_MODELS = {
 }
 PLANT_MODELS = {
     "battery": "twin.components.battery:Battery",
+    "fmu": "twin.fmu.component:FmuComponent",
 }
 """Aliases a ``plant`` section's component may name (or it names ``"module:Class"``), resolved
 by :func:`twin.wiring.resolve_component`."""

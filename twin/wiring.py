@@ -33,6 +33,7 @@ import difflib
 import importlib
 import inspect
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable, Mapping
 
 import numpy as np
@@ -127,7 +128,8 @@ def resolve_component(name: str) -> type[Component]:
     """The component class of an alias (:data:`twin.schema.PLANT_MODELS`) or ``"module:Class"``
     (:func:`twin.registry.resolve`); a ValueError says what is known, the nearest name, and
     why an import failed."""
-    return resolve(name, PLANT_MODELS, what="component model", base=Component)
+    return resolve(name, PLANT_MODELS, what="component model", base=Component,
+                   optional={"fmu": ({"fmpy", "lxml", "attrs"}, "pip install 'twin[fmu]'")})
 
 
 def model_class(section: str, model: str) -> type[Component]:
@@ -245,6 +247,7 @@ def plant_problems(scenario: Scenario) -> list[str]:
 def collect_plant(scenario: Scenario) -> tuple[Plant, list[str]]:
     spec: PlantSpec = scenario.plant
     problems: list[str] = []
+    base_dir = Path(scenario.source).parent if scenario.source else None
     roles = {r.name: r for r in default_roles(scenario)}
     for comp in spec.components:
         path = f"plant.components.{comp.name}"
@@ -256,6 +259,11 @@ def collect_plant(scenario: Scenario) -> tuple[Plant, list[str]]:
             cls = resolve_component(comp.model)
         except ValueError as exc:
             problems.append(f"{path}.model: {exc}")
+            continue
+        try:
+            cls = cls.specialise(comp.name, comp.params, base_dir)
+        except ValueError as exc:
+            problems.append(_params_path(path, comp.params, str(exc)))
             continue
         roles[comp.name] = Role(comp.name, cls, _plant_factory(comp.name, cls, comp.params),
                                 path, comp.params)
@@ -287,6 +295,14 @@ def collect_plant(scenario: Scenario) -> tuple[Plant, list[str]]:
     if not problems:
         problems += wiring_problems(plant)
     return plant, problems
+
+
+def _params_path(path: str, params: Mapping, message: str) -> str:
+    """A ``key: problem`` message of a component's params placed at the key's path."""
+    head, sep, rest = message.partition(":")
+    if sep and head.strip() in params:
+        return f"{path}.params.{head.strip()}:{rest}"
+    return f"{path}.params: {message}"
 
 
 def device_connections(devices: Mapping[str, type[Component]]) -> list[Connection]:

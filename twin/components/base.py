@@ -183,6 +183,20 @@ class Component:
         function its step runs. A device without one is refused by the hour model by name."""
         raise NotImplementedError(f"component {self.name!r} has no hour for the hour model")
 
+    def close(self) -> None:
+        """Free what the component holds outside Python (FMI fmi2FreeInstance: an FMU's
+        instances); nothing for a native component. The run calls it once it is done with the
+        component, also after an error; calling it twice does nothing."""
+
+    @classmethod
+    def specialise(cls, name: str, params: Mapping, base_dir) -> type["Component"]:
+        """The class the wiring checks and builds component ``name`` with, given the scenario's
+        ``params`` and the scenario's folder ``base_dir``: ``cls`` itself for a component whose
+        ports are fixed; an FMU's declares the ports of its mapping
+        (:meth:`twin.fmu.component.FmuComponent.specialise`). A ValueError is a problem of
+        the params, ``key: what is wrong``."""
+        return cls
+
     def summary(self) -> dict:
         """What the run's summary reports of this component (a battery's energy totals);
         {} (nothing) by default."""

@@ -1,0 +1,400 @@
+"""An FMU as a plant component (``model: fmu``): FMI 2.0 and 3.0 co-simulation, through fmpy.
+
+The scenario names the FMU, its parameters and how its variables map onto twin's ports
+(:mod:`twin.fmu.plan`, which also runs the checks an FMU gets on the way in). The wiring asks
+:meth:`FmuComponent.specialise` for a class whose ports are the mapped ones, so that the plant's
+connections are checked against them before anything runs, like a native component's.
+
+Life of the FMU, per scenario row b of a batch (B rows run as B instances of the one
+unpacked FMU, so batched runs and the evaluation protocol work): the FMU is unpacked once
+into a private temporary folder; each instance is instantiated once and reused (loading an
+FMU again and again leaks: fmpy issues #110 and #608); every :meth:`setup` resets it (FMI
+``Reset``), sets the parameters (an FMU parameter ``seed`` / ``start_hour`` takes the row's
+seed and start hour unless the scenario sets it), and initialises it; every hour sets the
+inputs, calls ``doStep`` over 3600 s (:data:`twin.fmu.names.STEP_S`) and reads the outputs.
+:meth:`close` terminates and frees the instances and removes the folder; the run calls it
+at the end, after an error and after Ctrl-C, and a finaliser calls it for a component that
+is dropped without it.
+
+A failing FMI call (``doStep`` returning an error among them) raises a
+:class:`~twin.components.base.ComponentError` naming the FMU, the scenario row, the call and
+the FMU's own log messages, at the simulated hour. State: where the FMU can get, set and
+serialise its state (``canGetAndSetFMUstate`` and ``canSerializeFMUstate``), the serialised
+states are the component's checkpoint; where it cannot, restoring one (``--resume``) is refused.
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+import weakref
+from ctypes import byref
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar, Mapping, Sequence
+
+import numpy as np
+
+from twin.arrays import row_sum
+from twin.components.base import Component, ComponentError, Port
+from twin.fmu.names import STEP_S, axis_labels, scalar_names
+from twin.fmu.plan import FmuPlan, Mapped, plan_fmu
+
+__all__ = ["FmuComponent"]
+
+_SELF_SET = ("seed", "start_hour")
+"""FMU parameters twin sets per scenario row where the FMU has them (twin's exported FMUs do)."""
+
+
+@dataclass(frozen=True)
+class _Io:
+    """A mapped port resolved on the network: its FMU value references and where they sit."""
+
+    mapped: Mapped
+    vrs: tuple[int, ...]
+    types: tuple[str, ...]
+    shape: tuple[int, ...]
+    """The port's per-scenario shape."""
+    index: np.ndarray | None = None
+    """``sum``: the entries added (None: all); ``at``: the one entry."""
+
+
+class FmuComponent(Component):
+    """A plant component that runs an FMU; see the module docstring.
+
+    ``path``: the FMU; ``parameters``: its parameters by name; ``ports``: twin port -> FMU
+    variable(s) (:mod:`twin.fmu.plan`; optional for an FMU twin exported); ``device``: what a
+    controller sees of it and may set, as a native device declares it.
+    """
+
+    ports: ClassVar[tuple[Port, ...]] = ()
+    plan: ClassVar[FmuPlan | None] = None
+    """The checked FMU and its mapping; set on the class :meth:`specialise` makes."""
+
+    @classmethod
+    def specialise(cls, name: str, params: Mapping[str, Any], base_dir: Path | None
+                   ) -> type["FmuComponent"]:
+        """The class of component ``name`` with these ``params``: its ports and device those of
+        the FMU's mapping. A ValueError lists every problem of the FMU and its mapping."""
+        plan = plan_fmu(params, base_dir)
+        return type(f"FmuComponent_{name}", (cls,), {"ports": plan.ports, "device": plan.device,
+                                                     "plan": plan, "__module__": cls.__module__})
+
+    def __init__(self, name: str, net, *, path: str, parameters: Mapping | None = None,
+                 ports: Mapping | None = None, device: Mapping | None = None) -> None:
+        super().__init__(name)
+        plan = type(self).plan
+        if plan is None:                     # made directly, not through the wiring
+            plan = plan_fmu({"path": path, "parameters": parameters, "ports": ports,
+                             "device": device}, None)
+            self.ports = plan.ports          # type: ignore[misc]  # an instance's own ports
+            self.device = plan.device        # type: ignore[misc]
+        self._plan = plan
+        self.net = net
+        problems: list[str] = []
+        self._io = [io for m in plan.mapped if (io := self._resolve(m, problems)) is not None]
+        if problems:
+            raise ValueError("; ".join(f"FMU {plan.path.name}: {p}" for p in problems))
+        self._inputs = [io for io in self._io if io.mapped.port.causality == "input"]
+        self._outputs = [io for io in self._io if io.mapped.port.causality == "output"]
+        self._instances: list[Any] = []
+        self._initialised: list[bool] = []
+        self._logs: list[list[str]] = []
+        self._callbacks: list[Any] = []
+        self._unzipped: str | None = None
+        self._seeds: list[int] = []
+        self._closer = weakref.finalize(self, _free, self._instances, self._initialised, None)
+
+    # -- mapping on the network ---------------------------------------------------------------
+    def _labels(self, m: Mapped) -> list[tuple[str, ...]]:
+        if m.labels is not None:
+            return list(m.labels)
+        return [axis_labels(self.net, axis, unit_kind=m.unit_kind) for axis in m.port.shape]
+
+    def _resolve(self, m: Mapped, problems: list[str]) -> _Io | None:
+        variables = self._plan.variables
+        labels = self._labels(m)
+        shape = tuple(len(x) for x in labels)
+        where = f"ports.{m.port.name}"
+        if m.how == "each":
+            names = scalar_names(m.var, labels)
+            missing = [n for n in names if n not in variables]
+            if missing:
+                problems.append(f"{where}: the FMU has no variable {missing[0]!r}"
+                                + (f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""))
+                return None
+        else:
+            names = [m.var]
+        index = None
+        if m.how in ("sum", "at"):
+            known = labels[0]
+            picked = m.over if m.how == "sum" else (m.at,)
+            bad = [x for x in picked if x not in known]
+            if bad:
+                problems.append(f"{where}: {', '.join(map(repr, bad))} not on the {m.port.shape[0]} "
+                                f"axis ({', '.join(known[:6])}, ...)")
+                return None
+            if picked:
+                index = np.array([known.index(x) for x in picked], dtype=np.int64)
+        mvs = [variables[n] for n in names]
+        return _Io(m, tuple(int(v.valueReference) for v in mvs), tuple(v.type for v in mvs),
+                   shape, index)
+
+    # -- the protocol ---------------------------------------------------------------------------
+    def setup(self, start_h: Sequence[int], seeds: Sequence[int]) -> None:
+        self._seeds = [int(s) for s in seeds]
+        super().setup(start_h, seeds)
+
+    def _setup(self) -> None:
+        b = self.n_scenarios
+        while len(self._instances) > b:
+            _free_one(self._instances.pop(), self._initialised.pop())
+            self._logs.pop()
+            self._callbacks.pop()
+        while len(self._instances) < b:
+            self._instantiate(len(self._instances))
+        rows = []
+        for i in range(b):
+            self._call(i, 0.0, "initialise", self._initialise, i)
+            rows.append(self._read(i, 0.0))
+        self._publish(rows)
+
+    def _step(self, t_h: float, dt_h: float) -> None:
+        given = [io for io in self._inputs if io.mapped.port.name in self._in]
+        values = [self._input_values(io) for io in given]
+        rows = []
+        for i, inst in enumerate(self._instances):
+            for io, v in zip(given, values):
+                self._call(i, t_h, f"set {io.mapped.port.name}", _set, inst, self._plan.version,
+                           io, v[i])
+            self._call(i, t_h, "doStep", inst.doStep, t_h * STEP_S, dt_h * STEP_S)
+            rows.append(self._read(i, t_h))
+        self._publish(rows)
+
+    def _input_values(self, io: _Io) -> np.ndarray:
+        """(B, k) the FMU values of one input port from this hour's twin array."""
+        a = np.asarray(self._in[io.mapped.port.name], dtype=float)
+        b = self.n_scenarios
+        a = np.broadcast_to(a, (b,) + io.shape) if a.ndim < 1 + len(io.shape) else a
+        if io.mapped.how == "sum":
+            part = a if io.index is None else a[:, io.index]
+            return row_sum(part).reshape(b, 1)
+        return a.reshape(b, -1)
+
+    def _read(self, i: int, t_h: float) -> list[np.ndarray]:
+        inst = self._instances[i]
+        return [self._call(i, t_h, f"get {io.mapped.port.name}", _get, inst, self._plan.version,
+                           io) for io in self._outputs]
+
+    def _publish(self, rows: list[list[np.ndarray]]) -> None:
+        out = {}
+        b = self.n_scenarios
+        for k, io in enumerate(self._outputs):
+            vals = np.array([r[k] for r in rows], dtype=float).reshape(b, -1)
+            if io.mapped.how == "at":
+                full = np.zeros((b,) + io.shape)
+                full[:, int(io.index[0])] = vals[:, 0]      # type: ignore[index]
+                out[io.mapped.port.name] = full
+            else:
+                out[io.mapped.port.name] = vals.reshape((b,) + io.shape)
+        self._out = out
+
+    # -- instances --------------------------------------------------------------------------------
+    def _instantiate(self, i: int) -> None:
+        from fmpy import extract
+        plan = self._plan
+        if self._unzipped is None:
+            self._unzipped = tempfile.mkdtemp(prefix=f"twin-fmu-{self.name}-")
+            extract(str(plan.path), self._unzipped)
+            self._closer.detach()
+            self._closer = weakref.finalize(self, _free, self._instances, self._initialised,
+                                            self._unzipped)
+        log: list[str] = []
+        kw = dict(guid=plan.md.guid if plan.version == 2 else plan.md.instantiationToken,
+                  unzipDirectory=self._unzipped, modelIdentifier=plan.model_identifier,
+                  instanceName=f"{self.name}[{i}]")
+        try:
+            if plan.version == 2:
+                from fmpy.fmi2 import FMU2Slave
+                inst = FMU2Slave(**kw)
+                cb = _fmi2_callbacks(log)
+                inst.instantiate(callbacks=cb, loggingOn=True)
+            else:
+                from fmpy.fmi3 import FMU3Slave
+                inst = FMU3Slave(**kw)
+                cb = _fmi3_logger(log)
+                inst.instantiate(loggingOn=True, logMessage=cb)
+        except Exception as exc:
+            raise ComponentError(self.name, 0.0, f"FMU {plan.path.name}: cannot instantiate "
+                                 f"row {i}: {exc}{_tail(log)}") from None
+        self._instances.append(inst)
+        self._initialised.append(False)
+        self._logs.append(log)
+        self._callbacks.append(cb)              # ctypes callbacks live as long as the instance
+
+    def _initialise(self, i: int) -> None:
+        inst, plan = self._instances[i], self._plan
+        if self._initialised[i]:
+            inst.reset()
+        values = dict(plan.parameters)
+        for key, value in zip(_SELF_SET, (self._seeds[i], int(self.start_h[i]))):
+            if key in plan.variables and key not in values:
+                values[key] = value
+        for key, value in values.items():
+            mv = plan.variables[key]
+            _set_typed(inst, plan.version, mv.type, [int(mv.valueReference)], [value])
+        if plan.version == 2:
+            inst.setupExperiment(startTime=0.0)
+            inst.enterInitializationMode()
+        else:
+            inst.enterInitializationMode(startTime=0.0)
+        inst.exitInitializationMode()
+        self._initialised[i] = True
+
+    def _call(self, i: int, t_h: float, what: str, fn, *args):
+        """An FMI call for row ``i``; a failure names the FMU, the row, the call and its log."""
+        log = self._logs[i] if i < len(self._logs) else []
+        log.clear()
+        try:
+            return fn(*args)
+        except Exception as exc:
+            raise ComponentError(self.name, t_h, f"FMU {self._plan.path.name} (row {i}): {what} "
+                                 f"failed: {exc}{_tail(log)}") from None
+
+    def close(self) -> None:
+        """Terminate and free every instance and remove the unpacked FMU (twice: nothing)."""
+        self._closer()
+        self._instances.clear()
+        self._initialised.clear()
+        self._logs.clear()
+        self._callbacks.clear()
+        self._unzipped = None
+
+    # -- state ------------------------------------------------------------------------------------
+    def _get_state(self) -> dict:
+        if not self._plan.can_save_state:
+            return {"fmu_state": "unsupported"}
+        states = []
+        for i, inst in enumerate(self._instances):
+            if self._plan.version == 2:
+                s = inst.getFMUstate()
+                data = inst.serializeFMUstate(s)
+                inst.freeFMUstate(s)
+            else:
+                s = inst.getFMUState()
+                data = inst.serializeFMUState(s)
+                inst.freeFMUState(s)
+            states.append(np.frombuffer(bytes(data), dtype=np.uint8).copy())
+        return {"fmu_states": states,
+                "out": {k: np.asarray(v).copy() for k, v in self._out.items()}}
+
+    def _set_state(self, state: Mapping) -> None:
+        if "fmu_states" not in state:
+            raise ComponentError(self.name, 0.0, f"FMU {self._plan.path.name} cannot save and "
+                                 "restore its state (canGetAndSetFMUstate / canSerializeFMUstate "
+                                 "false), so a run with it cannot resume: run it again without "
+                                 "--resume")
+        for inst, data in zip(self._instances, state["fmu_states"], strict=True):
+            raw = bytes(np.asarray(data, dtype=np.uint8))
+            if self._plan.version == 2:
+                s = inst.deSerializeFMUstate(raw)
+                inst.setFMUstate(s)
+                inst.freeFMUstate(s)
+            else:
+                s = inst.deserializeFMUState(raw)
+                inst.setFMUState(s)
+                inst.freeFMUState(s)
+        self._out = {k: np.asarray(v) for k, v in state["out"].items()}
+
+
+# -- FMI calls ------------------------------------------------------------------------------------
+def _set_typed(inst, version: int, vtype: str, vrs: list[int], values: list) -> None:
+    if vtype in ("Real", "Float64", "Float32"):
+        (inst.setReal if version == 2 else inst.setFloat64)(vrs, [float(v) for v in values])
+    elif vtype == "Boolean":
+        inst.setBoolean(vrs, [bool(v) for v in values])
+    elif version == 2:
+        inst.setInteger(vrs, [int(v) for v in values])
+    else:
+        (inst.setInt64 if vtype == "Int64" else inst.setInt32)(vrs, [int(v) for v in values])
+
+
+def _set(inst, version: int, io: _Io, values: np.ndarray) -> None:
+    if all(t in ("Real", "Float64") for t in io.types):
+        (inst.setReal if version == 2 else inst.setFloat64)(list(io.vrs), values.tolist())
+        return
+    for vr, t, v in zip(io.vrs, io.types, values.tolist()):
+        _set_typed(inst, version, t, [vr], [v])
+
+
+def _get(inst, version: int, io: _Io) -> list[float]:
+    if all(t in ("Real", "Float64") for t in io.types):
+        return list((inst.getReal if version == 2 else inst.getFloat64)(list(io.vrs)))
+    out = []
+    for vr, t in zip(io.vrs, io.types):
+        if t in ("Real", "Float64", "Float32"):
+            out.append(float((inst.getReal if version == 2 else inst.getFloat64)([vr])[0]))
+        elif t == "Boolean":
+            out.append(float(inst.getBoolean([vr])[0]))
+        elif version == 2:
+            out.append(float(inst.getInteger([vr])[0]))
+        else:
+            out.append(float((inst.getInt64 if t == "Int64" else inst.getInt32)([vr])[0]))
+    return out
+
+
+def _text(x) -> str:
+    return x.decode("utf-8", "replace") if isinstance(x, bytes) else str(x or "")
+
+
+def _fmi2_callbacks(log: list[str]):
+    from fmpy import calloc, free
+    from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                           fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+
+    def logger(env, instance, status, category, message):
+        log.append(_text(message))
+
+    cb = fmi2CallbackFunctions()
+    cb.logger = fmi2CallbackLoggerTYPE(logger)
+    cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+    cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+    try:
+        from fmpy.logging import addLoggerProxy       # formats the FMU's printf-style messages
+        addLoggerProxy(byref(cb))
+    except Exception:            # no proxy on this platform: the unformatted message is kept
+        pass
+    return cb
+
+
+def _fmi3_logger(log: list[str]):
+    def logger(env, status, category, message):
+        log.append(_text(message))
+    return logger
+
+
+def _tail(log: Sequence[str]) -> str:
+    kept = [m.strip() for m in log if m and m.strip()][-3:]
+    return f"; the FMU says: {' | '.join(kept)}" if kept else ""
+
+
+def _free_one(inst, initialised: bool) -> None:
+    if initialised:
+        try:
+            inst.terminate()
+        except Exception:         # an instance in error can refuse; it is freed all the same
+            pass
+    try:
+        inst.freeInstance()
+    except Exception:
+        pass
+
+
+def _free(instances: list, initialised: list, folder: str | None) -> None:
+    for inst, init in zip(instances, initialised):
+        _free_one(inst, init)
+    instances.clear()
+    initialised.clear()
+    if folder:
+        shutil.rmtree(folder, ignore_errors=True)
+
