@@ -168,7 +168,7 @@ def parse_scenario(data: Mapping, *, base_dir: Path | None = None, source: str =
     _resolve_checkpoint(values, base_dir)
     check_references(values, bad, problems)
     if values.get("plant") and "plant" not in bad:
-        _check_wiring(values, bad, problems)
+        _check_wiring(values, bad, problems, source)
     if problems:
         raise ScenarioError(_blame(problems, flags or {}), source or None)
     return Scenario(**values, source=source)
@@ -280,12 +280,13 @@ def _plant_spec(raw: Any, problems: list[str]) -> PlantSpec | None:  # noqa: C90
     return PlantSpec(tuple(comps), tuple(links))
 
 
-def _check_wiring(values: dict, bad: set[str], problems: list[str]) -> None:
-    """The plant's wiring from the components' port declarations (the rest valid or default)."""
+def _check_wiring(values: dict, bad: set[str], problems: list[str], source: str = "") -> None:
+    """The plant's wiring from the components' port declarations (the rest valid or default);
+    ``source``, the scenario file, is where a component's files are looked for first."""
     fields = {f.name for f in dataclasses.fields(Scenario)}
     good = {k: v for k, v in values.items() if k in fields and k not in bad and v is not None}
     try:
-        draft = Scenario(**good)
+        draft = Scenario(**good, source=source)
     except (TypeError, ValueError):
         return
     found = plant_problems(draft)

@@ -28,7 +28,7 @@ from __future__ import annotations
 import shutil
 import tempfile
 import weakref
-from ctypes import byref
+from ctypes import POINTER, byref, c_bool, c_double, c_int, c_size_t, c_uint, c_void_p
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Mapping, Sequence
@@ -64,7 +64,8 @@ class FmuComponent(Component):
 
     ``path``: the FMU; ``parameters``: its parameters by name; ``ports``: twin port -> FMU
     variable(s) (:mod:`twin.fmu.plan`; optional for an FMU twin exported); ``device``: what a
-    controller sees of it and may set, as a native device declares it.
+    controller sees of it and may set, as a native device declares it; ``validate``: fmpy's
+    validation of the model description (on by default).
     """
 
     ports: ClassVar[tuple[Port, ...]] = ()
@@ -81,12 +82,13 @@ class FmuComponent(Component):
                                                      "plan": plan, "__module__": cls.__module__})
 
     def __init__(self, name: str, net, *, path: str, parameters: Mapping | None = None,
-                 ports: Mapping | None = None, device: Mapping | None = None) -> None:
+                 ports: Mapping | None = None, device: Mapping | None = None,
+                 validate: bool = True) -> None:
         super().__init__(name)
         plan = type(self).plan
         if plan is None:                     # made directly, not through the wiring
             plan = plan_fmu({"path": path, "parameters": parameters, "ports": ports,
-                             "device": device}, None)
+                             "device": device, "validate": validate}, None)
             self.ports = plan.ports          # type: ignore[misc]  # an instance's own ports
             self.device = plan.device        # type: ignore[misc]
         self._plan = plan
@@ -97,6 +99,9 @@ class FmuComponent(Component):
             raise ValueError("; ".join(f"FMU {plan.path.name}: {p}" for p in problems))
         self._inputs = [io for io in self._io if io.mapped.port.causality == "input"]
         self._outputs = [io for io in self._io if io.mapped.port.causality == "output"]
+        self._in_slots, self._n_in = _slots(self._inputs)
+        self._out_slots, self._n_out = _slots(self._outputs)
+        self._exchanges: list[_Exchange] = []
         self._instances: list[Any] = []
         self._initialised: list[bool] = []
         self._logs: list[list[str]] = []
@@ -151,6 +156,7 @@ class FmuComponent(Component):
             _free_one(self._instances.pop(), self._initialised.pop())
             self._logs.pop()
             self._callbacks.pop()
+            self._exchanges.pop()
         while len(self._instances) < b:
             self._instantiate(len(self._instances))
         rows = []
@@ -160,16 +166,26 @@ class FmuComponent(Component):
         self._publish(rows)
 
     def _step(self, t_h: float, dt_h: float) -> None:
-        given = [io for io in self._inputs if io.mapped.port.name in self._in]
-        values = [self._input_values(io) for io in given]
-        rows = []
-        for i, inst in enumerate(self._instances):
-            for io, v in zip(given, values):
-                self._call(i, t_h, f"set {io.mapped.port.name}", _set, inst, self._plan.version,
-                           io, v[i])
-            self._call(i, t_h, "doStep", inst.doStep, t_h * STEP_S, dt_h * STEP_S)
-            rows.append(self._read(i, t_h))
-        self._publish(rows)
+        given = frozenset(io.mapped.port.name for io in self._inputs
+                          if io.mapped.port.name in self._in)
+        x = self._input_row(given)
+        y = np.empty((self.n_scenarios, self._n_out))
+        for i, ex in enumerate(self._exchanges):
+            ex.step(x[i] if x is not None else None, given, t_h * STEP_S, dt_h * STEP_S, y[i],
+                    lambda what, status, i=i: self._failed(i, t_h, what, status))
+        self._publish_flat(y)
+
+    def _input_row(self, given: frozenset) -> np.ndarray | None:
+        """(B, n_in) every FMU input value of the hour, in the layout of :attr:`_in_slots`."""
+        if not given:
+            return None
+        x = np.zeros((self.n_scenarios, self._n_in))
+        for io in self._inputs:
+            name = io.mapped.port.name
+            if name in given:
+                a, b = self._in_slots[name]
+                x[:, a:b] = self._input_values(io)
+        return x
 
     def _input_values(self, io: _Io) -> np.ndarray:
         """(B, k) the FMU values of one input port from this hour's twin array."""
@@ -181,23 +197,33 @@ class FmuComponent(Component):
             return row_sum(part).reshape(b, 1)
         return a.reshape(b, -1)
 
-    def _read(self, i: int, t_h: float) -> list[np.ndarray]:
-        inst = self._instances[i]
-        return [self._call(i, t_h, f"get {io.mapped.port.name}", _get, inst, self._plan.version,
-                           io) for io in self._outputs]
+    def _read(self, i: int, t_h: float) -> np.ndarray:
+        y = np.empty(self._n_out)
+        self._exchanges[i].read(y, lambda what, status: self._failed(i, t_h, what, status))
+        return y
 
-    def _publish(self, rows: list[list[np.ndarray]]) -> None:
-        out = {}
+    def _publish(self, rows: list[np.ndarray]) -> None:
+        self._publish_flat(np.array(rows, dtype=float).reshape(self.n_scenarios, self._n_out))
+
+    def _publish_flat(self, y: np.ndarray) -> None:
+        """Outputs from (B, n_out) FMU values: views of ``y``, which is new every hour."""
         b = self.n_scenarios
-        for k, io in enumerate(self._outputs):
-            vals = np.array([r[k] for r in rows], dtype=float).reshape(b, -1)
+        out = {}
+        for io in self._outputs:
+            a, c = self._out_slots[io.mapped.port.name]
             if io.mapped.how == "at":
                 full = np.zeros((b,) + io.shape)
-                full[:, int(io.index[0])] = vals[:, 0]      # type: ignore[index]
+                full[:, int(io.index[0])] = y[:, a]            # type: ignore[index]
                 out[io.mapped.port.name] = full
             else:
-                out[io.mapped.port.name] = vals.reshape((b,) + io.shape)
+                out[io.mapped.port.name] = y[:, a:c].reshape((b,) + io.shape)
         self._out = out
+
+    def _failed(self, i: int, t_h: float, what: str, status: int) -> None:
+        label = {1: "warning", 2: "discard", 3: "error", 4: "fatal", 5: "pending"}.get(status,
+                                                                                    str(status))
+        raise ComponentError(self.name, t_h, f"FMU {self._plan.path.name} (row {i}): {what} "
+                             f"returned {label}{_tail(self._logs[i])}")
 
     # -- instances --------------------------------------------------------------------------------
     def _instantiate(self, i: int) -> None:
@@ -231,6 +257,8 @@ class FmuComponent(Component):
         self._initialised.append(False)
         self._logs.append(log)
         self._callbacks.append(cb)              # ctypes callbacks live as long as the instance
+        self._exchanges.append(_Exchange(inst, plan.version, self._inputs, self._in_slots,
+                                         self._outputs, self._out_slots))
 
     def _initialise(self, i: int) -> None:
         inst, plan = self._instances[i], self._plan
@@ -268,6 +296,7 @@ class FmuComponent(Component):
         self._initialised.clear()
         self._logs.clear()
         self._callbacks.clear()
+        self._exchanges.clear()
         self._unzipped = None
 
     # -- state ------------------------------------------------------------------------------------
@@ -307,6 +336,108 @@ class FmuComponent(Component):
         self._out = {k: np.asarray(v) for k, v in state["out"].items()}
 
 
+def _slots(ios: Sequence[_Io]) -> tuple[dict[str, tuple[int, int]], int]:
+    """Each port's range in the flat row of FMU values: one value for a sum or an ``at``."""
+    slots, n = {}, 0
+    for io in ios:
+        k = len(io.vrs)
+        slots[io.mapped.port.name] = (n, n + k)
+        n += k
+    return slots, n
+
+
+_REAL = {"Real", "Float64"}
+
+
+class _Exchange:
+    """One instance's hour as three C calls where its variables are all Real: set the inputs,
+    doStep, get the outputs; value references and buffers made once, called through ctypes
+    straight into the FMU's library (fmpy loads and instantiates it; its per-call wrappers
+    build new ctypes arrays every call). Other types go through fmpy's typed calls."""
+
+    def __init__(self, inst, version: int, inputs: Sequence[_Io], in_slots, outputs: Sequence[_Io],
+                 out_slots) -> None:
+        self.inst, self.version = inst, version
+        pre = "fmi2" if version == 2 else "fmi3"
+        real = "Real" if version == 2 else "Float64"
+        self._set = _c_function(inst.dll, f"{pre}Set{real}", version)
+        self._get = _c_function(inst.dll, f"{pre}Get{real}", version)
+        self._do = inst.dll[f"{pre}DoStep"]
+        if version == 2:
+            self._do.argtypes = [c_void_p, c_double, c_double, c_int]
+        else:
+            self._flags = (c_bool(), c_bool(), c_bool(), c_double())
+            self._do.argtypes = [c_void_p, c_double, c_double, c_bool, POINTER(c_bool),
+                                 POINTER(c_bool), POINTER(c_bool), POINTER(c_double)]
+        self._do.restype = c_int
+        self.inputs = {io.mapped.port.name: (io, in_slots[io.mapped.port.name]) for io in inputs}
+        self._plans: dict[frozenset, tuple] = {}
+        self.outputs = list(outputs)
+        self._out = self._group([(io, out_slots[io.mapped.port.name]) for io in outputs])
+
+    def _group(self, pairs) -> tuple:
+        """(the Real variables as one call: vrs, buffer, its pointer, slots), (the others)."""
+        vrs, slots, other = [], [], []
+        for io, (a, _) in pairs:
+            for k, (vr, t) in enumerate(zip(io.vrs, io.types)):
+                if t in _REAL:
+                    vrs.append(vr)
+                    slots.append(a + k)
+                else:
+                    other.append((vr, t, a + k))
+        n = len(vrs)
+        buf = np.zeros(max(n, 1))
+        return ((c_uint * n)(*vrs), n, buf, buf.ctypes.data_as(POINTER(c_double)),
+                np.array(slots, dtype=np.int64)), other
+
+    def step(self, x: np.ndarray | None, given: frozenset, t_s: float, dt_s: float,
+             y: np.ndarray, fail) -> None:
+        comp = self.inst.component
+        if x is not None:
+            plan = self._plans.get(given)
+            if plan is None:
+                plan = self._plans[given] = self._group([self.inputs[n] for n in sorted(given)])
+            (vrs, n, buf, ptr, slots), other = plan
+            if n:
+                buf[:n] = x[slots]
+                status = self._call_set(comp, vrs, n, ptr)
+                if status > 1:
+                    fail("setting the inputs", status)
+            for vr, t, k in other:
+                _set_typed(self.inst, self.version, t, [vr], [x[k]])
+        if self.version == 2:
+            status = self._do(comp, t_s, dt_s, 1)
+        else:
+            f = self._flags
+            status = self._do(comp, t_s, dt_s, True, byref(f[0]), byref(f[1]), byref(f[2]),
+                              byref(f[3]))
+        if status > 1:
+            fail(f"doStep at {t_s:g} s", status)
+        self.read(y, fail)
+
+    def _call_set(self, comp, vrs, n, ptr) -> int:
+        return self._set(comp, vrs, n, ptr) if self.version == 2 else self._set(comp, vrs, n, ptr, n)
+
+    def read(self, y: np.ndarray, fail) -> None:
+        (vrs, n, buf, ptr, slots), other = self._out
+        if n:
+            status = (self._get(self.inst.component, vrs, n, ptr) if self.version == 2
+                      else self._get(self.inst.component, vrs, n, ptr, n))
+            if status > 1:
+                fail("getting the outputs", status)
+            y[slots] = buf[:n]
+        for vr, t, k in other:
+            y[k] = _get_typed(self.inst, self.version, t, vr)
+
+
+def _c_function(dll, name: str, version: int):
+    fn = dll[name]
+    fn.argtypes = ([c_void_p, POINTER(c_uint), c_size_t, POINTER(c_double)] if version == 2 else
+                   [c_void_p, POINTER(c_uint), c_size_t, POINTER(c_double), c_size_t])
+    fn.restype = c_int
+    return fn
+
+
 # -- FMI calls ------------------------------------------------------------------------------------
 def _set_typed(inst, version: int, vtype: str, vrs: list[int], values: list) -> None:
     if vtype in ("Real", "Float64", "Float32"):
@@ -319,28 +450,14 @@ def _set_typed(inst, version: int, vtype: str, vrs: list[int], values: list) -> 
         (inst.setInt64 if vtype == "Int64" else inst.setInt32)(vrs, [int(v) for v in values])
 
 
-def _set(inst, version: int, io: _Io, values: np.ndarray) -> None:
-    if all(t in ("Real", "Float64") for t in io.types):
-        (inst.setReal if version == 2 else inst.setFloat64)(list(io.vrs), values.tolist())
-        return
-    for vr, t, v in zip(io.vrs, io.types, values.tolist()):
-        _set_typed(inst, version, t, [vr], [v])
-
-
-def _get(inst, version: int, io: _Io) -> list[float]:
-    if all(t in ("Real", "Float64") for t in io.types):
-        return list((inst.getReal if version == 2 else inst.getFloat64)(list(io.vrs)))
-    out = []
-    for vr, t in zip(io.vrs, io.types):
-        if t in ("Real", "Float64", "Float32"):
-            out.append(float((inst.getReal if version == 2 else inst.getFloat64)([vr])[0]))
-        elif t == "Boolean":
-            out.append(float(inst.getBoolean([vr])[0]))
-        elif version == 2:
-            out.append(float(inst.getInteger([vr])[0]))
-        else:
-            out.append(float((inst.getInt64 if t == "Int64" else inst.getInt32)([vr])[0]))
-    return out
+def _get_typed(inst, version: int, vtype: str, vr: int) -> float:
+    if vtype in ("Real", "Float64", "Float32"):
+        return float((inst.getReal if version == 2 else inst.getFloat64)([vr])[0])
+    if vtype == "Boolean":
+        return float(inst.getBoolean([vr])[0])
+    if version == 2:
+        return float(inst.getInteger([vr])[0])
+    return float((inst.getInt64 if vtype == "Int64" else inst.getInt32)([vr])[0])
 
 
 def _text(x) -> str:

@@ -8,6 +8,7 @@ A plant component of model ``fmu`` (:class:`twin.fmu.component.FmuComponent`)::
         path: fmus/battery-fmi2.fmu          # relative to the scenario's folder, else the
                                              # working directory
         parameters: {e_max_mwh: 2.0}         # FMU parameters, set before initialisation
+        validate: true                       # fmpy's validation of the model description
         ports:                               # twin port: the FMU variable(s) behind it
           p_set_mw: p_set_mw                 # one value per scenario: one FMU variable
           p_load_mw: {sum: load_mw, shape: [bus]}           # an input: a vector's sum
@@ -147,9 +148,10 @@ def _annotation(path: Path) -> list[dict] | None:
     return None
 
 
-def read_checked(path: Path) -> tuple[Any, int]:
+def read_checked(path: Path, validate: bool = True) -> tuple[Any, int]:
     """fmpy's model description of the FMU at ``path`` after the checks that need nothing but
-    the file; a ValueError says what is wrong."""
+    the file; a ValueError says what is wrong. ``validate=False`` leaves out fmpy's validation
+    of the model description (for an FMU known to run that does not pass it), not the rest."""
     try:
         with zipfile.ZipFile(path) as zf:
             if "modelDescription.xml" not in zf.namelist():
@@ -157,14 +159,15 @@ def read_checked(path: Path) -> tuple[Any, int]:
     except zipfile.BadZipFile:
         raise ValueError("not an FMU (not a zip archive)") from None
     try:
-        problems = validate_fmu(str(path))
+        problems = validate_fmu(str(path)) if validate else []
+        md = fmpy.read_model_description(str(path), validate=False)
     except Exception as exc:            # fmpy's parser on a damaged description
         problems = [f"{type(exc).__name__}: {exc}"]
     if problems:
         more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""
         raise ValueError("its model description does not validate: " + "; ".join(
-            str(p) for p in problems[:3]) + more)
-    md = fmpy.read_model_description(str(path), validate=False)
+            str(p) for p in problems[:3]) + more + (" (validate: false in the component's "
+                                                     "params runs it all the same)"))
     version = int(str(md.fmiVersion).split(".")[0])
     if version not in (2, 3):
         raise ValueError(f"FMI {md.fmiVersion}: twin runs FMI 2.0 and 3.0 co-simulation FMUs")
@@ -287,8 +290,11 @@ def plan_fmu(params: Mapping[str, Any], base_dir: Path | None) -> FmuPlan:
     """Check the FMU a component's ``params`` name and map its ports (see the module docstring);
     one ValueError lists every problem, each naming the FMU."""
     path = find_fmu(params.get("path"), base_dir)
+    validate = params.get("validate", True)
+    if not isinstance(validate, bool):
+        raise ValueError(f"validate: expected true or false, got {validate!r}")
     try:
-        md, version = read_checked(path)
+        md, version = read_checked(path, validate)
     except ValueError as exc:
         raise ValueError(f"path: FMU {path}: {exc}") from None
     variables = {v.name: v for v in md.modelVariables}
