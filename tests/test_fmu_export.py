@@ -8,7 +8,9 @@ FMU runs a year stand-alone under ``fmpy.simulate_fmu``.
 
 from __future__ import annotations
 
+import argparse
 import json
+import shutil
 import time
 import zipfile
 from pathlib import Path
@@ -25,8 +27,9 @@ from fmpy.validation import validate_fmu  # noqa: E402
 
 from twin.build import build  # noqa: E402
 from twin.components.base import HOURS_PER_YEAR  # noqa: E402
-from twin.fmu.export import ExportError, export, export_all  # noqa: E402
+from twin.fmu.export import ExportError, export, export_all, register  # noqa: E402
 from twin.fmu.names import ANNOTATION_TOOL, STEP_S  # noqa: E402
+from twin.fmu.slave import load_target  # noqa: E402
 from twin.scenario import load_scenario  # noqa: E402
 
 ROOT = Path(__file__).parents[1]
@@ -325,7 +328,7 @@ def test_two_kinds_run_side_by_side_in_one_process(fmus, native, tmp_path):
 
 
 def test_export_all_builds_the_scenarios_set(tmp_path):
-    paths = export_all(BATTERY, tmp_path)
+    paths = export_all(BATTERY, tmp_path / "fmus")           # the folder is made
     assert [p.name for p in paths] == [f"battery_33_{k}.fmu" for k in SCENARIO_OF]
     assert all(validate_fmu(str(p)) == [] for p in paths[-1:])
 
@@ -338,3 +341,47 @@ def test_bad_requests_name_what_and_where(tmp_path):
     with pytest.raises(ExportError, match="the folder .*missing does not exist"):
         export("wind", YEAR, tmp_path / "missing" / "w.fmu")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_parameter_the_model_refuses_fails_initialization(fmus, tmp_path):
+    with pytest.raises(Exception, match="ExitInitializationMode"):
+        Slave(fmus["wind"], tmp_path, weibull_k=-1.0)
+
+
+def test_the_fmu_carries_the_scenario_and_its_network_file(tmp_path):
+    """A scenario with a network file of its own: the FMU runs after the file is gone."""
+    folder = tmp_path / "case"
+    folder.mkdir()
+    shutil.copyfile(ROOT / "tests" / "data" / "case85.m", folder / "case85.m")
+    (folder / "own.yaml").write_text("name: own\nnetwork: case85.m\nseed: 4\n")
+    path = export("grid", folder / "own.yaml", tmp_path / "grid.fmu")
+    native_grid = load_target(folder / "own.yaml", "grid").build()   # the wiring's factory
+    shutil.rmtree(folder)
+    assert "resources/case85.m" in zipfile.ZipFile(path).namelist()
+    res = fmpy.simulate_fmu(str(path), stop_time=3 * STEP_S, step_size=STEP_S,
+                            output_interval=STEP_S)
+    net = native_grid.net
+    native_grid.setup([0], [4])
+    native_grid.set_inputs({"p_load_mw": net.p_load_mw[None], "q_load_mvar": net.q_load_mvar[None],
+                            "gen_p_mw": net.gens.p_set_mw[None],
+                            "gen_vm_pu": net.gens.vm_set_pu[None]})
+    native_grid.do_step(0.0, 1.0)
+    assert res["converged"][1:].tolist() == [1.0, 1.0, 1.0]
+    assert res["p_loss_mw"][1] == native_grid.outputs()["p_loss_mw"][0]
+
+
+def test_the_export_command(tmp_path, capsys):
+    parser = argparse.ArgumentParser(prog="twin.fmu")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["export", "load", "--scenario", "year_33", "-o",
+                              str(tmp_path / "load.fmu")])
+    assert args.run(args) == 0
+    assert capsys.readouterr().out.strip() == str(tmp_path / "load.fmu")
+    assert validate_fmu(str(tmp_path / "load.fmu")) == []
+    args = parser.parse_args(["export", "battery", "--scenario", "year_33", "-o",
+                              str(tmp_path / "battery.fmu")])
+    assert args.run(args) == 2
+    assert "the scenario has no battery" in capsys.readouterr().err
+    args = parser.parse_args(["export", "--all", "year_33", "wind"])
+    assert args.run(args) == 2
+    assert "--all SCENARIO takes no KIND" in capsys.readouterr().err

@@ -43,6 +43,8 @@ KINDS = ("wind", "solar", "load", "thermal", "grid", "battery")
 component of that model; any plant component may also be named by its role."""
 PLANT_MODELS_OF_KIND = {"battery": Battery}
 DEFAULT_DIR = Path("fmus")
+SCENARIO_FILE = "scenario.yaml"
+"""The scenario's name among an FMU's resources."""
 _SCRIPT = '''"""pythonfmu's entry point of a twin FMU: the runtime is twin.fmu.slave.TwinSlave."""
 # pythonfmu's runtimes find the class as the one deepest below a class named Fmi2Slave (0.7),
 # or by the text "class <name>(Fmi2Slave):" in this file (before 0.7)
@@ -97,17 +99,18 @@ def export(kind: str, scenario: str | Path, out_path: str | Path) -> Path:
     source = find_scenario(scenario)
     role = role_of(source, kind)
     text = source.read_bytes()
-    digest = hashlib.sha256(text + b"\0" + role.encode("utf-8")).hexdigest()[:10]
+    network = _network_file(source)
+    digest = hashlib.sha256(b"\0".join([text, role.encode("utf-8"), network.read_bytes()
+                                         if network is not None else b""])).hexdigest()[:10]
     model = f"twin_{_identifier(role)}_{digest}"
     with tempfile.TemporaryDirectory(prefix="twin_fmu_") as tmp:
         work = Path(tmp)
         res = work / "resources"
         res.mkdir()
-        (res / "scenario.yaml").write_bytes(text)
-        network = _network_file(source)
+        (res / SCENARIO_FILE).write_bytes(text)
         if network is not None:
             shutil.copyfile(network, res / network.name)
-        spec = {"role": role, "scenario": "scenario.yaml", "model": model,
+        spec = {"role": role, "scenario": SCENARIO_FILE, "model": model,
                 "network": network.name if network is not None else None}
         (res / SPEC_FILE).write_text(json.dumps(spec, indent=1), encoding="utf-8")
         script = work / f"{model}.py"
@@ -119,10 +122,14 @@ def export(kind: str, scenario: str | Path, out_path: str | Path) -> Path:
 
 
 def export_all(scenario: str | Path, out_dir: str | Path = DEFAULT_DIR) -> list[Path]:
-    """The FMUs of every kind the scenario has, ``<out_dir>/<scenario name>_<role>.fmu``."""
+    """The FMUs of every kind the scenario has, ``<out_dir>/<scenario name>_<role>.fmu``;
+    ``out_dir`` is created if its parent exists."""
     out = Path(out_dir)
     if not out.is_dir():
-        raise ExportError(f"{out}: the folder does not exist; create it first")
+        if not out.parent.is_dir():
+            raise ExportError(f"{out}: neither the folder nor its parent {out.parent} exists; "
+                              "create it first")
+        out.mkdir()
     source = find_scenario(scenario)
     name = load_scenario(source, controller={"name": "nominal"}).name or source.stem
     roles = []
@@ -148,9 +155,19 @@ def _plant_components(source: Path) -> list[str]:
 
 
 def _network_file(source: Path) -> Path | None:
-    """The scenario's network file, which the FMU carries; None for a shipped system."""
+    """The scenario's network file, which the FMU carries; None for a shipped system. A seed
+    beyond an FMI 2.0 Integer (32 bits) is refused here, before anything is built."""
     scenario = load_scenario(source, controller={"name": "nominal"})
-    return None if scenario.network in SHIPPED_SYSTEMS else Path(scenario.network)
+    if not -2 ** 31 <= scenario.seed < 2 ** 31:
+        raise ExportError(f"{source}: seed {scenario.seed} does not fit the FMU's Integer "
+                          f"parameter seed (-2**31..2**31-1); give a smaller seed")
+    if scenario.network in SHIPPED_SYSTEMS:
+        return None
+    network = Path(scenario.network)
+    if network.name in (SCENARIO_FILE, SPEC_FILE):
+        raise ExportError(f"{source}: the network file may not be named {network.name} (the "
+                          "FMU's own resource of that name); rename it")
+    return network
 
 
 def _build(script: Path, dest: Path, project_files: Sequence[Path]) -> Path:
