@@ -107,6 +107,16 @@ def native_outputs(comp, ports: list[dict]) -> np.ndarray:
                            if rec["causality"] == "output"])
 
 
+def native_inputs(comp, inp: dict) -> dict:
+    """What the FMU hands its component: a port all NaN is not given (unset), except a
+    device's setpoint, for which NaN is the value "no setpoint"."""
+    settable = comp.device.settable if comp.device else ()
+    missing = {k for k, v in inp.items()
+               if k not in settable and np.isnan(np.asarray(v, float)).all()}
+    comp.unset_inputs(missing)
+    return {k: v for k, v in inp.items() if k not in missing}
+
+
 def hourly_inputs(kind: str, twin, rng: np.random.Generator, hours: int) -> list[dict]:
     """Seeded inputs of each hour, around the case's own operating point, with faults."""
     net, idx = twin.net, twin.index
@@ -119,9 +129,15 @@ def hourly_inputs(kind: str, twin, rng: np.random.Generator, hours: int) -> list
             hours_in.append({"available": rng.random((1, n)) > 0.05})
         elif kind == "thermal":
             p_min, p_max = comp.p_min_mw, comp.p_max_mw
-            hours_in.append({"p_request_mw": rng.uniform(p_min, p_max)[None],
-                             "commit_request": (rng.random((1, n_th)) > 0.1),
-                             "available": rng.random((1, n_th)) > 0.02})
+            inp = {"p_request_mw": rng.uniform(p_min, p_max)[None],
+                   "commit_request": (rng.random((1, n_th)) > 0.1).astype(float),
+                   "available": rng.random((1, n_th)) > 0.02}
+            # now and then not given (NaN): the units hold their output, keep their commitment
+            if k % 7 == 3:
+                inp["p_request_mw"] = np.full((1, n_th), np.nan)
+            if k % 11 == 5:
+                inp["commit_request"] = np.full((1, n_th), np.nan)
+            hours_in.append(inp)
         elif kind == "battery":
             inp = {"p_load_mw": net.p_load_mw[None] * rng.uniform(0.3, 1.0),
                    "gen_p_mw": (net.gens.p_max_mw * rng.random(net.n_gen))[None],
@@ -195,7 +211,7 @@ def test_component_fmu_reproduces_the_native_component(fmus, native, kind, tmp_p
     try:
         for k, inp in enumerate(inputs):
             fmu_rows.append(slave.step(k, inp))
-            comp.set_inputs(inp)
+            comp.set_inputs(native_inputs(comp, inp))
             comp.do_step(float(k), 1.0)
             native_rows.append(native_outputs(comp, slave.ports))
     finally:
@@ -312,19 +328,23 @@ def test_two_kinds_run_side_by_side_in_one_process(fmus, native, tmp_path):
     modules = {zipfile.ZipFile(fmus[k]).read("resources/slavemodule.txt").decode()
                for k in SCENARIO_OF}
     assert len(modules) == len(SCENARIO_OF)
-    wind, solar = Slave(fmus["wind"], tmp_path / "w"), Slave(fmus["solar"], tmp_path / "s")
+    slaves = [Slave(fmus["wind"], tmp_path / "w"), Slave(fmus["solar"], tmp_path / "s"),
+              Slave(fmus["wind"], tmp_path / "w2", seed=SEED + 1)]   # and one FMU twice
     comps = [native[YEAR].components[k] for k in ("wind", "solar")]
-    for comp in comps:
-        comp.setup([START], [SEED])
+    comps.append(build(load_scenario(YEAR)).components["wind"])
+    for comp, seed in zip(comps, (SEED, SEED, SEED + 1), strict=True):
+        comp.setup([START], [seed])
     try:
         for k in range(48):
-            for slave, comp in zip((wind, solar), comps, strict=True):
+            for slave, comp in zip(slaves, comps, strict=True):
                 got = slave.step(k, {})
                 comp.do_step(float(k), 1.0)
                 np.testing.assert_array_equal(got, native_outputs(comp, slave.ports))
     finally:
-        wind.close()
-        solar.close()
+        for slave in slaves:
+            slave.close()
+    assert not np.array_equal(native_outputs(comps[0], slaves[0].ports),
+                              native_outputs(comps[2], slaves[2].ports))   # the seeds differ
 
 
 def test_export_all_builds_the_scenarios_set(tmp_path):

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import zlib
 from dataclasses import dataclass
-from typing import ClassVar, Mapping, Sequence
+from typing import ClassVar, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -151,6 +151,12 @@ class Component:
                 raise KeyError(f"component {self.name!r} has no input {key!r}; inputs: "
                                f"{', '.join(sorted(known)) or '(none)'}")
             self._in[key] = value
+
+    def unset_inputs(self, names: Iterable[str]) -> None:
+        """Forget the inputs ``names`` set before: the component follows its own default for
+        them again, as if they had never been set (an exported FMU's input no longer given)."""
+        for key in names:
+            self._in.pop(key, None)
 
     def do_step(self, t_h: float, dt_h: float) -> None:
         """Advance from ``t_h`` to ``t_h + dt_h``; outputs then describe that step."""

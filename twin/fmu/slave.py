@@ -382,6 +382,10 @@ class TwinSlave(Fmi2Slave):
                                             variability=Fmi2Variability.discrete,
                                             description=layout.port.description or None,
                                             getter=self._output_getter(layout.offset + j)))
+        names = [v.name for v in self.vars.values()]
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            raise ValueError(f"{self.modelName}: variable names used twice: {', '.join(twice)}")
 
     # closures per scalar: pythonfmu calls a variable's getter and setter with no context
     def _param_getter(self, name: str):
@@ -432,7 +436,7 @@ class TwinSlave(Fmi2Slave):
 
     def _send_inputs(self, comp: Component) -> None:
         nan_means_none = set(comp.device.settable) if comp.device else set()
-        given = {}
+        given, unset = {}, []
         for layout in self.input_ports:
             name = layout.port.name
             values = self._u[layout.offset:layout.offset + layout.size]
@@ -442,12 +446,11 @@ class TwinSlave(Fmi2Slave):
                     bad = [v for v, m in zip(layout.variables, missing, strict=True) if m]
                     raise ValueError(f"input {name}: {', '.join(bad[:5])} are NaN while other "
                                      "scalars of the port are set; set all or none of them")
-                # not given: the component's own default. An input set earlier and NaN now
-                # is taken back, which the component protocol has no call for.
-                comp._in.pop(name, None)
+                unset.append(name)         # not given: the component's own default
                 continue
             array = values.reshape((1,) + layout.shape)
             given[name] = array != 0.0 if layout.port.unit == "1" else array
+        comp.unset_inputs(unset)
         comp.set_inputs(given)
 
     def _read_outputs(self, comp: Component) -> None:
