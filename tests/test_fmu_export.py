@@ -14,6 +14,7 @@ import shutil
 import time
 import zipfile
 from pathlib import Path
+from xml.etree import ElementTree as ET
 
 import numpy as np
 import pytest
@@ -56,7 +57,6 @@ def native():
 def twin_ports(path: Path) -> list[dict]:
     """twin's annotation of an FMU's ports."""
     md = zipfile.ZipFile(path).read("modelDescription.xml").decode()
-    from xml.etree import ElementTree as ET
     tool = ET.fromstring(md).find(f"VendorAnnotations/Tool[@name='{ANNOTATION_TOOL}']")
     assert tool is not None
     return json.loads(tool[0].text)
