@@ -121,15 +121,18 @@ class FmuComponent(Component):
         labels = self._labels(m)
         shape = tuple(len(x) for x in labels)
         where = f"ports.{m.port.name}"
-        if m.how == "each":
+        if m.names is not None:
+            names = list(m.names)
+        elif m.how == "each":
             names = scalar_names(m.var, labels)
+        else:
+            names = [m.var]
+        if m.how == "each":
             missing = [n for n in names if n not in variables]
             if missing:
                 problems.append(f"{where}: the FMU has no variable {missing[0]!r}"
                                 + (f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""))
                 return None
-        else:
-            names = [m.var]
         index = None
         if m.how in ("sum", "at"):
             known = labels[0]

@@ -71,6 +71,10 @@ class Mapped:
     unit_kind: str | None = None
     labels: tuple[tuple[str, ...], ...] | None = None
     """An exported FMU's own labels per axis; None: from the network at build."""
+    names: tuple[str, ...] | None = None
+    """An exported FMU's own variable names of the port, in order (its annotation's
+    ``variables``: an output that shares an input's name is ``<port>_out_<label>``); None:
+    :func:`twin.fmu.names.scalar_names` of ``var`` and the labels."""
 
 
 @dataclass(frozen=True)
@@ -282,7 +286,9 @@ def _from_annotation(records: list[dict], variables: Mapping, problems: list[str
                             f"not have: {', '.join(missing[:3])}")
             continue
         port = Port(r["name"], r["unit"], r["causality"], tuple(r["shape"]), r.get("description", ""))
-        out.append(Mapped(port, "each" if r["shape"] else "one", r["name"], labels=labels))
+        out.append(Mapped(port, "each" if r["shape"] else "one", r["variables"][0] if not
+                          r["shape"] else r["name"], labels=labels,
+                          names=tuple(r["variables"])))
     return out
 
 
