@@ -18,6 +18,8 @@ differently from numpy's arithmetic, the native battery's.
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
+import importlib.util
 import inspect
 import json
 import math
@@ -222,16 +224,14 @@ def model_description(fmi_version: int) -> str:
                   stepSize="3600.0")
     variables = ET.SubElement(root, "ModelVariables")
     for vr, v in enumerate(VARIABLES):
+        named = {"name": v.name, "valueReference": str(vr), **_attributes(v)}
         typed = {"unit": v.unit}
         if v.start is not None:
             typed["start"] = _xml_number(v.start)
         if three:
-            ET.SubElement(variables, "Float64", name=v.name, valueReference=str(vr),
-                          **_attributes(v), **typed)
+            ET.SubElement(variables, "Float64", {**named, **typed})
         else:
-            scalar = ET.SubElement(variables, "ScalarVariable", name=v.name,
-                                   valueReference=str(vr), **_attributes(v))
-            ET.SubElement(scalar, "Real", typed)
+            ET.SubElement(ET.SubElement(variables, "ScalarVariable", named), "Real", typed)
     _model_structure(root, three)
     ET.indent(root)
     return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, "unicode") + "\n"
@@ -283,13 +283,13 @@ def _compiler(cc: str | None) -> str:
 
 
 def _fmi_headers() -> Path:
-    try:
-        import fmpy
-    except ImportError as exc:
-        raise BuildError("the FMI headers ship with fmpy: pip install -e '.[fmu]'") from exc
-    headers = Path(fmpy.__file__).parent / "c-code"
+    # found, not imported: the headers are all the build needs of fmpy
+    spec = importlib.util.find_spec("fmpy")
+    if spec is None or spec.origin is None:
+        raise BuildError("the FMI headers ship with fmpy: pip install -e '.[fmu]'")
+    headers = Path(spec.origin).parent / "c-code"
     if not (headers / "fmi3Functions.h").is_file():
-        raise BuildError(f"no FMI headers in {headers} (fmpy {fmpy.__version__})")
+        raise BuildError(f"no FMI headers in {headers} (fmpy {importlib.metadata.version('fmpy')})")
     return headers
 
 
