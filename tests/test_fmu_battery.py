@@ -6,9 +6,13 @@ name, and run under fmpy's own simulator."""
 from __future__ import annotations
 
 import argparse
+import ctypes
 import inspect
 import os
+import platform
+import re
 import shutil
+import zipfile
 from ctypes import byref
 from pathlib import Path
 
@@ -16,19 +20,22 @@ import numpy as np
 import pytest
 
 fmpy = pytest.importorskip("fmpy", reason="the FMU tests need the fmu extra (fmpy)")
-from fmpy import extract, read_model_description, simulate_fmu  # noqa: E402
-from fmpy.fmi2 import (FMU2Slave, defaultCallbacks, fmi2CallbackFunctions,  # noqa: E402
-                       fmi2CallbackLoggerTYPE)
-from fmpy.fmi3 import FMU3Slave  # noqa: E402
-from fmpy.validation import validate_fmu  # noqa: E402
+from fmpy import extract, read_model_description, simulate_fmu
+from fmpy.fmi2 import FMU2Slave, defaultCallbacks, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
+from fmpy.fmi3 import FMU3Slave
+from fmpy.validation import validate_fmu
 
-from twin.arrays import row_sum  # noqa: E402
-from twin.components.battery import Battery  # noqa: E402
-from twin.fmu.cbuild import PARAMETERS, BuildError, build_battery, register  # noqa: E402
-from twin.grid.systems import load_system  # noqa: E402
+from twin.arrays import row_sum
+from twin.components.battery import Battery
+from twin.fmu.cbuild import PARAMETERS, BuildError, build_battery, register
+from twin.grid.systems import load_system
 
-pytestmark = pytest.mark.skipif(shutil.which(os.environ.get("CC") or "cc") is None,
-                                reason="no C compiler ($CC or cc) to build the C battery FMU")
+pytestmark = [
+    pytest.mark.skipif(shutil.which(os.environ.get("CC") or "cc") is None,
+                       reason="no C compiler ($CC or cc) to build the C battery FMU"),
+    pytest.mark.skipif((platform.system(), platform.machine()) != ("Linux", "x86_64"),
+                       reason="the C battery FMU is built for x86-64 Linux only"),
+]
 
 VERSIONS = (2, 3)
 OUTPUTS = ("p_mw", "q_mvar", "p_charge_mw", "p_discharge_mw", "self_discharge_mw", "e_mwh",
@@ -177,6 +184,21 @@ def test_both_versions_build_and_validate(fmus):
 
 
 @pytest.mark.parametrize("version", VERSIONS)
+def test_the_binary_exports_every_function_of_its_fmi_version(fmus, version, tmp_path):
+    """All the functions the version's header declares, and (hidden visibility) no others."""
+    header = Path(fmpy.__file__).parent / "c-code" / f"fmi{version}Functions.h"
+    declared = set(re.findall(rf"FMI{version}_Export\s+\w+TYPE\s+(\w+);", header.read_text()))
+    assert len(declared) == (44 if version == 2 else 75)
+    with zipfile.ZipFile(fmus[version]) as fmu:
+        so = next(n for n in fmu.namelist() if n.endswith("/battery.so"))
+        library = tmp_path / "battery.so"
+        library.write_bytes(fmu.read(so))
+    binary = ctypes.CDLL(str(library))
+    assert [name for name in sorted(declared) if not hasattr(binary, name)] == []
+    assert not hasattr(binary, "battery_do_step")
+
+
+@pytest.mark.parametrize("version", VERSIONS)
 def test_the_fmu_equals_the_native_battery_hour_by_hour(fmus, native_year, version, tmp_path):
     parameters, inputs, native, bat = native_year
     fmu = Driven(fmus[version], version, tmp_path, parameters)
@@ -210,6 +232,9 @@ def test_a_restored_state_steps_on_as_without(fmus, version, tmp_path):
         fmu.step(k * 3600.0)
     state = fmu.fmu.getFMUState()
     saved = fmu.fmu.serializeFMUState(state)
+    copy = fmu.fmu.deserializeFMUState(saved)
+    assert fmu.fmu.serializeFMUState(copy) == saved      # the bytes are the state, no more
+    fmu.fmu.freeFMUState(copy)
 
     def rest(driven):
         rows = []

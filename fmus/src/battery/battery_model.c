@@ -258,9 +258,9 @@ int battery_deserialize(battery_state *s, const unsigned char *bytes, size_t siz
         return fail(log, "deserialize: %zu bytes that are not a state of this battery "
                     "(%s, %zu bytes)", size, BATTERY_TOKEN, battery_serialized_size());
     battery_state read;
-    memcpy(&read, bytes + head, sizeof read);
+    memcpy(&read, bytes + head, sizeof read);      /* padding too: the bytes are the state's */
     if (read.phase < BATTERY_INSTANTIATED || read.phase > BATTERY_TERMINATED)
         return fail(log, "deserialize: the state's phase %d is not one of this battery's", read.phase);
-    *s = read;
+    memcpy(s, &read, sizeof read);
     return 0;
 }

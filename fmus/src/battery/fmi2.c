@@ -141,13 +141,13 @@ NO_VARIABLES_OF(SetString, fmi2String, const)
 fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
     if (!*FMUstate && !(*FMUstate = malloc(sizeof(battery_state))))
         return refuse(c, "fmi2GetFMUstate: out of memory");
-    *(battery_state *)*FMUstate = ((instance *)c)->state;
+    memcpy(*FMUstate, &((instance *)c)->state, sizeof(battery_state));
     return fmi2OK;
 }
 
 fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
     if (!FMUstate) return refuse(c, "fmi2SetFMUstate: no state given");
-    ((instance *)c)->state = *(battery_state *)FMUstate;
+    memcpy(&((instance *)c)->state, FMUstate, sizeof(battery_state));
     return fmi2OK;
 }
 
@@ -179,7 +179,7 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
         return fmi2Error;
     if (!*FMUstate && !(*FMUstate = malloc(sizeof(battery_state))))
         return refuse(c, "fmi2DeSerializeFMUstate: out of memory");
-    *(battery_state *)*FMUstate = read;
+    memcpy(*FMUstate, &read, sizeof read);
     return fmi2OK;
 }
 

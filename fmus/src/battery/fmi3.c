@@ -227,13 +227,13 @@ fmi3Status fmi3GetVariableDependencies(fmi3Instance c, fmi3ValueReference depend
 fmi3Status fmi3GetFMUState(fmi3Instance c, fmi3FMUState *FMUState) {
     if (!*FMUState && !(*FMUState = malloc(sizeof(battery_state))))
         return refuse(c, "fmi3GetFMUState: out of memory");
-    *(battery_state *)*FMUState = ((instance *)c)->state;
+    memcpy(*FMUState, &((instance *)c)->state, sizeof(battery_state));
     return fmi3OK;
 }
 
 fmi3Status fmi3SetFMUState(fmi3Instance c, fmi3FMUState FMUState) {
     if (!FMUState) return refuse(c, "fmi3SetFMUState: no state given");
-    ((instance *)c)->state = *(battery_state *)FMUState;
+    memcpy(&((instance *)c)->state, FMUState, sizeof(battery_state));
     return fmi3OK;
 }
 
@@ -264,7 +264,7 @@ fmi3Status fmi3DeserializeFMUState(fmi3Instance c, const fmi3Byte serializedStat
     if (battery_deserialize(&read, serializedState, size, LOG(c)) != 0) return fmi3Error;
     if (!*FMUState && !(*FMUState = malloc(sizeof(battery_state))))
         return refuse(c, "fmi3DeserializeFMUState: out of memory");
-    *(battery_state *)*FMUState = read;
+    memcpy(*FMUState, &read, sizeof read);
     return fmi3OK;
 }
 
