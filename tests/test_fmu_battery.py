@@ -110,19 +110,19 @@ def _fmu_name(keyword: str) -> str:
     return {native: fmu for fmu, native in PARAMETERS.items()}[keyword]
 
 
-def _hours(seed: int, net, renewable: np.ndarray):
+def _hours(seed: int, net, renewable: np.ndarray, n: int = HOURS):
     """Seeded random hours in blocks of export (it charges to soc_max), peak (it discharges
     to soc_min) and quiet load, with setpoints that are NaN in some hours and numbers, also
     outside the window, in others: the native battery's inputs of each hour."""
     rng = np.random.default_rng(seed)
     n_bus, n_gen, n_th = net.n_bus, len(net.gens.kind), int(np.sum(np.array(net.gens.kind) == "thermal"))
-    regime = np.repeat(rng.integers(0, 3, HOURS // 12 + 1), 12)[:HOURS]
-    load_total = np.choose(regime, [rng.uniform(0.5, 1.5, HOURS), rng.uniform(3.0, 5.0, HOURS),
-                                    rng.uniform(1.5, 2.5, HOURS)])
-    ren_total = np.choose(regime, [rng.uniform(2.0, 3.5, HOURS), rng.uniform(0.0, 0.8, HOURS),
-                                   rng.uniform(0.0, 0.5, HOURS)])
+    regime = np.repeat(rng.integers(0, 3, n // 12 + 1), 12)[:n]
+    load_total = np.choose(regime, [rng.uniform(0.5, 1.5, n), rng.uniform(3.0, 5.0, n),
+                                    rng.uniform(1.5, 2.5, n)])
+    ren_total = np.choose(regime, [rng.uniform(2.0, 3.5, n), rng.uniform(0.0, 0.8, n),
+                                   rng.uniform(0.0, 0.5, n)])
     hours = []
-    for k in range(HOURS):
+    for k in range(n):
         load = rng.dirichlet(np.ones(n_bus)) * load_total[k]
         gen = rng.uniform(0.0, 0.3, n_gen)
         gen[renewable] = rng.dirichlet(np.ones(renewable.size)) * ren_total[k]
@@ -220,6 +220,26 @@ def test_the_fmu_equals_the_native_battery_hour_by_hour(fmus, native_year, versi
     lo, hi = native[:-1, OUTPUTS.index("p_lo_mw")], native[:-1, OUTPUTS.index("p_hi_mw")]
     assert np.sum(p_set > hi) > 50 and np.sum(p_set < lo) > 50 and np.isnan(p_set).sum() > 500
     assert np.sum(hi < 0) > 10                 # hours at soc_min where it must charge
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+def test_steps_of_other_lengths_are_native_hours_of_h_over_3600(fmus, version, tmp_path):
+    net = load_system("ieee33")
+    bat = Battery("battery", net, bus=18, **CASES["lossy"])
+    bat.setup([0], [0])
+    fmu = Driven(fmus[version], version, tmp_path, CASES["lossy"])
+    fmu.fmu.exitInitializationMode()
+    steps = np.random.default_rng(4).choice([900.0, 1800.0, 3600.0, 7200.0, 10800.0], 400)
+    t_s = 0.0
+    for h_s, hour in zip(steps, _hours(16, net, bat.renewable, steps.size)):
+        bat.set_inputs(hour)
+        bat.do_step(t_s / 3600.0, h_s / 3600.0)
+        fmu.set(_fmu_inputs(hour, bat.renewable))
+        fmu.step(t_s, h_s)
+        t_s += h_s
+        assert np.array_equal(fmu.get(), [bat.outputs()[name][0] for name in OUTPUTS])
+    assert fmu.get(["time"])[0] == t_s
+    fmu.close()
 
 
 @pytest.mark.parametrize("version", VERSIONS)
