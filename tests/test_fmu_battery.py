@@ -361,6 +361,6 @@ def test_the_build_battery_command(tmp_path):
     parser = argparse.ArgumentParser(prog="twin.fmu")
     register(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(["build-battery", "--fmi", "3", "-o", str(tmp_path)])
-    assert args.func(args) == 0
+    assert args.run(args) == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["battery-fmi3.fmu"]
     assert parser.parse_args(["build-battery"]).out == Path("fmus")

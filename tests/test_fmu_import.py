@@ -125,7 +125,7 @@ def test_the_fmus_state_is_checkpointed_and_a_resumed_run_continues_exactly(fmus
     with build(scenario) as first:
         first.setup()
         first.run(120)
-        save_state(first.scheduler.get_state(), tmp_path / "ckpt")
+        save_state(tmp_path / "ckpt", first.scheduler.get_state())
     with build(scenario) as second:
         second.setup()
         second.scheduler.set_state(load_state(tmp_path / "ckpt"))
@@ -196,14 +196,12 @@ def rewrite(fmu: Path, out: Path, *, xml=None, rename=None) -> Path:
 def test_a_model_exchange_only_fmu_is_refused(fmus, tmp_path):
     def to_me(text: str) -> str:
         import re
-        text = re.sub(r"<CoSimulation\b[^>]*?/>",
-                      '<ModelExchange modelIdentifier="battery"/>', text, flags=re.S)
-        return text
+        return re.sub(r"<CoSimulation\b[^>]*[^/]>.*?</CoSimulation>|<CoSimulation\b[^>]*/>",
+                      '<ModelExchange modelIdentifier="battery"/>', text, count=1, flags=re.S)
     path = fmu_scenario(tmp_path, fmus[2])
     rewrite(fmus[2], tmp_path / "fmus" / "battery-fmi2.fmu", xml=to_me)
     text = problems(path)
-    assert "model exchange only" in text or "does not validate" in text
-    assert "battery-fmi2.fmu" in text
+    assert "model exchange only" in text and "battery-fmi2.fmu" in text
 
 
 def test_a_binary_for_another_platform_is_refused(fmus, tmp_path):

@@ -361,7 +361,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("-o", "--out", type=Path, default=Path("fmus"),
                         help="the folder to write the FMUs into (default: fmus)")
     parser.add_argument("--cc", default=None, help="the C compiler (default: $CC, else cc)")
-    parser.set_defaults(func=_build_command)
+    parser.set_defaults(run=_build_command)
     return parser
 
 

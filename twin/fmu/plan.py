@@ -163,21 +163,25 @@ def read_checked(path: Path, validate: bool = True) -> tuple[Any, int]:
     except zipfile.BadZipFile:
         raise ValueError("not an FMU (not a zip archive)") from None
     try:
-        problems = validate_fmu(str(path)) if validate else []
         md = fmpy.read_model_description(str(path), validate=False)
     except Exception as exc:            # fmpy's parser on a damaged description
-        problems = [f"{type(exc).__name__}: {exc}"]
-    if problems:
-        more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""
-        raise ValueError("its model description does not validate: " + "; ".join(
-            str(p) for p in problems[:3]) + more + (" (validate: false in the component's "
-                                                     "params runs it all the same)"))
+        raise ValueError(f"its model description cannot be read: {type(exc).__name__}: "
+                         f"{exc}") from None
     version = int(str(md.fmiVersion).split(".")[0])
     if version not in (2, 3):
         raise ValueError(f"FMI {md.fmiVersion}: twin runs FMI 2.0 and 3.0 co-simulation FMUs")
     if md.coSimulation is None:
         raise ValueError("it supports model exchange only; twin steps co-simulation FMUs "
                          "(export it for co-simulation)")
+    try:
+        problems = validate_fmu(str(path)) if validate else []
+    except Exception as exc:
+        problems = [f"{type(exc).__name__}: {exc}"]
+    if problems:
+        more = f" (and {len(problems) - 3} more)" if len(problems) > 3 else ""
+        raise ValueError("its model description does not validate: " + "; ".join(
+            str(p) for p in problems[:3]) + more + (" (validate: false in the component's "
+                                                     "params runs it all the same)"))
     missing = _platform_binary(path, md, version)
     if missing:
         raise ValueError(missing)
