@@ -173,7 +173,7 @@ def _network_file(source: Path) -> Path | None:
 def _build(script: Path, dest: Path, project_files: Sequence[Path]) -> Path:
     """pythonfmu's build; the script's module and folder leave this process again afterwards
     (the builder imports the script and puts its folder on ``sys.path``)."""
-    from pythonfmu.builder import FmuBuilder  # type: ignore[import-untyped]
+    from pythonfmu.builder import FmuBuilder
 
     dest.mkdir()
     before = list(sys.path)

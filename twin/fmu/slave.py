@@ -36,9 +36,9 @@ from pathlib import Path
 from typing import Any, Collection, Mapping
 
 import numpy as np
-from pythonfmu import (Boolean, Fmi2Causality, Fmi2Slave,  # type: ignore[import-untyped]
+from pythonfmu import (Boolean, Fmi2Causality, Fmi2Slave,
                        Fmi2Variability, Integer, Real)
-from pythonfmu.default_experiment import DefaultExperiment  # type: ignore[import-untyped]
+from pythonfmu.default_experiment import DefaultExperiment
 
 from twin.components.base import HOURS_PER_YEAR, Component, Port
 from twin.fmu.names import STEP_S, axis_labels, port_record, scalar_names
