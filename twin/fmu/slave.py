@@ -29,6 +29,7 @@ setpoint". Where an input and an output of a component share a port name (the gr
 from __future__ import annotations
 
 import dataclasses
+import functools
 import inspect
 import json
 from dataclasses import dataclass
@@ -107,12 +108,13 @@ class PortLayout:
     start: np.ndarray | None = None
     """Inputs: one start value per scalar (NaN: not given)."""
 
-    @property
+    @functools.cached_property
     def shape(self) -> tuple[int, ...]:
         return tuple(len(x) for x in self.labels)
 
-    @property
+    @functools.cached_property
     def size(self) -> int:
+        """(cached: the hour reads it per port, and a frozen dataclass keeps its labels)"""
         return int(np.prod(self.shape, dtype=np.int64))
 
     @property
@@ -386,6 +388,39 @@ class TwinSlave(Fmi2Slave):
         twice = sorted({n for n in names if names.count(n) > 1})
         if twice:
             raise ValueError(f"{self.modelName}: variable names used twice: {', '.join(twice)}")
+        # where each input and output scalar sits in _u / _y, by value reference: get_real
+        # and set_real read and write those arrays in one step instead of a closure per scalar
+        by_name = {v.name: vr for vr, v in self.vars.items()}
+        self._u_at = {by_name[n]: x.offset + j for x in self.input_ports
+                      for j, n in enumerate(x.variables)}
+        self._y_at = {by_name[n]: x.offset + j for x in self.output_ports
+                      for j, n in enumerate(x.variables)}
+        self._picks: dict[tuple, tuple[str, np.ndarray] | None] = {}
+
+    def _pick(self, vrs) -> tuple[str, np.ndarray] | None:
+        """Which array (``u`` or ``y``) and positions ``vrs`` are, where they are all inputs or
+        all outputs; None for anything else (parameters, a mix), which goes scalar by scalar."""
+        key = tuple(vrs)
+        if key not in self._picks:
+            pick = None
+            for name, at in (("y", self._y_at), ("u", self._u_at)):
+                if key and all(vr in at for vr in key):
+                    pick = (name, np.array([at[vr] for vr in key], dtype=np.int64))
+                    break
+            self._picks[key] = pick
+        return self._picks[key]
+
+    def get_real(self, vrs):
+        pick = self._pick(vrs)
+        if pick is None:
+            return super().get_real(vrs)
+        return (self._y if pick[0] == "y" else self._u)[pick[1]].tolist()
+
+    def set_real(self, vrs, values):
+        pick = self._pick(vrs)
+        if pick is None or pick[0] != "u":
+            return super().set_real(vrs, values)       # names what is not an input
+        self._u[pick[1]] = np.asarray(values, dtype=float)
 
     # closures per scalar: pythonfmu calls a variable's getter and setter with no context
     def _param_getter(self, name: str):
