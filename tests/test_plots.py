@@ -27,10 +27,12 @@ def _metrics(n_hours: int = 72, scenarios=(0, 1), seed: int = 0) -> pd.DataFrame
         ren = avail * rng.uniform(0.7, 1.0, n_hours)
         thermal = np.full(n_hours, 20.0)
         loss = 0.03 * load
-        penalty = np.where(rng.random(n_hours) < 0.1, -10.0, 0.0)
+        flags = {c: rng.random(n_hours) < 0.05 for c in plots.VIOLATION_CLASSES}
+        penalty = -10.0 * sum(f.astype(float) for f in flags.values())
         frames.append(pd.DataFrame({
             "t_h": t, "scenario": s, "hour_of_year": t % 8760,
-            "reward": 30 + rng.normal(0, 1, n_hours) + penalty, "penalty": penalty,
+            "timestamp": pd.Timestamp("2018-01-01") + pd.to_timedelta(t, "h"),
+            "reward": 30 + rng.normal(0, 1, n_hours) + penalty, "penalty": penalty, **flags,
             "p_load_mw": load, "p_renewable_avail_mw": avail, "p_renewable_mw": ren,
             "p_curtailed_mw": avail - ren, "p_thermal_mw": thermal,
             "p_slack_mw": load + loss - ren - thermal, "p_loss_mw": loss,
@@ -87,11 +89,11 @@ def test_daily_energy_sums_hand_made_example():
 @pytest.mark.parametrize("n_hours", [24, 72, 30])
 def test_metric_figures_are_valid_pngs(tmp_path, n_hours):
     metrics = _metrics(n_hours)
-    for func, kw in ((plots.daily_renewables, {}), (plots.generation_mix, {}),
-                     (plots.reward_trace, {}), (plots.reward_trace, {"hours": 12})):
-        path = tmp_path / f"{func.__name__}_{len(kw)}.png"
-        assert func(metrics, path, scenario=1, title="test case", **kw) == path
-        _assert_png(path)
+    for func in (plots.daily_renewables, plots.generation_mix, plots.daily_violations):
+        for table in (metrics, metrics.drop(columns="timestamp")):     # calendar or run days
+            path = tmp_path / f"{func.__name__}_{table.shape[1]}.png"
+            assert func(table, path, scenario=1, title="test case", controller="ip") == path
+            _assert_png(path)
 
 
 def test_voltage_heatmap_is_valid_png(tmp_path):
@@ -108,10 +110,12 @@ def test_voltage_heatmap_year_118_bus_is_fast(tmp_path):
     assert elapsed < 5.0, f"8760 h x 118 bus heat map took {elapsed:.2f} s"
 
 
-def test_write_all_writes_four_files_and_no_temporaries(tmp_path):
+def test_write_all_writes_five_files_and_no_temporaries(tmp_path):
     out = tmp_path / "figs"
-    written = plots.write_all({"metrics": _metrics(), "buses": _buses()}, out, title="t")
-    names = {"voltage_heatmap.png", "daily_renewables.png", "generation_mix.png", "reward.png"}
+    written = plots.write_all({"metrics": _metrics(), "buses": _buses()}, out, title="t",
+                              controller="nominal")
+    names = {"voltage_heatmap.png", "voltage_profile.png", "daily_renewables.png",
+             "generation_mix.png", "violations.png"}
     assert {p.name for p in written} == names
     assert {p.name for p in out.iterdir()} == names       # no leftover temporary files
     for p in written:
@@ -120,12 +124,13 @@ def test_write_all_writes_four_files_and_no_temporaries(tmp_path):
 
 def test_write_all_skips_absent_tables(tmp_path):
     written = plots.write_all({"buses": _buses()}, tmp_path)
-    assert [p.name for p in written] == ["voltage_heatmap.png"]
+    assert [p.name for p in written] == ["voltage_heatmap.png", "voltage_profile.png"]
 
 
-@pytest.mark.parametrize("func", [plots.daily_renewables, plots.generation_mix, plots.reward_trace])
+@pytest.mark.parametrize("func", [plots.daily_renewables, plots.generation_mix,
+                                  plots.daily_violations])
 def test_missing_metrics_column_is_named(tmp_path, func):
-    column = "p_slack_mw" if func is not plots.reward_trace else "penalty"
+    column = "p_slack_mw" if func is not plots.daily_violations else "branch_rating"
     with pytest.raises(ValueError, match=rf"'metrics'.*{column}"):
         func(_metrics().drop(columns=[column]), tmp_path / "x.png")
     assert not (tmp_path / "x.png").exists()
@@ -140,4 +145,73 @@ def test_missing_buses_columns_are_named(tmp_path):
 
 def test_absent_scenario_lists_present_ones(tmp_path):
     with pytest.raises(ValueError, match=r"scenario 7.*\[0, 1\]"):
-        plots.reward_trace(_metrics(), tmp_path / "x.png", scenario=7)
+        plots.daily_violations(_metrics(), tmp_path / "x.png", scenario=7)
+
+
+# (height, width) in pixels of each figure write_all draws: its size in inches x DPI
+SIZES = {"voltage_heatmap.png": (660, 1320), "voltage_profile.png": (600, 1320),
+         "daily_renewables.png": (780, 1320), "generation_mix.png": (660, 1320),
+         "violations.png": (900, 1320)}
+
+
+def test_every_figure_has_its_size(tmp_path):
+    written = plots.write_all({"metrics": _metrics(), "buses": _buses()}, tmp_path,
+                              feeder={b: b - 1 for b in range(2, 11)})
+    assert {p.name for p in written} == set(SIZES)
+    for p in written:
+        assert imread(p).shape[:2] == SIZES[p.name], p.name
+
+
+def test_daily_violation_hours_hand_made_example():
+    t = np.arange(30)                                   # day 0 full, day 1 six hours
+    metrics = pd.DataFrame({"t_h": t, "scenario": 0, "reward": np.where(t < 24, 2.0, 5.0),
+                            "load_voltage": t % 12 == 0, "gen_q": t >= 20,
+                            "branch_rating": False, "power_balance": t == 29,
+                            "timestamp": pd.Timestamp("2019-05-01 00:00") + pd.to_timedelta(t, "h")})
+    daily = plots.daily_violation_hours(metrics.sample(frac=1, random_state=2), 0)
+    assert daily["hours"].tolist() == [24, 6]
+    assert daily["load_voltage"].tolist() == [2, 1]
+    assert daily["gen_q"].tolist() == [4, 6]
+    assert daily["branch_rating"].tolist() == [0, 0]
+    assert daily["power_balance"].tolist() == [0, 1]
+    assert daily["reward_mean"].tolist() == [2.0, 5.0]
+    assert daily["start"].tolist() == [pd.Timestamp("2019-05-01"), pd.Timestamp("2019-05-02")]
+
+
+def test_daily_energy_days_start_at_their_first_timestamp():
+    m = _metrics(50, scenarios=(0,))
+    assert plots.daily_energy(m)["start"].tolist() == list(
+        pd.date_range("2018-01-01", periods=3, freq="D"))
+    assert "start" not in plots.daily_energy(m.drop(columns="timestamp"))
+
+
+def test_voltage_quantiles_leave_blank_hours_out():
+    buses = _buses(n_hours=48, n_bus=5, scenarios=(0, 1))
+    buses.loc[(buses.scenario == 0) & (buses.t_h == 7), "vm_pu_3"] = np.nan
+    buses.loc[buses.scenario == 0, "vm_pu_5"] = np.nan          # never seen: NaN, not an error
+    q = plots.voltage_quantiles(buses, 0)
+    assert q.index.tolist() == ["1", "2", "3", "4", "5"]
+    one = buses[buses.scenario == 0]
+    vm3 = one["vm_pu_3"].dropna().to_numpy()
+    assert q.loc["3"].tolist() == [vm3.min(), np.median(vm3), vm3.max()]
+    assert q.loc["5"].isna().all()
+
+
+def test_the_heat_map_scale_follows_the_data_not_the_limits():
+    rng = np.random.default_rng(5)
+    vm = 1.0 + rng.uniform(-0.004, 0.003, (33, 1000))
+    vm[0, 0] = 0.97                                      # one extreme value does not set it
+    half = plots.colour_half_width(vm)
+    assert 0.0035 < half < 0.0041
+    assert plots.colour_half_width(np.full((3, 4), 1.0)) == 1e-3
+    assert plots.colour_half_width(np.full((3, 4), np.nan)) == 1e-3
+
+
+def test_laterals_break_the_profile_where_they_leave_the_main_feeder():
+    ids = [str(b) for b in range(1, 34)]
+    # the IEEE 33-bus feeder: 1-18 main, 19-22 from 2, 23-25 from 3, 26-33 from 6
+    parent = {b: b - 1 for b in range(2, 34)}
+    parent.update({19: 2, 23: 3, 26: 6})
+    runs = plots._chains(ids, parent)
+    assert [ids[r[0]] for r in runs] == ["1", "19", "23", "26"]
+    assert plots._chains(ids, None) == [list(range(33))]

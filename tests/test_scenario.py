@@ -137,7 +137,7 @@ def test_cli_short_run_writes_the_results_folder(tmp_path):
     names = {p.name for p in out.iterdir()}
     assert {"metrics.csv", "buses.csv", "generators.csv", "renewables.csv", "summary.json",
             "events.csv", "voltage_heatmap.png", "daily_renewables.png", "generation_mix.png",
-            "reward.png"} <= names
+            "violations.png", "voltage_profile.png"} <= names
     assert not any(n.startswith(".") or n == "checkpoint" for n in names)
     s = json.loads((out / "summary.json").read_text())
     assert s["hours"] == 30 and s["seeds"] == [3]

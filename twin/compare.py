@@ -173,11 +173,12 @@ def _write(out: Path, meta: dict, results: list[dict], plot: bool) -> None:
                                                                 encoding="utf-8"))
     _write_json(out / "comparison.json", {"meta": meta, "results": results})
     if plot and results:
-        reward_plot(results, out / "eval_rewards.png")
+        reward_plot(results, out / "eval_rewards.png", title=meta["scenario"].get("name", ""))
 
 
-def reward_plot(results: list[dict], path: Path, hours: int = 100) -> None:
-    """Mean reward at each episode hour, one line per controller (paper Fig. eval_res)."""
+def reward_plot(results: list[dict], path: Path, hours: int = 100, title: str = "") -> None:
+    """Mean reward at each episode hour, one line per controller (paper Fig. eval_res);
+    ``title``: the scenario's name, for the figure's title."""
     from matplotlib.figure import Figure
 
     from twin.plots import DPI
@@ -189,7 +190,7 @@ def reward_plot(results: list[dict], path: Path, hours: int = 100) -> None:
         ax.plot(np.arange(1, y.size + 1), y, label=r["key"], lw=1.4)
     n = results[0]["n_episodes"]
     ax.set(xlabel="hour of the episode", ylabel=f"reward (mean of {n} episodes)",
-           title="Evaluation rewards")
+           title=f"Evaluation rewards — {title}" if title else "Evaluation rewards")
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize="small")
     fig.tight_layout()
