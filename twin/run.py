@@ -4,10 +4,12 @@ Writes into the results folder (``--out``, default ``results/<scenario name>``):
 
 - ``metrics``, ``buses``, ``generators``, ``renewables`` (and ``branches``, ``devices``)
   hourly tables as Parquet (or CSV), one row per hour and scenario;
-- ``summary.json``: the scenario, seeds, package versions, the run's shares
-  of hours with violations, energy totals, SCORE / alpha_vol / alpha_RER of
+- ``summary.json``: the scenario, seeds, the versions of the packages that ran, the
+  policy file and its SHA-256 (a ``ddpg`` run), the run's shares of hours with
+  violations, energy totals (``load_mwh``, ...), SCORE / alpha_vol / alpha_RER of
   the run and of the paper's evaluation protocol, and the wall times;
-- PNG plots (voltage heat map, daily renewables, generation mix, reward);
+- PNG plots (:func:`twin.plots.write_all`: voltage heat map and feeder profile, daily
+  renewables, generation mix, violations per day and class);
 - ``events.csv``: the faults that happened, and when; ``timing.csv``: each
   hour's wall time of the controller, the power flow and the other components.
 
@@ -31,6 +33,7 @@ computed), 130 interrupted.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import sys
@@ -48,16 +51,18 @@ from twin.components.base import ComponentError
 from twin.components.reward import HourlyMetrics
 from twin.errors import RunError
 from twin.protocol import Beside, cpus, evaluate_protocol
-from twin.recorder import Recorder
+from twin.recorder import Recorder, arrow_table
 from twin.results import ResultsError, ResultsFolder
 from twin.scenario import Scenario, ScenarioError, load_scenario, notes
 
 __all__ = ["run_scenario", "evaluate_protocol", "RunError", "main"]
 
 PACKAGES = ("twin", "numpy", "scipy", "numba", "simpy", "pandas", "pyyaml", "pyarrow",
-            "matplotlib")
-
-
+            "matplotlib", "tqdm", "gymnasium", "highspy")
+"""The packages every run has (twin's dependencies): their versions go into the summary."""
+OPTIONAL_PACKAGES = {"torch": "torch", "safetensors": "safetensors", "cyipopt": "cyipopt",
+                     "fmpy": "fmpy", "pythonfmu": "pythonfmu"}
+"""Distribution -> module of the optional packages: recorded where the run imported them."""
 
 
 def run_scenario(scenario: Scenario, out_dir: str | Path, *, resume: bool = False,
@@ -124,7 +129,9 @@ def run_scenario(scenario: Scenario, out_dir: str | Path, *, resume: bool = Fals
         if (scenario.outputs.plots if plots is None else plots):
             from twin import plots as twin_plots
             twin_plots.write_all(_mask_diverged(tables), out,
-                                 title=scenario.name or Path(scenario.source).stem)
+                                 title=scenario.name or Path(scenario.source).stem,
+                                 controller=scenario.controller.name,
+                                 feeder=_feeder(twin), vm_limits=_vm_limits(twin))
         remove_checkpoints(ckpt_dir)
     return summary
 
@@ -236,7 +243,9 @@ def _write_tables(rec: Recorder, out: Path, scenario: Scenario) -> dict:
         df = rec.table(name)
         tables[name] = df
         if scenario.outputs.format == "parquet":
-            _replace_file(out / f"{name}.parquet", lambda p, df=df: df.to_parquet(p, index=False))
+            import pyarrow.parquet as pq  # type: ignore[import-untyped]
+            table = arrow_table(df, rec.units(name))
+            _replace_file(out / f"{name}.parquet", lambda p, t=table: pq.write_table(t, p))
         else:
             _replace_file(out / f"{name}.csv", lambda p, df=df: df.to_csv(p, index=False))
     timing = rec.timing_table()
@@ -261,6 +270,23 @@ def _mask_diverged(tables: dict) -> dict:
     return {**tables, "buses": buses}
 
 
+def _feeder(twin: Twin) -> dict[int, int] | None:
+    """Each bus id's parent bus id along a radial feeder (for the voltage profile); None if meshed."""
+    net = twin.net
+    if not net.topology.is_radial:
+        return None
+    parent = net.topology.parent
+    return {int(net.bus_id[i]): int(net.bus_id[parent[i]]) for i in range(net.n_bus)
+            if parent[i] >= 0}
+
+
+def _vm_limits(twin: Twin) -> tuple[float, float]:
+    """The voltage band every load bus is held to (the tightest, where buses differ), p.u."""
+    net = twin.net
+    load = np.setdiff1d(np.arange(net.n_bus), [net.slack])
+    return float(np.max(net.vm_min_pu[load])), float(np.min(net.vm_max_pu[load]))
+
+
 def _write_json(path: Path, data: dict) -> None:
     def default(x):
         if isinstance(x, np.generic):
@@ -278,13 +304,29 @@ def _write_events(path: Path, twin: Twin) -> None:
 
 
 def _versions() -> dict:
+    """Python's and the packages' versions: twin's dependencies, and the optional ones imported."""
     out: dict[str, str | None] = {"python": sys.version.split()[0]}
-    for pkg in PACKAGES:
+    used = [d for d, module in OPTIONAL_PACKAGES.items() if module in sys.modules]
+    for pkg in PACKAGES + tuple(used):
         try:
             out[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:
             out[pkg] = None
     return out
+
+
+def _policy(controller) -> dict | None:
+    """The policy file a learned controller decides with (``ddpg``'s ``checkpoint``): the path
+    and the SHA-256 of its bytes, so that a summary names exactly the weights that ran."""
+    path = getattr(controller, "checkpoint", None)
+    if not isinstance(path, (str, os.PathLike)) or not Path(path).is_file():
+        return None
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return {"path": str(Path(path).resolve()), "sha256": digest.hexdigest(),
+            "bytes": Path(path).stat().st_size}
 
 
 def _summary(twin: Twin, rec: Recorder, scenario: Scenario, wall: float) -> dict:
@@ -299,7 +341,8 @@ def _summary(twin: Twin, rec: Recorder, scenario: Scenario, wall: float) -> dict
     share["reverse_flow"] = float(np.mean(a["p_slack_mw"] < 0))
     share["renewables_exceed_load"] = float(np.mean(a["p_renewable_avail_mw"] > a["p_load_mw"]))
     share["curtailment"] = float(np.mean(a["p_curtailed_mw"] > 1e-9))
-    energy = {f"{k[2:] if k.startswith('p_') else k}_mwh": float(a[k].sum() / twin.n_scenarios)
+    # p_load_mw summed over 1-h rows is load_mwh
+    energy = {f"{k[2:-3]}_mwh": float(a[k].sum() / twin.n_scenarios)
               for k in ("p_load_mw", "p_renewable_avail_mw", "p_renewable_mw", "p_curtailed_mw",
                         "p_thermal_mw", "p_loss_mw")}
     energy["grid_import_mwh"] = float(np.maximum(a["p_slack_mw"], 0).sum() / twin.n_scenarios)
@@ -310,7 +353,9 @@ def _summary(twin: Twin, rec: Recorder, scenario: Scenario, wall: float) -> dict
             for k in ("charge_mwh", "discharge_mwh", "self_discharge_mwh"):
                 energy[f"storage_{k}"] = energy.get(f"storage_{k}", 0.0) + part[k]
     times = twin.scheduler.times
-    extra = {"components": parts} if parts else {}
+    extra: dict[str, Any] = {"components": parts} if parts else {}
+    if (policy := _policy(twin.controller)) is not None:
+        extra["policy"] = policy
     return {
         "scenario": scenario.to_dict(), "seeds": list(twin.seeds),
         "start_hours": list(twin.start_hours), "hours": hours, "versions": _versions(),

@@ -16,6 +16,7 @@ import math
 import re
 import typing
 from dataclasses import dataclass, field
+from datetime import date, datetime
 from typing import Any, Callable, Iterator, Mapping
 
 from twin.errors import TwinError
@@ -101,6 +102,19 @@ def plain_name(v: str) -> str | None:
         return (f"must be a plain name (letters, digits, '_', '-', '.', '+'; no path "
                 f"separators or '..'), got {show(v)}; the results folder is chosen with --out")
     return None
+
+
+def a_date(v) -> str | None:
+    """A calendar day: YAML's ``2019-01-01`` (a date), or the same as a string."""
+    if isinstance(v, date) and not isinstance(v, datetime):
+        return None
+    if isinstance(v, str):
+        try:
+            date.fromisoformat(v)
+            return None
+        except ValueError:
+            pass
+    return f"expected a date as YYYY-MM-DD (2019-01-01), got {show(v)}"
 
 
 def show(value: Any, n: int = 80) -> str:
@@ -218,6 +232,15 @@ class OutputSpec:
     format: str = _doc("parquet or csv", "parquet", one_of("parquet", "csv"))
     plots: bool = _doc("write the PNG plots", True)
     checkpoint_every_h: int = _doc("hours between checkpoints (0: none)", 1000, at_least(0))
+    start_date: date = _doc("calendar day of hour 0 of the year (the tables' timestamp: this day "
+                            "00:00 plus start_hour plus t_h); 2018-01-01, a Monday as the "
+                            "RTS-79 load year's first day is, in a year of 365 days",
+                            date(2018, 1, 1), a_date)
+
+    def __post_init__(self) -> None:
+        # a quoted "2019-01-01" (or one from JSON) is as good as YAML's unquoted date
+        if isinstance(self.start_date, str):
+            object.__setattr__(self, "start_date", date.fromisoformat(self.start_date))
 
 
 @dataclass(frozen=True)
