@@ -95,12 +95,16 @@ def _calendar(rows: pd.DataFrame) -> pd.Series | None:
     return pd.to_datetime(rows["timestamp"])
 
 
-def _date_axis(ax, days: int | None = None) -> None:
-    """Calendar ticks: months over a year, days over weeks; ``days``: a daily plot of that
-    many days, whose ticks are never finer than a day (a 12:00 tick would fall mid-bar)."""
-    if days is not None and days <= 31:
-        ax.xaxis.set_major_locator(mdates.DayLocator(interval=max(1, days // 10)))
-        ax.xaxis.set_major_formatter(mdates.DateFormatter("%d %b"))
+def _date_axis(ax, bars: np.ndarray | None = None) -> None:
+    """Calendar ticks: months over a year, days or hours over shorter spans. ``bars``: the
+    centres of a daily plot's bars; up to 31 of them are ticked one by one, each labelled
+    with its day's first hour (its time too where the run's days do not start at 00:00)."""
+    if bars is not None and len(bars) <= 31:
+        starts = [mdates.num2date(v - 0.5) for v in bars]
+        fmt = "%d %b" if all(d.hour == 0 for d in starts) else "%d %b\n%H:%M"
+        ax.set_xticks(bars, [d.strftime(fmt) for d in starts])
+        if "%H" in fmt:
+            ax.set_xlabel("each bar: the 24 h from the time under it")
         return
     locator = mdates.AutoDateLocator(minticks=4, maxticks=13)
     ax.xaxis.set_major_locator(locator)
@@ -151,7 +155,7 @@ def _day_x(daily: pd.DataFrame) -> tuple[np.ndarray, bool]:
 def _day_axis(ax, x: np.ndarray, style: dict, calendar: bool) -> None:
     ax.set_xlim(x[0] - 0.5 - style["width"] / 4, x[-1] + 0.5 + style["width"] / 4)
     if calendar:
-        _date_axis(ax, len(x))
+        _date_axis(ax, x)
         return
     # A tick per day for short runs; a one-day run would otherwise get fractional days.
     if len(x) <= 31:
