@@ -303,6 +303,8 @@ def voltage_profile(buses: pd.DataFrame, path: str | os.PathLike, *, scenario: i
     x = np.arange(len(ids))
     fig = Figure(figsize=(11, 5), layout="constrained")
     ax = fig.add_subplot()
+    last = [-99, -99]                      # where the labels of the two rows last stood
+    gap = max(2, int(np.ceil(0.04 * len(ids))))   # bus positions a label takes, about
     for k, run in enumerate(_chains(ids, feeder)):
         ax.fill_between(x[run], vmin[run], vmax[run], color="#9ecae1", alpha=0.6, linewidth=0,
                         label="min–max over the run" if k == 0 else None)
@@ -310,9 +312,11 @@ def voltage_profile(buses: pd.DataFrame, path: str | os.PathLike, *, scenario: i
                 label="median" if k == 0 else None)
         if k and feeder:
             ax.axvline(run[0] - 0.5, color="0.6", linewidth=0.6)
-            ax.annotate(f"from {feeder.get(int(ids[run[0]]), '?')}", (run[0] - 0.4, 1.0),
-                        xycoords=("data", "axes fraction"), va="top", fontsize="x-small",
-                        color="0.35")
+            row = 0 if run[0] - last[0] >= gap else 1     # a second row where they crowd
+            last[row] = run[0]
+            ax.annotate(f"from {feeder.get(int(ids[run[0]]), '?')}",
+                        (run[0] - 0.4, 1.0 - 0.035 * row), xycoords=("data", "axes fraction"),
+                        va="top", fontsize="x-small", color="0.35")
     finite = np.isfinite(qs)
     low = float(np.min(qs[finite])) if finite.any() else lo
     high = float(np.max(qs[finite])) if finite.any() else hi
