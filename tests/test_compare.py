@@ -43,7 +43,9 @@ def test_table_files_and_the_same_episodes_for_everyone(scenario_file, tmp_path,
     row = table.iloc[0]
     assert row.score == pytest.approx(alone["score"], rel=1e-12)
     assert row.alpha_vol_percent == pytest.approx(alone["alpha_vol_percent"], rel=1e-12)
-    saved = json.loads((out / "comparison.json").read_text())["results"]
+    written = json.loads((out / "comparison.json").read_text())
+    assert written["versions"]["numpy"] and written["versions"]["highspy"]
+    saved = written["results"]
     np.testing.assert_allclose(saved[0]["hourly_reward"], alone["hourly_reward"], rtol=1e-12)
     # an optimizer that starts from the nominal action can only do better on every episode hour
     assert table.score[1] >= table.score[0] - 1e-9

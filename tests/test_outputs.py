@@ -227,3 +227,17 @@ def test_a_ddpg_run_records_its_policy_file_and_hash(short33, tmp_path):
     written = json.loads((tmp_path / "summary.json").read_text())
     assert written["policy"]["sha256"] == summary["policy"]["sha256"]
     assert written["versions"]["torch"] and written["versions"]["safetensors"]
+
+
+def test_device_columns_carry_their_ports_units(tmp_path):
+    sc = load_scenario(SCENARIOS / "battery_33.yaml")
+    sc = sc.replace(hours=3, outputs=dataclasses.replace(sc.outputs, tables=("metrics", "devices"),
+                                                         format="parquet"))
+    twin_run.run_scenario(sc, tmp_path, progress=False, evaluate=False, plots=False,
+                          log=lambda s: None)
+    schema = pq.read_schema(tmp_path / "devices.parquet")
+    unit = {f.name: f.metadata[b"unit"] for f in schema if f.metadata}
+    assert unit["battery_e_mwh"] == b"MWh" and unit["battery_p_mw"] == b"MW"
+    assert unit["battery_soc"] == b"1" and unit["t_h"] == b"h"
+    df = pd.read_parquet(tmp_path / "devices.parquet")
+    assert (df.filter(like="battery_").dtypes == np.float64).all()

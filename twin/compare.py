@@ -16,7 +16,7 @@ Writes into the results folder (``--out``, default
 - ``eval_rewards.png``: the reward at each hour of the episodes, averaged
   over them, for the first 100 hours (paper Fig. eval_res);
 - ``comparison.json``: all of it, plus each controller's hourly reward
-  and the messages it left (hours it could not serve).
+  and the messages it left (hours it could not serve), and the packages' versions.
 
 The results are written after each controller; ``--resume`` skips the
 controllers already evaluated on the same scenario and episodes. Every
@@ -40,7 +40,7 @@ from twin.checks import check_controller
 from twin.control import ControllerNameError
 from twin.results import ResultsError, ResultsFolder
 from twin.errors import TwinError
-from twin.run import RunError, _replace_file, _write_json, _meta, evaluate_protocol
+from twin.run import RunError, _replace_file, _versions, _write_json, _meta, evaluate_protocol
 from twin.scenario import ControllerSpec, Scenario, ScenarioError, load_scenario
 
 __all__ = ["compare", "main"]
@@ -171,7 +171,9 @@ def _write(out: Path, meta: dict, results: list[dict], plot: bool) -> None:
     _replace_file(out / "comparison.csv", lambda p: table.to_csv(p, index=False))
     _replace_file(out / "comparison.md", lambda p: p.write_text(markdown(table),
                                                                 encoding="utf-8"))
-    _write_json(out / "comparison.json", {"meta": meta, "results": results})
+    # the versions beside the meta, not in it: a resume compares the meta only
+    _write_json(out / "comparison.json", {"meta": meta, "versions": _versions(),
+                                          "results": results})
     if plot and results:
         reward_plot(results, out / "eval_rewards.png", title=meta["scenario"].get("name", ""))
 
