@@ -16,7 +16,7 @@ Writes into the results folder (``--out``, default
 - ``eval_rewards.png``: the reward at each hour of the episodes, averaged
   over them, for the first 100 hours (paper Fig. eval_res);
 - ``comparison.json``: all of it, plus each controller's hourly reward
-  and the messages it left (hours it could not serve).
+  and the messages it left (hours it could not serve), and the packages' versions.
 
 The results are written after each controller; ``--resume`` skips the
 controllers already evaluated on the same scenario and episodes. Every
@@ -40,7 +40,7 @@ from twin.checks import check_controller
 from twin.control import ControllerNameError
 from twin.results import ResultsError, ResultsFolder
 from twin.errors import TwinError
-from twin.run import RunError, _replace_file, _write_json, _meta, evaluate_protocol
+from twin.run import RunError, _replace_file, _versions, _write_json, _meta, evaluate_protocol
 from twin.scenario import ControllerSpec, Scenario, ScenarioError, load_scenario
 
 __all__ = ["compare", "main"]
@@ -171,13 +171,16 @@ def _write(out: Path, meta: dict, results: list[dict], plot: bool) -> None:
     _replace_file(out / "comparison.csv", lambda p: table.to_csv(p, index=False))
     _replace_file(out / "comparison.md", lambda p: p.write_text(markdown(table),
                                                                 encoding="utf-8"))
-    _write_json(out / "comparison.json", {"meta": meta, "results": results})
+    # the versions beside the meta, not in it: a resume compares the meta only
+    _write_json(out / "comparison.json", {"meta": meta, "versions": _versions(),
+                                          "results": results})
     if plot and results:
-        reward_plot(results, out / "eval_rewards.png")
+        reward_plot(results, out / "eval_rewards.png", title=meta["scenario"].get("name", ""))
 
 
-def reward_plot(results: list[dict], path: Path, hours: int = 100) -> None:
-    """Mean reward at each episode hour, one line per controller (paper Fig. eval_res)."""
+def reward_plot(results: list[dict], path: Path, hours: int = 100, title: str = "") -> None:
+    """Mean reward at each episode hour, one line per controller (paper Fig. eval_res);
+    ``title``: the scenario's name, for the figure's title."""
     from matplotlib.figure import Figure
 
     from twin.plots import DPI
@@ -189,7 +192,7 @@ def reward_plot(results: list[dict], path: Path, hours: int = 100) -> None:
         ax.plot(np.arange(1, y.size + 1), y, label=r["key"], lw=1.4)
     n = results[0]["n_episodes"]
     ax.set(xlabel="hour of the episode", ylabel=f"reward (mean of {n} episodes)",
-           title="Evaluation rewards")
+           title=f"Evaluation rewards — {title}" if title else "Evaluation rewards")
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize="small")
     fig.tight_layout()
