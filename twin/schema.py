@@ -303,11 +303,14 @@ class Scenario:
 # twin.build.model_class (they live in twin.components, which build on this module)
 COMPONENT_MODELS = {
     "load": {"rts79": "twin.components.load:Load",
-             "replay": "twin.components.replay:ReplayLoad"},
+             "replay": "twin.components.replay:ReplayLoad",
+             "timeseries": "twin.components.timeseries:TimeSeriesLoad"},
     "wind": {"weibull": "twin.components.wind:WindFarm",
-             "replay": "twin.components.replay:ReplayWind"},
+             "replay": "twin.components.replay:ReplayWind",
+             "timeseries": "twin.components.timeseries:TimeSeriesWind"},
     "solar": {"lognormal": "twin.components.solar:SolarPV",
-              "replay": "twin.components.replay:ReplaySolar"},
+              "replay": "twin.components.replay:ReplaySolar",
+              "timeseries": "twin.components.timeseries:TimeSeriesSolar"},
 }
 PLANT_MODELS = {
     "battery": "twin.components.battery:Battery",
@@ -317,8 +320,11 @@ PLANT_MODELS = {
 by :func:`twin.wiring.resolve_component`."""
 PLANT_BUILDER_ARGS = {"name", "net"}
 """A plant component's arguments the builder fills, never the scenario."""
-BUILDER_ARGS = {"name", "p_rated_mw", "p_peak_mw", "q_peak_mvar", "profile"}
-"""A component model's arguments the builder fills from the network, never from the scenario."""
+BUILDER_ARGS = {"name", "p_rated_mw", "p_peak_mw", "q_peak_mvar", "profile", "names", "base_dir",
+                "run_hours"}
+"""A component model's arguments the builder fills from the network (and, for the user's
+files, from the scenario's folder and hours: :func:`twin.wiring._data_args`), never from the
+scenario's section."""
 
 
 def read_fields(cls, raw: Any, path: str, problems: list[str], skip=frozenset(),

@@ -140,17 +140,34 @@ def model_class(section: str, model: str) -> type[Component]:
 
 
 # -- the paper's plant -----------------------------------------------------------------------
+def _data_args(cls: Callable[..., Component], ctx: BuildContext, names) -> dict:
+    """What a model that reads the user's files (:mod:`twin.components.timeseries`) takes from
+    the builder, where its constructor asks for it: the names its columns go by (the units',
+    or the buses' numbers), the scenario's folder (a relative path is read against it) and
+    the hours the run plays (a file shorter than a year must hold them)."""
+    sc = ctx.scenario
+    given = {"names": tuple(names), "base_dir": Path(sc.source).parent if sc.source else None,
+             "run_hours": (sc.start_hour, sc.hours)}
+    takes = inspect.signature(cls).parameters
+    return {k: v for k, v in given.items() if k in takes}
+
+
 def _load(ctx: BuildContext) -> Component:
     spec, net = ctx.scenario.load, ctx.net
     make: Callable[..., Component] = model_class("load", spec.model)     # the model's own keywords
-    return make(name="load", p_peak_mw=net.p_load_mw, q_peak_mvar=net.q_load_mvar, **spec.params)
+    extra = _data_args(make, ctx, (str(int(b)) for b in net.bus_id))
+    return make(name="load", p_peak_mw=net.p_load_mw, q_peak_mvar=net.q_load_mvar, **extra,
+                **spec.params)
 
 
 def _renewable(section: str, kind: str) -> Callable[[BuildContext], Component]:
     def make(ctx: BuildContext) -> Component:
         spec = getattr(ctx.scenario, section)
         model: Callable[..., Component] = model_class(section, spec.model)   # its own keywords
-        return model(name=section, p_rated_mw=ctx.net.gens.p_max_mw[ctx.index[kind]], **spec.params)
+        units = ctx.index[kind]
+        extra = _data_args(model, ctx, (ctx.net.gens.name[i] for i in units))
+        return model(name=section, p_rated_mw=ctx.net.gens.p_max_mw[units], **extra,
+                     **spec.params)
     return make
 
 
