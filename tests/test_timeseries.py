@@ -369,7 +369,7 @@ def test_a_missing_or_unreadable_file_is_named(tmp_path):
     (tmp_path / "latin.csv").write_bytes("hour,W1\n0,\xe91\n".encode("latin-1"))
     with pytest.raises(ValueError, match=r"latin\.csv: cannot be read as CSV"):
         TimeSeriesWind("wind", [1.0], path="latin.csv", base_dir=tmp_path)
-    with pytest.raises(ValueError, match=r"path: give the file of the wind series"):
+    with pytest.raises(ValueError, match=r"^path: give the file of the series"):
         TimeSeriesWind("wind", [1.0])
 
 
@@ -420,11 +420,16 @@ def user_files(folder: Path, net_units=5) -> None:
     rows = range(48)
     data.joinpath("p.csv").write_text(
         "hour," + ",".join(f"B{b}" for b in range(2, 34)) + "\n"
-        + "".join(f"{h}," + ",".join(["0.05"] * 32) + "\n" for h in rows))
+        + "".join(f"{h}," + ",".join([str(load_mw(h))] * 32) + "\n" for h in rows))
     for name, prefix in (("w.csv", "W"), ("s.csv", "S")):
         data.joinpath(name).write_text(
             "hour," + ",".join(f"{prefix}{i}" for i in range(1, net_units + 1)) + "\n"
-            + "".join(f"{h}," + ",".join(["0.25"] * net_units) + "\n" for h in rows))
+            + "".join(f"{h}," + ",".join([str(0.25 + 0.01 * (h % 24))] * net_units) + "\n"
+                      for h in rows))
+
+
+def load_mw(h: int) -> float:
+    return 0.05 + 0.001 * (h % 7)
 
 
 def test_a_scenario_reads_its_files_against_its_folder(tmp_path):
@@ -438,7 +443,7 @@ def test_a_scenario_reads_its_files_against_its_folder(tmp_path):
     out = tw.components["solar"].outputs()
     assert np.all(out["p_quantiles_mw"] == out["p_avail_mw"][..., None])
     np.testing.assert_array_equal(tw.components["load"].outputs()["p_load_mw"][0, 1:],
-                                  np.full(32, 0.05))
+                                  np.full(32, load_mw(23)))          # the last hour run
     with pytest.raises(ScenarioError) as err:                 # 48 rows do not hold 40..63
         build(sc.replace(start_hour=40))
     assert re.search(r"wind: path: data/w\.csv: 48 rows .* the run plays hours 40\.\.63",
@@ -455,14 +460,17 @@ def test_scenario_problems_are_listed_together(tmp_path):
         load_scenario(path)
     msg = str(err.value)
     assert "solar.quantile: unknown key (did you mean 'quantiles'?)" in msg
-    fine = path.read_text().replace("quantile: value", "quantiles: value")
+    fine = path.read_text().replace("quantile: value", "quantiles: valu").replace(
+        "data/s.csv", "data/gone.parquet")
     path.write_text(fine)
     with pytest.raises(ScenarioError) as err:
         build(load_scenario(path))
     msg = str(err.value)
-    assert "2 problems" in msg
+    assert "3 problems" in msg              # one per section; solar: its option and its file
     assert "load: path: data/none.csv: no file" in msg
     assert "wind: unit: 'kW' is not known; known: MW, pu" in msg
+    assert re.search(r"solar: quantiles: 'valu' is not known \(did you mean 'value'\?\); "
+                     r"known: month_hour, value; path: data/gone\.parquet: no file", msg)
 
 
 def test_read_series_is_cached_per_version_of_the_file(tmp_path):
@@ -472,3 +480,25 @@ def test_read_series_is_cached_per_version_of_the_file(tmp_path):
     assert read_series(str(f)) is first
     f.write_text("hour,W1\n0,1\n1,2\n2,3\n")
     assert read_series(str(f)).rows == 3
+
+
+def test_a_twin_resumed_from_a_saved_state_continues_the_same(tmp_path):
+    """The series components keep no state but the hour: a saved twin continues exactly."""
+    user_files(tmp_path)
+    path = tmp_path / "mine.yaml"
+    path.write_text(SCENARIO.replace("hours: 24", "hours: 30"))
+    sc = load_scenario(path)
+    whole = build(sc)
+    whole.setup()
+    rec = Recorder(whole, ["metrics"], 30)
+    whole.run(20, [rec])
+    saved = whole.scheduler.get_state()
+    whole.run(10, [rec])
+    again = build(sc)
+    again.setup()
+    again.scheduler.set_state(saved)
+    tail = Recorder(again, ["metrics"], 10, t0_h=20)
+    again.run(10, [tail])
+    for col in ("reward", "p_load_mw", "p_renewable_avail_mw", "renewable_cost"):
+        np.testing.assert_array_equal(tail.arrays[("metrics", col)],
+                                      rec.arrays[("metrics", col)][20:], err_msg=col)

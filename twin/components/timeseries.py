@@ -131,9 +131,32 @@ def _raise(problems: list[str]) -> None:
 
 
 class _Played(Component):
-    """What the three series components share: the rows each scenario plays."""
+    """What the three series components share: reading a file, the rows each scenario plays."""
 
     series: Series
+    names: tuple[str, ...] = ()
+
+    def _file(self, key: str, path: str, options: dict, what: str, base_dir, run_hours,
+              problems: list[str], **match) -> tuple[Series, np.ndarray, np.ndarray] | None:
+        """``path`` read and its columns matched to :attr:`names`: the series, each name's
+        column (-1: none) and the (rows, names) values, 0 where a name has no column; None
+        where it has problems, which go into ``problems`` under ``key``."""
+        found: list[str] = []
+        got = None
+        if not isinstance(path, str) or not path:
+            found.append("give the file of the series (.csv or .parquet)")
+        elif options["time"] in TIME_RULES and options["columns"] in COLUMN_RULES:
+            try:                                       # (a bad option is named already)
+                s = read_series(path, base_dir, options["time"])
+            except ValueError as exc:
+                found.append(str(exc))
+            else:
+                index = column_index(s, self.names, options["columns"], what, problems=found,
+                                     **match)
+                got = s, index, np.where(index >= 0, s.values[:, np.maximum(index, 0)], 0.0)
+                found += _window_problem(s, run_hours)
+        problems.extend(f"{key}: {p}" for p in found)
+        return None if found else got
 
     def _check_setup(self) -> None:
         late = self.start_h >= self.series.rows
@@ -180,28 +203,26 @@ class _TimeSeriesPlants(_Played):
         self.names = tuple(str(x) for x in names) if names is not None else \
             tuple(f"{i + 1}" for i in range(n))
         problems: list[str] = []
-        _options(problems, unit=unit, columns=columns, time=time, quantiles=quantiles)
+        options = dict(unit=unit, columns=columns, time=time, quantiles=quantiles)
+        _options(problems, **options)
         if isinstance(n_quantiles, bool) or not isinstance(n_quantiles, (int, np.integer)) \
                 or n_quantiles < 1:
             problems.append(f"n_quantiles: must be an integer >= 1, got {n_quantiles!r}")
-        if not isinstance(path, str) or not path:
-            problems.append(f"path: give the file of the {self.kind} series (.csv or .parquet)")
-        _raise(problems)
-        try:
-            self.series = read_series(path, base_dir, time)
-        except ValueError as exc:
-            _raise([f"path: {exc}"])
-        s = self.series
-        index = column_index(s, self.names, columns, f"{self.kind} unit", problems=problems)
-        data = s.values[:, np.maximum(index, 0)]
-        if not problems:
+        got = self._file("path", path, options, f"{self.kind} unit", base_dir, run_hours,
+                         problems)
+        if got is not None and unit in UNITS:
+            s, index, data = got
+            found: list[str] = []
             if unit == "pu":
-                _check_range(s, data, index, problems, np.ones(n), lambda i: "1 p.u. (the rating)")
+                _check_range(s, data, index, found, np.ones(n), lambda i: "1 p.u. (the rating)")
             else:
-                _check_range(s, data, index, problems, self.p_rated_mw,
+                _check_range(s, data, index, found, self.p_rated_mw,
                              lambda i: f"the unit's rating, {self.p_rated_mw[i]:g} MW")
-        problems += _window_problem(s, run_hours)
-        _raise([f"path: {p}" for p in problems])
+            problems.extend(f"path: {p}" for p in found)
+        _raise(problems)
+        assert got is not None
+        self.series, _, data = got
+        s = self.series
         self.unit, self.quantiles, self.n_quantiles = unit, quantiles, int(n_quantiles)
         self.path = path
         # pu: per unit of the rating, times p_rated_mw as the replay does; MW: the values
@@ -300,19 +321,17 @@ class TimeSeriesLoad(_Played):
         self.names = tuple(str(x) for x in names) if names is not None else \
             tuple(str(i + 1) for i in range(n))
         problems: list[str] = []
-        _options(problems, unit=unit, columns=columns, time=time)
-        if not isinstance(path, str) or not path:
-            problems.append("path: give the file of the load series (.csv or .parquet)")
+        options = dict(unit=unit, columns=columns, time=time)
+        _options(problems, **options)
+        self.path, self.q_path, self.unit = path, q_path, unit
+        p = self._bus_values("path", path, options, self.p_peak_mw, base_dir, run_hours,
+                             problems)
+        q = None
         if not isinstance(q_path, str):
             problems.append(f"q_path: expected a file name, got {q_path!r}")
-        _raise(problems)
-        self.path, self.q_path, self.unit = path, q_path, unit
-        p = self._read("path", path, base_dir, time, columns, self.p_peak_mw, run_hours,
-                       problems)
-        q = None
-        if q_path:
-            q = self._read("q_path", q_path, base_dir, time, columns, self.q_peak_mvar,
-                           run_hours, problems, signed=True)
+        elif q_path:
+            q = self._bus_values("q_path", q_path, options, self.q_peak_mvar, base_dir,
+                                 run_hours, problems, signed=True)
             if p is not None and q is not None and q.shape != p.shape:
                 problems.append(f"q_path: {q.shape[0]} rows, but path has {p.shape[0]}: "
                                 "one Q row for each P row")
@@ -332,28 +351,25 @@ class TimeSeriesLoad(_Played):
             a.setflags(write=False)
         self._peak_total = float(row_sum(self.p_peak_mw))
 
-    def _read(self, key: str, path: str, base_dir, time: str, columns: str, peak: np.ndarray,
-              run_hours, problems: list[str], signed: bool = False) -> np.ndarray | None:
-        """The (rows, n_bus) values of ``path``, 0 for a bus without a column; None: problems."""
-        try:
-            s = read_series(path, base_dir, time)
-        except ValueError as exc:
-            problems.append(f"{key}: {exc}")
+    def _bus_values(self, key: str, path: str, options: dict, peak: np.ndarray, base_dir,
+                    run_hours, problems: list[str], signed: bool = False) -> np.ndarray | None:
+        """The (rows, n_bus) values of ``path`` (P, or Q where ``signed``), 0 for a bus
+        without a column; None where it has problems."""
+        got = self._file(key, path, options, "bus", base_dir, run_hours, problems,
+                         aliases=bus_aliases, required=list(peak > 0))
+        if got is None or options["unit"] not in UNITS:
             return None
-        if key == "path":
-            self.series = s
+        s, index, data = got
         found: list[str] = []
-        index = column_index(s, self.names, columns, "bus", aliases=bus_aliases,
-                             required=list(peak > 0), problems=found)
-        data = np.where(index >= 0, s.values[:, np.maximum(index, 0)], 0.0)
-        if not found and not signed:
+        if not signed:
             _check_range(s, data, index, found)
-        if not found and self.unit == "pu":
+        if options["unit"] == "pu":
             for i in np.flatnonzero((index >= 0) & (peak == 0)):
                 if np.any(data[:, i] != 0):
                     found.append(f"{s.shown}: bus {self.names[i]} has no peak load, so a per-"
                                  "unit column cannot give it load; give the file in MW")
-        found += _window_problem(s, run_hours)
+        if key == "path":
+            self.series = s
         problems.extend(f"{key}: {p}" for p in found)
         return None if found else data
 
