@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 
 from twin.build import build
-from twin.components.base import HOURS_PER_YEAR
+from twin.components.base import HOURS_PER_YEAR, ComponentError
 from twin.components.load import Load, rts79_profile
 from twin.components.replay import ReplayWind
 from twin.components.series_file import read_series
@@ -91,7 +91,7 @@ def replayed(tmp_path_factory):
     for key, (values, cols) in series.items():
         df = frame(values, cols)
         files[key] = write_csv(df, folder / f"{key}.csv")
-        df.to_parquet(folder / f"{key}.parquet", index=False)
+        df.assign(timestamp=STAMPS_2020).to_parquet(folder / f"{key}.parquet", index=False)
     return {"base": base, "twin": tw, "rec": rec, "load": load, "series": series,
             "files": files, "folder": folder}
 
@@ -106,14 +106,14 @@ def timeseries_scenario(replayed, suffix=".csv", **extra):
 
 def test_a_year_from_the_files_equals_the_replayed_year(replayed):
     """Every metric of the year, played from CSV files of the replay's MW, equals the replayed
-    year: bit for bit, but for the five that read the quantiles (to 1e-12; the file's MW are
-    divided by the rating for them, the replay multiplies its per-unit values)."""
+    year: bit for bit, but for the five that read the quantiles (to 1e-14, measured 5e-16: the
+    file's MW are divided by the rating for them, the replay multiplies its per-unit values)."""
     tw, rec, load = play(timeseries_scenario(replayed))
     src = replayed["rec"]
     for col in OUTPUTS:
         a, b = src.arrays[("metrics", col)], rec.arrays[("metrics", col)]
         if col in QUANTILE_COLUMNS:
-            np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12, err_msg=col)
+            np.testing.assert_allclose(b, a, rtol=1e-14, atol=1e-15, err_msg=col)  # ~5e-16
         else:
             np.testing.assert_array_equal(b, a, err_msg=col)
     for key in src.arrays:
@@ -502,3 +502,29 @@ def test_a_twin_resumed_from_a_saved_state_continues_the_same(tmp_path):
     for col in ("reward", "p_load_mw", "p_renewable_avail_mw", "renewable_cost"):
         np.testing.assert_array_equal(tail.arrays[("metrics", col)],
                                       rec.arrays[("metrics", col)][20:], err_msg=col)
+
+
+def test_offsets_are_compared_in_utc_and_many_problems_are_counted(tmp_path):
+    """Across a change of daylight saving time (+01:00 to +02:00) the hours are consecutive;
+    a column of bad cells lists eight and counts the rest."""
+    text = ("timestamp,W1,W2\n2019-03-31T00:00+01:00,1,1\n2019-03-31T01:00+01:00,2,1\n"
+            "2019-03-31T03:00+02:00,3,1\n2019-03-31T04:00+02:00,4,1\n")
+    unit = wind(tmp_path, text)
+    assert unit.series.hour_of_day.tolist() == [23, 0, 1, 2]          # UTC
+    np.testing.assert_array_equal(unit.series.values[:, 0], [1, 2, 3, 4])
+    bad = "hour,W1,W2\n" + "".join(f"{h},x{h},1\n" for h in range(20))
+    with pytest.raises(ValueError, match=r"line 9 \(hour 7\), column W1: 'x7' is not a number; "
+                                         r"\.\.\. and 12 more like these$"):
+        wind(tmp_path, bad, name="bad.csv")
+
+
+def test_a_row_that_starts_after_a_short_file_is_refused_at_setup(tmp_path):
+    unit = wind(tmp_path, "hour,W1,W2\n" + good_rows(24))
+    unit.setup([3, 20], [0, 1])       # rows within the data
+    assert unit.outputs()["p_avail_mw"][1, 0] == (20 % 5) / 2
+    unit.do_step(3, 1.0)
+    with pytest.raises(ComponentError, match=r"hour of year 24 is beyond the 24 rows of w\.csv"):
+        unit.do_step(4, 1.0)          # a run past the end (the build refuses it for the year)
+    with pytest.raises(ValueError, match=r"scenario 1 starts at hour of year 30, after the 24 "
+                                         r"rows of w\.csv"):
+        unit.setup([3, 30], [0, 1])
