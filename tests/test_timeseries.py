@@ -381,6 +381,7 @@ def test_load_files_checks(tmp_path):
     (tmp_path / "neg.csv").write_text("hour,2,3\n0,0.5,1\n1,-0.5,1\n")
     (tmp_path / "one.csv").write_text("hour,1,2,3\n0,0.5,0.5,0.5\n")
     (tmp_path / "two.csv").write_text("hour,2\n0,0.5\n")
+    (tmp_path / "both.csv").write_text("hour,2,B2,3\n0,0.5,0.5,1\n")
 
     def load(**kw):
         return TimeSeriesLoad("load", p_peak, q_peak, names=names, base_dir=tmp_path, **kw)
@@ -399,6 +400,8 @@ def test_load_files_checks(tmp_path):
         load(path="one.csv", unit="pu")
     with pytest.raises(ValueError, match=r"path: two\.csv: no column for bus\(s\) 3"):
         load(path="two.csv")
+    with pytest.raises(ValueError, match=r"both\.csv: columns '2' and 'B2' both give bus 2"):
+        load(path="both.csv")
     with pytest.raises(ValueError, match=r"run plays hours 0\.\.48"):
         load(path="p.csv", run_hours=(0, 49))
 

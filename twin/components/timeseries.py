@@ -63,14 +63,18 @@ def column_index(series: Series, names: Sequence[str], rule: str, what: str,
         return np.arange(n) if len(series.columns) == n else np.full(n, -1)
     owner = {alias: i for i, name in enumerate(names) for alias in aliases(name)}
     index = np.full(n, -1)
+    shown = ", ".join(names[:12]) + (", ..." if n > 12 else "")
     for j, col in enumerate(series.columns):
-        if col in owner:
+        if col not in owner:
+            near = difflib.get_close_matches(col, list(owner), n=1)
+            hint = f" (did you mean {near[0]!r}?)" if near else ""
+            problems.append(f"{series.shown}: column {col!r} is no {what} of the network"
+                            f"{hint}; {what}s: {shown}")
+        elif index[owner[col]] >= 0:
+            problems.append(f"{series.shown}: columns {series.columns[index[owner[col]]]!r} "
+                            f"and {col!r} both give {what} {names[owner[col]]}")
+        else:
             index[owner[col]] = j
-            continue
-        near = difflib.get_close_matches(col, list(owner), n=1)
-        hint = f" (did you mean {near[0]!r}?)" if near else ""
-        problems.append(f"{series.shown}: column {col!r} is no {what} of the network{hint}; "
-                        f"{what}s: {', '.join(names)}")
     need = [True] * n if required is None else required
     missing = [names[i] for i in range(n) if index[i] < 0 and need[i]]
     if missing and rule == "name":
