@@ -531,3 +531,13 @@ def test_a_row_that_starts_after_a_short_file_is_refused_at_setup(tmp_path):
     with pytest.raises(ValueError, match=r"scenario 1 starts at hour of year 30, after the 24 "
                                          r"rows of w\.csv"):
         unit.setup([3, 30], [0, 1])
+
+
+def test_columns_by_position_read_the_value_columns_in_order(tmp_path):
+    by_name = wind(tmp_path, "hour,W2,W1\n0,1,2\n1,3,4\n")              # named: any order
+    by_place = wind(tmp_path, "hour,first,second\n0,2,1\n1,4,3\n", name="p.csv",
+                    columns="position")
+    for unit in (by_name, by_place):
+        unit.setup([1], [0])
+    np.testing.assert_array_equal(by_name.outputs()["p_avail_mw"], [[4.0, 3.0]])
+    np.testing.assert_array_equal(by_place.outputs()["p_avail_mw"], [[4.0, 3.0]])
