@@ -1,8 +1,11 @@
 """The twin as a Gymnasium environment: the same components, power flow and reward as ``twin.run``.
 
-``TwinEnv(scenario)`` (registered as ``twin/Grid-v0``) builds the scenario's
-twin with a controller whose action comes from outside, and steps it one hour
-per :meth:`TwinEnv.step`:
+``TwinEnv(scenario)`` (registered as ``twin/Grid-v0`` on ``import twin``, its
+spec's ``max_episode_steps`` the default 128 hours) builds the scenario's twin
+with a controller whose action comes from outside (:mod:`twin.envaction`), and
+steps it one hour per :meth:`TwinEnv.step`. ``scenario`` defaults to the
+shipped ``year_33``, found from any directory; a network's name (``"ieee33"``)
+stands for its shipped year scenario (:data:`NETWORK_SCENARIOS`).
 
 - **Action** ``a`` in [-1, 1]^(2 n_gen): the first n_gen entries are each
   unit's active power, mapped linearly onto the hour's bounds (paper
@@ -37,152 +40,59 @@ per :meth:`TwinEnv.step`:
   between the components that make it (weather, load) and the controller
   (:meth:`twin.scheduler.Scheduler.run`'s ``pause_before``), so the agent sees
   the hour it acts for, as every controller in ``twin.run`` does.
+  ``observation="compact"`` gives instead one vector of X_t (or the last
+  ``recent_hours`` X) and Z_t, 408 floats on 33 buses (:mod:`twin.envobs`).
 - **Reward**: the metrics component's, Eq. (reward_func) with the -10
   penalties. ``info`` holds the hour's metrics (``j_vol``, ``j_rer``,
   ``n_violated``, ...), the largest branch loading (``branch_loading_max_percent``)
   and the largest load-bus deviation from 1 p.u. (``vm_dev_max_pu``).
 - **Episodes**: ``episode_hours`` (128) hours from a start hour drawn by
-  ``reset(seed=...)`` with room for the weekly history: the twin runs the
-  505 hours before it under ``nominal`` to fill the history, in the same
-  weather and load (the weather seed is drawn with the start hour). A power
-  flow that does not converge ends the episode (``terminated``); the end of
-  the hours truncates it. The same seed gives the same episode bit for bit.
+  ``reset(seed=...)`` with room for the history, or ``reset(options={"start_hour": h})``:
+  the twin runs the 505 hours before it (compact: ``recent_hours``) under
+  ``nominal`` to fill the history, in the same weather and load (the weather
+  seed is drawn with the start hour). A power flow that does not converge ends
+  the episode (``terminated``); the end of the hours truncates it. The same seed gives the same episode bit for bit.
+- **Rendering** (``render_mode``): ``"rgb_array"``, the voltage profile of the
+  last solved hour as an image; ``"ansi"``, that hour as text (:mod:`twin.render`).
 
 ``TwinVectorEnv(scenario, num_envs)`` (Gymnasium's vector API; also
 ``gymnasium.make_vec("twin/Grid-v0", num_envs, vectorization_mode="vector_entry_point")``)
 steps ``num_envs`` such episodes through one batched twin: episodes that start
 together share its warm-up and each hour's batched power flow. Its row i is,
 bit for bit, ``TwinEnv.reset(seed=s + i)``'s episode; rows autoreset on the
-step after they end.
+step after they end (or in the same step: ``autoreset_mode``).
+:class:`twin.sb3.TwinSB3VecEnv` is it as a Stable-Baselines3 ``VecEnv``.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import cast
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from twin import ENV_ID
 from twin.build import Twin, build
 from twin.components.base import HOURS_PER_YEAR
 from twin.components.reward import HourlyMetrics
-from twin.control import Action, Controller, ControllerStage, Observation
-from twin.features import hour_feature_size, hour_features, node_feature_size, node_features
-from twin.nominal import NominalController
-from twin.reactive import q_window, v_setpoints
-from twin.sensitivity import correct
-from twin.scenario import Scenario, load_scenario
+from twin.control import ControllerStage
+from twin.envaction import ACTION_MODES, ExternalController, check_action_mode
+from twin.envobs import (GRAINS, HOUR, OBSERVATIONS, CompactView, WindowsView, history_lookback,
+                         window_offsets)
+from twin.features import hour_features, node_feature_size, node_features
+from twin.render import RENDER_MODES, hour_text, voltage_profile_rgb
+from twin.scenario import Scenario, ScenarioError, find_scenario, load_scenario
 
-__all__ = ["TwinEnv", "TwinVectorEnv", "ExternalController", "ACTION_MODES", "history_lookback",
-           "window_offsets"]
+__all__ = ["TwinEnv", "TwinVectorEnv", "ExternalController", "ACTION_MODES", "check_action_mode",
+           "history_lookback", "window_offsets", "ENV_ID", "NETWORK_SCENARIOS", "OBSERVATIONS",
+           "GRAINS", "HOUR", "resolve_scenario"]
 
-ENV_ID = "twin/Grid-v0"
+NETWORK_SCENARIOS = {"ieee33": "year_33", "ieee69": "year_69", "ieee118": "year_118"}
+"""A network's name stands for its shipped year scenario: ``TwinEnv("ieee33")`` is ``TwinEnv("year_33")``."""
 
-
-def window_offsets(grains: tuple[int, int, int] = (32, 16, 4), n_d: int = 24
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Hours before t of each grain's points, oldest first, each ending in 0 (X_t itself)."""
-    t_r, t_d, t_w = grains
-    return (np.arange(t_r - 1, -1, -1), n_d * np.arange(t_d - 1, -1, -1),
-            7 * n_d * np.arange(t_w - 1, -1, -1))
-
-
-def history_lookback(grains: tuple[int, int, int] = (32, 16, 4), n_d: int = 24) -> int:
-    """Hours of history the windows reach back: 504 for the paper's grains."""
-    return int(max(int(o[0]) for o in window_offsets(grains, n_d)))
-
-
-ACTION_MODES = ("q", "v")
-"""What the second n_gen action entries set: each unit's reactive output, or its voltage."""
-
-
-def check_action_mode(mode: str) -> str:
-    if mode not in ACTION_MODES:
-        raise ValueError(f"action_mode must be one of {', '.join(map(repr, ACTION_MODES))}, "
-                         f"got {mode!r}")
-    return mode
-
-
-class ExternalController(Controller):
-    """The environment's controller: acts with the normalised action it was given.
-
-    ``pending`` is the (B, 2 n_gen) action in [-1, 1] for the coming hour; with
-    none pending it acts as ``nominal`` (the history before an episode).
-    ``action_mode`` says what the second half of the entries sets (module docstring).
-    """
-
-    alias = "external"
-
-    def __init__(self, net, *, reserve_margin: float = 0.1, action_mode: str = "q",
-                 correction=None) -> None:
-        super().__init__(net)
-        self.nominal = NominalController(net, reserve_margin=reserve_margin)
-        self.action_mode = check_action_mode(action_mode)
-        if correction is not None and self.action_mode != "q":
-            raise ValueError("the correction step works on q actions (action_mode 'q')")
-        self.correction = correction
-        """:class:`twin.sensitivity.Limits` of the correction step every q action goes
-        through (:func:`twin.sensitivity.correct`), or None: the action as it is."""
-        self.pending: np.ndarray | None = None
-        self.nominal_log: list[np.ndarray] = []
-        """The normalised actions (B, 2 n_gen) ``nominal`` took in the hours without one pending
-        (in q mode its q entries are NaN: ``nominal`` sets voltages, its q is the grid's)."""
-        self.last_q_mvar: np.ndarray | None = None
-        """(B, n_gen) in q mode, the reactive output the last action asked of each unit."""
-
-    def normalise(self, obs: Observation, action: Action, q_mvar: np.ndarray | None = None
-                  ) -> np.ndarray:
-        """The inverse map: ``action``'s p and, by mode, v or q (``q_mvar``, the units' reactive
-        output, held against each unit's window at ``action.p_mw``; NaN if not given) as entries
-        in [-1, 1]. NaN where a window is a point, as a renewable unit's with nothing
-        available: any action gives that output."""
-        gens = self.net.gens
-        p = np.asarray(action.p_mw, float)
-        width_p = obs.p_hi_mw - obs.p_lo_mw
-        with np.errstate(invalid="ignore", divide="ignore"):
-            a_p = np.where(width_p > 1e-9, 2.0 * (p - obs.p_lo_mw) / width_p - 1.0, np.nan)
-            if self.action_mode == "v":
-                width = np.broadcast_to(gens.vm_max_pu - gens.vm_min_pu, width_p.shape)
-                a_2 = np.where(width > 1e-9, 2.0 * (action.vm_pu - gens.vm_min_pu) / width - 1.0,
-                               np.nan)
-            elif q_mvar is None:
-                a_2 = np.full_like(a_p, np.nan)
-            else:
-                lo, hi = q_window(self.net, p)
-                a_2 = np.where(hi - lo > 1e-9, 2.0 * (np.asarray(q_mvar, float) - lo)
-                               / (hi - lo) - 1.0, np.nan)
-        return np.clip(np.concatenate([a_p, a_2], axis=-1), -1.0, 1.0)
-
-    def act(self, obs: Observation) -> Action:
-        base = self.nominal.act(obs)
-        if self.pending is None:
-            self.nominal_log.append(self.normalise(obs, base))
-            return base
-        return self.from_normalised(obs, self.pending, base.commit)
-
-    def from_normalised(self, obs: Observation, a: np.ndarray, commit: np.ndarray | None
-                        ) -> Action:
-        """The setpoints of the normalised action ``a`` (B, 2 n_gen) for this hour."""
-        a = np.clip(np.asarray(a, dtype=float), -1.0, 1.0)
-        g = self.net.n_gen
-        gens = self.net.gens
-        u_p, u_2 = (a[:, :g] + 1.0) / 2.0, (a[:, g:] + 1.0) / 2.0
-        p = obs.p_lo_mw + u_p * (obs.p_hi_mw - obs.p_lo_mw)
-        if self.action_mode == "v":
-            v = gens.vm_min_pu + u_2 * (gens.vm_max_pu - gens.vm_min_pu)
-            return Action(p_mw=p, vm_pu=v, commit=commit)
-        p_out, on = self.model.unit_output(obs, p, commit)
-        lo, hi = q_window(self.net, p_out)
-        q = lo + u_2 * (hi - lo)
-        if self.correction is not None:
-            fixed = correct(self.model, obs, p, q, commit, limits=self.correction)
-            self.last_q_mvar = fixed.q_mvar
-            return Action(p_mw=fixed.p_mw, vm_pu=fixed.vm_pu, commit=commit)
-        held = v_setpoints(self.model, obs, p, q, commit, units=(p_out, on))
-        self.last_q_mvar = held.q_mvar
-        return Action(p_mw=p, vm_pu=held.vm_pu, commit=commit)
+RESET_OPTIONS = ("start_hour",)
 
 
 class _Cohort:
@@ -199,7 +109,7 @@ class _Cohort:
         self.twin.setup()
         self.controller = cast(ExternalController, self.twin.controller)   # built by name above
         self.controller.pending = None
-        self.net, self.offsets = env.net, env.offsets
+        self.net, self.view = env.net, env.view
         b, n, f = len(starts), env.net.n_bus, env.n_features
         self.hist = np.zeros((b, warmup + env.episode_hours, n, f), dtype=np.float32)
         self.filled = 0
@@ -237,29 +147,54 @@ class _Cohort:
                      "branch_loading_max_percent": np.max(grid["branch_loading_percent"], axis=1),
                      "vm_dev_max_pu": np.max(np.abs(grid["vm_pu"][:, load_bus] - 1.0), axis=1)}
 
-    def observation(self, row: int) -> dict[str, np.ndarray]:
-        now = self.filled - 1
-        obs = {name: np.ascontiguousarray(self.hist[row, now - o].transpose(1, 2, 0))
-               for name, o in zip(GRAINS, self.offsets)}
-        obs[HOUR] = self.hour[row].copy()
-        return obs
+    def observation(self, row: int):
+        return self.view.observe(self.hist[row], self.filled - 1, self.hour[row])
+
+    def render(self, row: int, mode: str, hour: int):
+        """Row ``row``'s last solved hour (``hour`` of the year) as ``mode`` renders it."""
+        vm = self.hist[row, self.filled - 1, :, 0]                     # |V| of X_t
+        if mode == "rgb_array":
+            return voltage_profile_rgb(self.net, vm, hour)
+        return hour_text(self.net, vm, {k: float(v[row]) for k, v in self.last.items()}, hour)
 
 
-GRAINS = ("recent", "daily", "weekly")
-HOUR = "hour"
-"""The observation's entry for Z_t, the hour the action is for (:func:`hour_features`)."""
+def resolve_scenario(scenario: str | Path | Scenario) -> Scenario:
+    """A Scenario, a scenario file, a shipped scenario's name (``year_33``) or a network's
+    (``ieee33``: :data:`NETWORK_SCENARIOS`), as a Scenario."""
+    if isinstance(scenario, Scenario):
+        return scenario
+    name = str(scenario)
+    if name in NETWORK_SCENARIOS and not Path(name).is_file():
+        name = NETWORK_SCENARIOS[name]
+    try:
+        path = find_scenario(name)
+    except ScenarioError as exc:
+        raise ScenarioError([f"{p}; or a network: {', '.join(NETWORK_SCENARIOS)}"
+                             for p in exc.problems]) from None
+    return load_scenario(path)
 
 
 class TwinEnv(gym.Env):
-    """One scenario of the twin, an hour per step (see the module docstring)."""
+    """One scenario of the twin, an hour per step (see the module docstring).
 
-    metadata = {"render_modes": []}
+    ``scenario``: a scenario, its file, a shipped scenario's name or a network's
+    (:func:`resolve_scenario`). ``observation``: ``"windows"`` (the full windows)
+    or ``"compact"`` (X of the last ``recent_hours`` hours and Z_t as one vector,
+    :class:`twin.envobs.CompactView`; its warm-up is those hours only).
+    ``render_mode``: ``"rgb_array"`` (the voltage profile of the last solved hour)
+    or ``"ansi"`` (that hour as text), :mod:`twin.render`.
+    ``reset(options={"start_hour": h})`` starts the episode at hour ``h`` of the
+    year (the weather seed is drawn as without it).
+    """
+
+    metadata = {"render_modes": list(RENDER_MODES), "render_fps": 4}
     action_space: spaces.Box                 # gymnasium declares a Space; this one is a Box
 
-    def __init__(self, scenario: str | Path | Scenario = "scenarios/year_33.yaml", *,
+    def __init__(self, scenario: str | Path | Scenario = "year_33", *,
                  episode_hours: int = 128, grains: tuple[int, int, int] = (32, 16, 4),
-                 n_d: int = 24, action_mode: str = "q") -> None:
-        self.scenario = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+                 n_d: int = 24, action_mode: str = "q", observation: str = "windows",
+                 recent_hours: int = 1, render_mode: str | None = None) -> None:
+        self.scenario = resolve_scenario(scenario)
         self.action_mode = check_action_mode(action_mode)
         if episode_hours < 1:
             raise ValueError(f"episode_hours must be >= 1, got {episode_hours}")
@@ -267,35 +202,72 @@ class TwinEnv(gym.Env):
         lengths = tuple(int(g) for g in grains)
         if len(lengths) != 3 or min(lengths) < 1:
             raise ValueError(f"grains must be three lengths >= 1 (T_r, T_d, T_w), got {grains}")
+        if observation not in OBSERVATIONS:
+            raise ValueError(f"observation must be one of {', '.join(map(repr, OBSERVATIONS))}, "
+                             f"got {observation!r}")
+        if observation == "windows" and recent_hours != 1:
+            raise ValueError("recent_hours sets the compact observation (observation='compact'); "
+                             "the windows' recent length is grains[0]")
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise ValueError(f"render_mode must be None or one of {', '.join(map(repr, RENDER_MODES))}"
+                             f", got {render_mode!r}")
+        self.render_mode = render_mode
+        self.observation = observation
         self.grains = lengths          # three, after the check (a type checker sees it too)
         self.n_d = int(n_d)
         self.offsets = window_offsets(self.grains, n_d)
-        self.lookback = history_lookback(self.grains, n_d)
-        if self.lookback + 1 + self.episode_hours > HOURS_PER_YEAR:
-            raise ValueError(f"{self.lookback} h of history and {self.episode_hours} h of "
-                             f"episode do not fit in a year")
         probe = build(self.scenario, seeds=[0], controller="twin.env:ExternalController",
                       controller_params={})
         self.net = probe.net
-        n, f, g = self.net.n_bus, node_feature_size(self.net), self.net.n_gen
+        f, g = node_feature_size(self.net), self.net.n_gen
         self.n_features = f
+        self.view: WindowsView | CompactView = (
+            WindowsView(self.net, f, self.offsets) if observation == "windows"
+            else CompactView(self.net, f, recent_hours))
+        self.lookback = self.view.lookback
+        """Hours of history the observation reaches back (504 for the windows)."""
+        if self.lookback + 1 + self.episode_hours > HOURS_PER_YEAR:
+            raise ValueError(f"{self.lookback} h of history and {self.episode_hours} h of "
+                             f"episode do not fit in a year")
         self.action_space = spaces.Box(-1.0, 1.0, (2 * g,), dtype=np.float32)
-        spaces_: dict[str, spaces.Space] = {
-            name: spaces.Box(-np.inf, np.inf, (n, f, len(o)), dtype=np.float32)
-            for name, o in zip(GRAINS, self.offsets)}
-        spaces_[HOUR] = spaces.Box(-np.inf, np.inf, (n, hour_feature_size()), dtype=np.float32)
-        self.observation_space = spaces.Dict(spaces_)
+        self.observation_space = self.view.space
         self._cohort: _Cohort | None = None
+
+    @property
+    def start_hours(self) -> tuple[int, int]:
+        """The first and last hour an episode can start at (room for the history and the episode)."""
+        return self.lookback + 1, HOURS_PER_YEAR - self.episode_hours
 
     def draw_episode(self, rng: np.random.Generator) -> tuple[int, int]:
         """An episode's start hour (room for the weekly history before it) and weather seed."""
-        start = int(rng.integers(self.lookback + 1, HOURS_PER_YEAR - self.episode_hours + 1))
+        lo, hi = self.start_hours
+        start = int(rng.integers(lo, hi + 1))
         return start, int(rng.integers(0, 2 ** 31))
 
+    def start_option(self, options: dict[str, Any] | None) -> int | None:
+        """The start hour ``reset``'s ``options`` ask for, checked; None if they ask for none."""
+        if not options:
+            return None
+        unknown = [k for k in options if k not in RESET_OPTIONS]
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {', '.join(map(repr, unknown))}; "
+                             f"the options are: {', '.join(RESET_OPTIONS)}")
+        h = options.get("start_hour")
+        if h is None:
+            return None
+        lo, hi = self.start_hours
+        if isinstance(h, bool) or not isinstance(h, (int, np.integer)) or not lo <= h <= hi:
+            raise ValueError(f"options['start_hour'] must be a whole hour in [{lo}, {hi}] (the "
+                             f"{self.lookback} h of history before it and the {self.episode_hours} h "
+                             f"of the episode must fit in the year), got {h!r}")
+        return int(h)
+
     # -- gymnasium API --------------------------------------------------------------------
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
+        asked = self.start_option(options)
         start, weather = self.draw_episode(self.np_random)
+        start = start if asked is None else asked
         self.start_hour, self.weather_seed = start, weather
         self._cohort = _Cohort(self, [start], [weather])
         self.t = 0
@@ -315,6 +287,16 @@ class TwinEnv(gym.Env):
         truncated = self.t >= self.episode_hours and not terminated
         info = {k: float(v[0]) for k, v in m.items() if k != "converged"}
         return self._cohort.observation(0), reward, terminated, truncated, info
+
+    def render(self):
+        """The last solved hour as ``render_mode`` asks: an (H, W, 3) uint8 image or a str."""
+        if self.render_mode is None:
+            gym.logger.warn("render() without a render_mode: make the environment with "
+                            f"render_mode one of {', '.join(RENDER_MODES)}")
+            return None
+        if self._cohort is None:
+            raise RuntimeError("call reset() before render()")
+        return self._cohort.render(0, self.render_mode, self.start_hour + self.t - 1)
 
     # -- pieces ---------------------------------------------------------------------------
     @property
@@ -348,27 +330,50 @@ class TwinVectorEnv(gym.vector.VectorEnv):
     Episodes that start at the same step share one batched twin (a *cohort*:
     one warm-up, one batched power flow per hour for all its rows), so a batch
     whose episodes all run their ``episode_hours`` costs one twin of
-    ``num_envs`` rows. Sub-environments autoreset on the step after they end
-    (Gymnasium's next-step mode: that step ignores their action and returns
-    the new episode's first observation with reward 0); those that end
-    together restart together in a new cohort, and a cohort whose rows have
-    all ended is dropped. ``reset(seed=s)`` seeds sub-environment i with
-    ``s + i``, so its episodes are those of ``TwinEnv.reset(seed=s + i)`` and
-    the ones that follow from that generator. ``info`` holds each hour's
-    metrics, ``start_hour`` and ``weather_seed`` as (num_envs,) arrays.
+    ``num_envs`` rows. ``reset(seed=s)`` seeds sub-environment i with ``s + i``,
+    so its episodes are those of ``TwinEnv.reset(seed=s + i)`` and the ones that
+    follow from that generator. ``info`` holds each hour's metrics,
+    ``start_hour`` and ``weather_seed`` as (num_envs,) arrays.
+
+    ``autoreset_mode`` (Gymnasium's): ``NEXT_STEP`` (the default) restarts the
+    sub-environments that ended on the step after: that step ignores their
+    action and returns the new episode's first observation with reward 0.
+    ``SAME_STEP`` restarts them at once: the step returns the new episode's
+    first observation, the last one of the ended episode in ``info["final_obs"]``
+    (an object array, None in the rows that go on; ``info["_final_obs"]`` marks
+    the rows), that episode's ``start_hour`` and ``weather_seed`` in
+    ``info["final_info"]``; the step's metrics are in ``info`` for every row
+    (SB3's convention, :mod:`twin.sb3`). Sub-environments that end together
+    restart together in a new cohort, and a cohort whose rows have all ended is
+    dropped. ``max_episode_steps`` truncates episodes sooner than
+    ``episode_hours``. The other arguments are :class:`TwinEnv`'s; ``render()``
+    gives a tuple of every row's picture.
     """
 
-    metadata = {"render_modes": [], "autoreset_mode": gym.vector.AutoresetMode.NEXT_STEP}
+    metadata = {"render_modes": list(RENDER_MODES), "render_fps": 4,
+                "autoreset_mode": gym.vector.AutoresetMode.NEXT_STEP}
     single_action_space: spaces.Box          # gymnasium declares a Space; this one is a Box
 
-    def __init__(self, scenario: str | Path | Scenario = "scenarios/year_33.yaml",
+    def __init__(self, scenario: str | Path | Scenario = "year_33",
                  num_envs: int = 8, *, episode_hours: int = 128,
                  grains: tuple[int, int, int] = (32, 16, 4), n_d: int = 24,
-                 action_mode: str = "q") -> None:
+                 action_mode: str = "q", observation: str = "windows", recent_hours: int = 1,
+                 render_mode: str | None = None,
+                 autoreset_mode: gym.vector.AutoresetMode | str = gym.vector.AutoresetMode.NEXT_STEP,
+                 max_episode_steps: int | None = None) -> None:
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        modes = (gym.vector.AutoresetMode.NEXT_STEP, gym.vector.AutoresetMode.SAME_STEP)
+        mode = next((m for m in modes if autoreset_mode in (m, m.value)), None)
+        if mode is None:
+            raise ValueError(f"autoreset_mode must be one of {', '.join(m.value for m in modes)}, "
+                             f"got {autoreset_mode!r}")
+        self.autoreset_mode = mode
+        self.metadata = {**type(self).metadata, "autoreset_mode": mode}
         self.single = TwinEnv(scenario, episode_hours=episode_hours, grains=grains, n_d=n_d,
-                              action_mode=action_mode)
+                              action_mode=action_mode, observation=observation,
+                              recent_hours=recent_hours, render_mode=render_mode)
+        self.render_mode = render_mode
         self.num_envs = int(num_envs)
         self.single_observation_space = self.single.observation_space
         self.single_action_space = self.single.action_space
@@ -376,6 +381,10 @@ class TwinVectorEnv(gym.vector.VectorEnv):
                                                               self.num_envs)
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
         self.net, self.episode_hours = self.single.net, self.single.episode_hours
+        self.max_episode_steps = self.episode_hours if max_episode_steps is None else min(
+            self.episode_hours, int(max_episode_steps))
+        """Where episodes are truncated: ``episode_hours``, or Gymnasium's time limit if sooner
+        (``make_vec`` hands over the spec's)."""
         self._rngs: list[np.random.Generator] = []
         self._where: list[tuple[_Cohort, int]] = []
         self._t = np.zeros(self.num_envs, dtype=np.int64)
@@ -383,15 +392,17 @@ class TwinVectorEnv(gym.vector.VectorEnv):
         self._start = np.zeros(self.num_envs, dtype=np.int64)
         self._weather = np.zeros(self.num_envs, dtype=np.int64)
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """``options={"start_hour": h}`` starts every sub-environment's first episode at ``h``."""
         super().reset(seed=seed)
+        asked = self.single.start_option(options)
         if seed is None:
             seeds = [int(x) for x in self.np_random.integers(0, 2 ** 31, self.num_envs)]
         else:
             seeds = [int(seed) + i for i in range(self.num_envs)]
         self._rngs = [gym.utils.seeding.np_random(s)[0] for s in seeds]
         self._where = [None] * self.num_envs            # type: ignore[list-item]
-        self._start_episodes(np.arange(self.num_envs))
+        self._start_episodes(np.arange(self.num_envs), asked)
         return self._observations(), self._info({})
 
     def step(self, actions):
@@ -402,7 +413,7 @@ class TwinVectorEnv(gym.vector.VectorEnv):
             raise ValueError(f"actions have {a.shape[1]} entries per environment; expected "
                              f"{self.single_action_space.shape[0]} (p and "
                              f"{self.single.action_mode} of each unit)")
-        restart = np.flatnonzero(self._ended)
+        restart = np.flatnonzero(self._ended)             # none in SAME_STEP mode
         live = np.flatnonzero(~self._ended)
         rewards = np.zeros(self.num_envs)
         terminated = np.zeros(self.num_envs, dtype=bool)
@@ -422,15 +433,49 @@ class TwinVectorEnv(gym.vector.VectorEnv):
                         metrics.setdefault(k, np.full(self.num_envs, np.nan))[i] = v[r]
         self._t[live] += 1
         truncated = np.zeros(self.num_envs, dtype=bool)
-        truncated[live] = (self._t[live] >= self.episode_hours) & ~terminated[live]
+        truncated[live] = (self._t[live] >= self.max_episode_steps) & ~terminated[live]
         if restart.size:
             self._start_episodes(restart)
         self._ended[:] = terminated | truncated
-        return (self._observations(), rewards, terminated, truncated, self._info(metrics))
+        if self.autoreset_mode is gym.vector.AutoresetMode.NEXT_STEP or not self._ended.any():
+            return self._observations(), rewards, terminated, truncated, self._info(metrics)
+        mask = self._ended.copy()
+        ended = np.flatnonzero(mask)
+        final_obs = np.full(self.num_envs, None, dtype=object)
+        for i in ended:
+            final_obs[i] = self._where[i][0].observation(self._where[i][1])
+        final_info = self._info({})
+        self._start_episodes(ended)
+        info = {**self._info(metrics), "final_obs": final_obs, "_final_obs": mask,
+                "final_info": final_info}
+        return self._observations(), rewards, terminated, truncated, info
+
+    def render(self):
+        """Every row's last solved hour as ``render_mode`` asks, a tuple (None without a mode)."""
+        if self.render_mode is None:
+            gym.logger.warn("render() without a render_mode: make the environment with "
+                            f"render_mode one of {', '.join(RENDER_MODES)}")
+            return None
+        if not self._rngs:
+            raise RuntimeError("call reset() before render()")
+        return tuple(c.render(j, self.render_mode, int(self._start[i] + self._t[i] - 1))
+                     for i, (c, j) in enumerate(self._where))
 
     # -- pieces ---------------------------------------------------------------------------
-    def _start_episodes(self, rows: np.ndarray) -> None:
+    @property
+    def start_hours(self) -> np.ndarray:
+        """(num_envs,) the start hour of each sub-environment's episode."""
+        return self._start.copy()
+
+    @property
+    def weather_seeds(self) -> np.ndarray:
+        """(num_envs,) the weather seed of each sub-environment's episode."""
+        return self._weather.copy()
+
+    def _start_episodes(self, rows: np.ndarray, start_hour: int | None = None) -> None:
         draws = [self.single.draw_episode(self._rngs[i]) for i in rows]
+        if start_hour is not None:
+            draws = [(start_hour, w) for _, w in draws]
         cohort = _Cohort(self.single, [d[0] for d in draws], [d[1] for d in draws])
         for j, (i, (start, weather)) in enumerate(zip(rows, draws)):
             self._where[i] = (cohort, j)
@@ -438,9 +483,11 @@ class TwinVectorEnv(gym.vector.VectorEnv):
         self._t[rows] = 0
         self._ended[rows] = False
 
-    def _observations(self) -> dict[str, np.ndarray]:
-        obs = [c.observation(j) for c, j in self._where]
-        return {name: np.stack([o[name] for o in obs]) for name in (*GRAINS, HOUR)}
+    def _observations(self):
+        space = self.single_observation_space
+        out = gym.vector.utils.create_empty_array(space, self.num_envs)
+        assert out is not None                         # a Box or a Dict of Boxes
+        return gym.vector.utils.concatenate(space, [c.observation(j) for c, j in self._where], out)
 
     def _info(self, metrics: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         return {**metrics, "start_hour": self._start.copy(), "weather_seed": self._weather.copy()}
@@ -449,12 +496,3 @@ class TwinVectorEnv(gym.vector.VectorEnv):
         """Sub-environment ``i``'s node features so far, (hours, N, F'): its history, then its episode."""
         cohort, j = self._where[i]
         return cohort.hist[j, :cohort.filled]
-
-
-def _register() -> None:
-    if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point="twin.env:TwinEnv",
-                     vector_entry_point="twin.env:TwinVectorEnv")
-
-
-_register()
