@@ -111,3 +111,14 @@ def test_the_adapter_keeps_sb3s_conventions():
     assert venv.get_attr("start_hour") == [3000] * 3
     with pytest.raises(ValueError, match="SameStep"):
         TwinSB3VecEnv(vec)
+
+
+def test_ppo_through_the_adapter_trains_the_same_twice():
+    """SB3's seed reaches the twin: the same seed, the same episodes and the same policy."""
+    def trained() -> np.ndarray:
+        venv = TwinSB3VecEnv("year_33", 2, **COMPACT)
+        model = PPO("MlpPolicy", venv, n_steps=64, seed=3)
+        model.learn(128)
+        return _parameters(model)
+
+    np.testing.assert_array_equal(trained(), trained())

@@ -6,13 +6,13 @@ observation and declares its space:
 
 - :class:`WindowsView` (``observation="windows"``, the default): the paper's
   multi-grained windows ``recent``, ``daily``, ``weekly`` (N, F', T) and ``hour``
-  Z_t, a Dict of 17,160 floats on 33 buses, 73,632 on 118.
+  Z_t, a Dict of 17,688 floats on 33 buses, 75,520 on 118.
 - :class:`CompactView` (``observation="compact"``): one float32 vector of the last
   ``recent_hours`` X (X_t last) and Z_t, less the entries that are zero or repeated
   by construction: the padding of X, each branch's flow at its to end (the from end's,
   negated), Z's unit columns at buses without a unit, and the hour of day repeated at
   every bus (kept once). 408 floats on 33 buses at ``recent_hours=1`` (SB3's SAC keeps
-  two per transition: its default 1e6 buffer takes 3.3 GB), 1,352 on 118.
+  two per transition: its default buffer of 1e6 takes 3.4 GB, 3.1 GiB), 1,352 on 118.
   :meth:`CompactView.unpack` gives X and Z back, bit for bit.
 """
 
