@@ -86,7 +86,10 @@ class CompactView:
         self.lookback = self.recent_hours - 1
         n, f_h = net.n_bus, hour_feature_size()
         branch, sign = incidence(net)
-        self.branch, self.sign = branch, sign
+        # a to end's flow is its from end's, negated: where each to end's from end sits
+        slots = {int(b): j for j, (b, s) in enumerate(zip(branch.ravel(), sign.ravel())) if s > 0}
+        self._to_ends = np.flatnonzero(sign.ravel() < 0)
+        self._their_from = np.array([slots[int(branch.ravel()[e])] for e in self._to_ends], dtype=int)
         self.x_keep = np.zeros((n, n_features), dtype=bool)
         """Entries of X kept: |V|, angle and load of every bus, each branch's flow at its from end."""
         self.x_keep[:, :4] = True
@@ -120,14 +123,9 @@ class CompactView:
         k, (n, f) = self.recent_hours, self.x_keep.shape
         xs = np.zeros((k, n, f), dtype=np.float32)
         xs[:, self.x_keep] = v[:k * self.n_x].reshape(k, self.n_x)
-        # a to end's flow is its from end's, negated: look each up by branch
-        ends = np.flatnonzero(self.sign.ravel() < 0)
-        from_slot = {int(b): j for j, (b, s) in enumerate(zip(self.branch.ravel(), self.sign.ravel()))
-                     if s > 0}
-        src = np.array([from_slot[int(self.branch.ravel()[e])] for e in ends], dtype=int)
         for col in (0, 1):                                              # p, then q
             flows = xs[:, :, 4 + col::2].reshape(k, -1)
-            flows[:, ends] = -flows[:, src]
+            flows[:, self._to_ends] = -flows[:, self._their_from]
             xs[:, :, 4 + col::2] = flows.reshape(k, n, -1)
         z = np.zeros(self.z_keep.shape, dtype=np.float32)
         z[self.z_keep] = v[k * self.n_x:]
