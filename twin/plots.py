@@ -18,7 +18,6 @@ so a reader never sees half a file.
 from __future__ import annotations
 
 import os
-import secrets
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
@@ -27,6 +26,8 @@ import numpy as np
 import pandas as pd
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
+
+from twin.results import temp_beside
 
 __all__ = ["daily_energy", "daily_violation_hours", "voltage_quantiles", "colour_half_width",
            "voltage_heatmap", "voltage_profile", "daily_renewables", "generation_mix",
@@ -71,13 +72,11 @@ def _title(what: str, title: str, scenario: int, controller: str = "") -> str:
 def _save(fig: Figure, path: str | os.PathLike) -> Path:
     """Write ``fig`` as PNG to ``path`` atomically (temporary file in the same folder, then rename).
 
-    The temporary file is opened with mode 666 less the umask, as any new file is;
-    ``tempfile.mkstemp`` would make it 600, and the PNG would keep that after the rename.
+    The temporary file is opened with mode 666 less the umask (:func:`twin.results.temp_beside`).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    fd, tmp = temp_beside(path)
     try:
         with os.fdopen(fd, "wb") as f:
             fig.savefig(f, format="png", dpi=DPI)

@@ -106,6 +106,20 @@ class ResultsFolder:
             self._fd = None
 
 
+def temp_beside(path: Path) -> tuple[int, Path]:
+    """A new temporary file in ``path``'s folder to write ``path`` through (then
+    ``os.replace``): its descriptor and name. Opened with mode 666 less the umask, as any new
+    file is; ``tempfile.mkstemp`` makes 600, which the file would keep after the rename."""
+    import secrets
+    for _ in range(100):
+        tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+        try:
+            return os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666), tmp
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"no free temporary name beside {path}")
+
+
 def is_own(folder: Path) -> bool:
     """Whether ``folder`` is a checkpoint folder twin wrote.
 

@@ -128,7 +128,10 @@ def _run_built(twin: Twin, scenario: Scenario, out_dir: str | Path, *, resume: b
                     log("waiting for the evaluation protocol (running beside the year)")
                 summary["evaluation"] = beside.result()
             elif evaluate:
-                summary["evaluation"] = evaluate_protocol(scenario, progress=progress)
+                try:
+                    summary["evaluation"] = evaluate_protocol(scenario, progress=progress)
+                except Exception as exc:     # named as beside the year (twin.protocol.Beside)
+                    raise RunError(f"evaluation protocol: {type(exc).__name__}: {exc}") from exc
         except BaseException:
             _write_json(out / "summary.json", summary)          # the year's, kept
             raise

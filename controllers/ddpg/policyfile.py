@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping
 
@@ -26,6 +25,7 @@ from twin.controllers.ddpg.hourstate import HourNormaliser
 from twin.controllers.ddpg.networks import CLIP, Actor, Normaliser, Policy, chebyshev_of
 import twin
 from twin.errors import TwinError
+from twin.results import temp_beside
 from twin.features import node_feature_size
 
 if TYPE_CHECKING:
@@ -77,7 +77,7 @@ def save_checkpoint(path: str | os.PathLike, agent: DDPGAgent, meta: Mapping[str
         **dict(meta or {}),
     }
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = temp_beside(path)           # 666 less the umask, not mkstemp's 600
     os.close(fd)
     try:
         save_file(tensors, tmp, metadata={"twin": json.dumps(info)})

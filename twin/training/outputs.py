@@ -8,12 +8,12 @@ import io
 import math
 import os
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from twin.results import temp_beside
 from twin.scenario import Scenario
 
 LOG_COLUMNS = ("episode", "reward", "alpha_vol", "steps", "wall_s", "critic_loss", "actor_loss",
@@ -38,7 +38,7 @@ def _bar(enabled: bool, **kw):
 
 def _replace_text(path: Path, text: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = temp_beside(path)           # 666 less the umask, not mkstemp's 600
     try:
         with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
             fh.write(text)
@@ -114,7 +114,7 @@ def reward_plot(rows: Sequence[Mapping[str, Any]], path: str | os.PathLike, *, t
         ax_v.legend(loc="best", fontsize="small")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = temp_beside(path)
     os.close(fd)
     try:
         fig.savefig(tmp, format="png", dpi=120)
