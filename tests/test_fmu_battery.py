@@ -57,6 +57,9 @@ def fmus(tmp_path_factory) -> dict[int, Path]:
     return {v: build_battery(v, out) for v in VERSIONS}
 
 
+_KEEP_ALIVE: list = []
+
+
 class Driven:
     """One FMU instance driven through fmpy's FMU2Slave / FMU3Slave, its log captured."""
 
@@ -69,11 +72,15 @@ class Driven:
         if version == 2:
             self.fmu = FMU2Slave(**kwargs)
             self.callbacks = fmi2CallbackFunctions()
-            self.callbacks.logger = fmi2CallbackLoggerTYPE(self._log2)
+            logger = fmi2CallbackLoggerTYPE(self._log2)
+            self.callbacks.logger = logger
             self.callbacks.allocateMemory = defaultCallbacks.allocateMemory
             self.callbacks.freeMemory = defaultCallbacks.freeMemory
             from fmpy.logging import addLoggerProxy        # formats the variadic message
             addLoggerProxy(byref(self.callbacks))
+            # the proxy keeps calling the last logger it was given, for the whole process:
+            # it must outlive this instance (a freed one crashes the next FMU that logs)
+            _KEEP_ALIVE.append((logger, self))
             self.fmu.instantiate(callbacks=self.callbacks)
             self.fmu.setupExperiment(startTime=0.0)
             self.fmu.enterInitializationMode()

@@ -25,7 +25,9 @@ states are the component's checkpoint; where it cannot, restoring one (``--resum
 
 from __future__ import annotations
 
+import itertools
 import shutil
+import sys
 import tempfile
 import weakref
 from ctypes import POINTER, byref, c_bool, c_double, c_int, c_size_t, c_uint, c_void_p
@@ -104,7 +106,7 @@ class FmuComponent(Component):
         self._exchanges: list[_Exchange] = []
         self._instances: list[Any] = []
         self._initialised: list[bool] = []
-        self._logs: list[list[str]] = []
+        self._logs: list[_Log] = []
         self._callbacks: list[Any] = []
         self._unzipped: str | None = None
         self._seeds: list[int] = []
@@ -238,7 +240,7 @@ class FmuComponent(Component):
             self._closer.detach()
             self._closer = weakref.finalize(self, _free, self._instances, self._initialised,
                                             self._unzipped)
-        log: list[str] = []
+        log = _Log()
         kw = dict(guid=plan.md.guid if plan.version == 2 else plan.md.instantiationToken,
                   unzipDirectory=self._unzipped, modelIdentifier=plan.model_identifier,
                   instanceName=f"{self.name}[{i}]")
@@ -467,20 +469,48 @@ def _text(x) -> str:
     return x.decode("utf-8", "replace") if isinstance(x, bytes) else str(x or "")
 
 
-def _fmi2_callbacks(log: list[str]):
+_LOGS: "weakref.WeakValueDictionary[int, _Log]" = weakref.WeakValueDictionary()
+"""Each FMI 2.0 instance's log by the key it gets as its componentEnvironment."""
+_KEYS = itertools.count(1)
+_DISPATCH = None
+
+
+class _Log(list):
+    """One instance's log messages (a list that a weak dictionary can hold)."""
+
+
+def _dispatch(env, instance, status, category, message) -> None:
+    log = _LOGS.get(int(env or 0))
+    if log is not None:
+        log.append(_text(message))
+    else:                                   # another FMU's, in this process: as fmpy prints them
+        print(f"[{_text(instance)}] {_text(category)}: {_text(message)}", file=sys.stderr)
+
+
+def _fmi2_callbacks(log: "_Log"):
+    """The callbacks of one FMI 2.0 instance, its messages into ``log``.
+
+    FMI 2.0's logger is variadic, which ctypes cannot receive; fmpy's proxy (addLoggerProxy)
+    formats the message in C and calls one logger it keeps for the whole process, the last
+    one given to it. So twin gives it one logger that lives as long as the process,
+    :func:`_dispatch`, and tells instances apart by their componentEnvironment: a logger that
+    was freed while the proxy still held it would crash the next FMU that logs.
+    """
+    global _DISPATCH
     from fmpy import calloc, free
     from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
                            fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
-
-    def logger(env, instance, status, category, message):
-        log.append(_text(message))
-
+    if _DISPATCH is None:
+        _DISPATCH = fmi2CallbackLoggerTYPE(_dispatch)
+    key = next(_KEYS)
+    _LOGS[key] = log
     cb = fmi2CallbackFunctions()
-    cb.logger = fmi2CallbackLoggerTYPE(logger)
+    cb.logger = _DISPATCH
     cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
     cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+    cb.componentEnvironment = c_void_p(key)
     try:
-        from fmpy.logging import addLoggerProxy       # formats the FMU's printf-style messages
+        from fmpy.logging import addLoggerProxy
         addLoggerProxy(byref(cb))
     except Exception:            # no proxy on this platform: the unformatted message is kept
         pass
