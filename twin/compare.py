@@ -37,6 +37,8 @@ import numpy as np
 import pandas as pd
 
 from twin.checks import check_controller
+from twin.cli import (command_parser, controllers_help, exit_codes_help, help_epilog,
+                      scenarios_help)
 from twin.control import ControllerNameError
 from twin.results import ResultsError, ResultsFolder
 from twin.errors import TwinError
@@ -196,10 +198,25 @@ def reward_plot(results: list[dict], path: Path, hours: int = 100) -> None:
     _replace_file(path, lambda p: fig.savefig(p, format="png"))
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m twin.compare",
-                                 description=__doc__.split("\n")[0])
-    ap.add_argument("scenario", help="scenario YAML file")
+EXIT_CODES = {0: "done",
+              1: "a controller failed (the rows of those before it are kept)",
+              2: "invalid input (scenario, controllers, a command-line value), or the results "
+                 "folder is in use (nothing is evaluated)",
+              130: "interrupted (Ctrl-C); --resume keeps the controllers already written"}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    epilog = help_epilog(
+        scenarios_help(), controllers_help("--controllers"),
+        "Every controller is evaluated on the same episodes (the scenario's evaluation "
+        "section). The results folder (default results/<scenario name>/comparison) gets "
+        "comparison.csv, comparison.md, comparison.json and eval_rewards.png.",
+        exit_codes_help(EXIT_CODES))
+    ap = command_parser("twin.compare", "twin-compare", "Evaluate controllers side by side "
+                        "under the paper's protocol, on the same episodes, weather and load.",
+                        epilog)
+    ap.add_argument("scenario", metavar="SCENARIO", help="a shipped scenario's name or a "
+                    "scenario YAML file")
     ap.add_argument("--controllers", help="comma-separated aliases or module:Class "
                     "(default: the scenario's comparison.controllers)")
     ap.add_argument("--episodes", type=int, help="N_eval (overrides evaluation.episodes)")
@@ -210,7 +227,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="keep the controllers already evaluated in the results folder")
     ap.add_argument("--no-plots", action="store_true", help="write no PNG")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     cli = {"evaluation.episodes": ("--episodes", args.episodes),
            "evaluation.episode_hours": ("--episode-hours", args.episode_hours)}
     try:

@@ -43,6 +43,8 @@ import numpy as np
 
 from twin import metrics as twin_metrics
 from twin.build import Twin, build
+from twin.cli import (command_parser, controllers_help, exit_codes_help, help_epilog,
+                      scenarios_help)
 from twin.checkpoint import CheckpointError, load_state, remove_checkpoints, save_state
 from twin.components.base import ComponentError
 from twin.components.reward import HourlyMetrics
@@ -332,9 +334,25 @@ def _summary(twin: Twin, rec: Recorder, scenario: Scenario, wall: float) -> dict
     }
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m twin.run", description=__doc__.split("\n")[0])
-    ap.add_argument("scenario", help="scenario YAML file")
+EXIT_CODES = {0: "done",
+              1: "the run failed (what was computed up to then is kept in the results folder)",
+              2: "the scenario or a command-line value is invalid, or the results folder cannot "
+                 "be used (nothing is computed)",
+              130: "interrupted (Ctrl-C); --resume continues from the last checkpoint"}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    epilog = help_epilog(
+        scenarios_help(), controllers_help("--controller"),
+        "The results folder (default results/<scenario name>, in the working directory) gets "
+        "the hourly tables, summary.json, the plots, events.csv and timing.csv; twin writes "
+        "nothing outside it.",
+        exit_codes_help(EXIT_CODES))
+    ap = command_parser("twin.run", "twin-run", "Step a scenario hour by hour, then run the "
+                        "paper's evaluation protocol, and write what happened into a results "
+                        "folder.", epilog)
+    ap.add_argument("scenario", metavar="SCENARIO", help="a shipped scenario's name or a "
+                    "scenario YAML file")
     ap.add_argument("--out", help="results folder (default results/<scenario name>)")
     ap.add_argument("--hours", type=int, help="hours to simulate (overrides the scenario)")
     ap.add_argument("--controller", help="controller alias or module:Class (overrides)")
@@ -348,7 +366,11 @@ def main(argv: list[str] | None = None) -> int:
                          "beside the year in a second process where two CPUs are free)")
     ap.add_argument("--no-plots", action="store_true", help="write no PNG plots")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     cli = {"hours": ("--hours", args.hours), "seed": ("--seed", args.seed),
            "scenarios": ("--scenarios", args.scenarios),
            "controller.name": ("--controller", args.controller)}

@@ -23,7 +23,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from twin.cli import (command_parser, controllers_help, exit_codes_help, help_epilog,
+                      scenarios_help)
 from twin.clone import CloneOptions, clone_policy
+from twin.components.base import ComponentError
 from twin.errors import TwinError
 from twin.scenario import ScenarioError, load_scenario
 from twin.training import (BEST_FILE, HINGE_LOADING, HINGE_VM_PU, LOG_COLUMNS, LOG_FILE,
@@ -62,9 +65,24 @@ def _key_values(text: str) -> dict[str, Any]:
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m twin.train", description=__doc__.splitlines()[0])
-    parser.add_argument("scenario", help="scenario YAML (e.g. scenarios/year_33.yaml)")
+EXIT_CODES = {0: "done",
+              1: "a component failed while training (the checkpoints already written stay)",
+              2: "invalid scenario, options, policy file or checkpoint (nothing is trained)",
+              130: "interrupted (Ctrl-C); --resume continues from the last checkpoint"}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    epilog = help_epilog(
+        scenarios_help(), controllers_help("--clone TEACHER"),
+        "The output folder (default results/<scenario name>/train) gets policy.safetensors, "
+        "best_policy.safetensors, state/ (for --resume), train_log.csv and train_reward.png. "
+        "Training needs the learn extra (torch).",
+        exit_codes_help(EXIT_CODES))
+    parser = command_parser("twin.train", "twin-train", "Train the DDPG controller (the paper's "
+                            "Algorithm 1) on a scenario, optionally after a behaviour-cloning "
+                            "stage.", epilog)
+    parser.add_argument("scenario", metavar="SCENARIO",
+                        help="a shipped scenario's name or a scenario YAML file (e.g. year_33)")
     parser.add_argument("--episodes", type=int, default=None,
                         help="total DDPG episodes (default 1000; 0 with --clone)")
     parser.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
@@ -124,7 +142,11 @@ def main(argv: list[str] | None = None) -> int:
     stage.add_argument("--no-hour-features", action="store_true",
                        help="the policy does not read Z_t, the hour it acts for (ablation)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     if args.episodes is None:
         args.episodes = 0 if args.clone else 1000
     if args.clone and args.init:
@@ -172,9 +194,16 @@ def main(argv: list[str] | None = None) -> int:
         summary = train(scenario, out=args.out, options=opts, resume=args.resume,
                         progress=not args.quiet, command=command,
                         log=(lambda *a, **k: None) if args.quiet else print)
+    except ComponentError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     except (ScenarioError, TwinError, ValueError, TypeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("\ninterrupted; --resume continues from the last checkpoint (every "
+              f"{args.checkpoint_every} episodes)", file=sys.stderr)
+        return 130
     if not args.quiet:
         print(f"{summary['episodes']} episodes, {summary['n_updates']} updates in "
               f"{summary['wall_s']:.0f} s, "

@@ -16,13 +16,24 @@ from pathlib import Path
 import numpy as np
 
 from twin.errors import TwinError
-from twin.grid import load_case, solve
+from twin.cli import command_parser, exit_codes_help, help_epilog
+from twin.grid import SHIPPED_CASES, SHIPPED_SYSTEMS, load_case, solve
 from twin.grid.powerflow import METHODS
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m twin.grid", description=__doc__.split("\n")[0])
-    ap.add_argument("case", help="case or system name, or path to a .m or system .yaml file")
+EXIT_CODES = {0: "the power flow converged", 1: "it did not converge (the last iterate is shown)",
+              2: "bad input (an unknown case, a malformed file, a bad value)"}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    epilog = help_epilog(
+        f"CASE: a shipped MATPOWER case ({', '.join(SHIPPED_CASES)}), a modified test system "
+        f"({', '.join(SHIPPED_SYSTEMS)}), or the path of a MATPOWER .m or system .yaml file",
+        exit_codes_help(EXIT_CODES))
+    ap = command_parser("twin.grid", "twin-grid", "Solve a power flow and print a summary like "
+                        "MATPOWER's runpf.", epilog)
+    ap.add_argument("case", metavar="CASE",
+                    help="case or system name, or path to a .m or system .yaml file")
     ap.add_argument("--csv", metavar="DIR", type=Path, help="write bus.csv, branch.csv, gen.csv")
     ap.add_argument("--method", choices=METHODS, default="auto")
     ap.add_argument("--load-scale", type=float, default=1.0, metavar="X",
@@ -33,7 +44,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="hold units that exceed their reactive limits at the limit (PV -> PQ)")
     ap.add_argument("--units-off", action="store_true",
                     help="take every generator unit out of service (the case as published)")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     for flag, value, ok in (("--base-mva", args.base_mva, lambda v: v is None or v > 0),
                             ("--load-scale", args.load_scale, lambda v: v >= 0)):
         if value is not None and not (np.isfinite(value) and ok(value)):
