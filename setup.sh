@@ -85,7 +85,7 @@ if ! in_venv 'import pip'; then          # none yet, or one a failed start left 
     say "creating .venv with $PYTHON"
     "$PYTHON" -m venv .venv
 fi
-pip=(.venv/bin/python -m pip --quiet)
+pip=(.venv/bin/python -m pip --quiet --disable-pip-version-check)
 
 if has_extra learn && ! in_venv "import importlib.metadata as m, sys
 sys.exit(m.version('torch').split('+')[0] != '${TORCH#torch==}')"; then
