@@ -4,7 +4,8 @@
 #
 #   ./setup.sh                     twin with the extras ip, learn, fmu
 #   ./setup.sh --test              the same and the test extra (pytest, ruff, mypy, ...)
-#   ./setup.sh --extras learn      only these extras ('' for none: a base install)
+#   ./setup.sh --extras learn      these extras in place of the three ('' for none; what an
+#                                  earlier run installed stays)
 #   ./setup.sh --system-only       only the system packages the extras need, then stop
 #
 # System packages go in with apt-get: directly as root (a container), through sudo otherwise;
@@ -32,7 +33,7 @@ while [ $# -gt 0 ]; do
                   EXTRAS="$2"; shift ;;
         --extras=*) EXTRAS="${1#--extras=}" ;;
         --system-only) SYSTEM_ONLY=1 ;;
-        -h|--help) sed -n '2,14s/^# \{0,1\}//p' "$0"; exit 0 ;;
+        -h|--help) sed -n '2,/^[^#]/s/^# \{0,1\}//p' "$0"; exit 0 ;;
         *) die "unknown option '$1' (known: --test, --extras LIST, --system-only, --help)" ;;
     esac
     shift
@@ -95,13 +96,21 @@ sys.exit(m.version('torch').split('+')[0] != '${TORCH#torch==}')"; then
     "${pip[@]}" install "$TORCH" ${TWIN_TORCH_INDEX:+--index-url "$TWIN_TORCH_INDEX"}
 fi
 
-# twin itself: again only when pyproject.toml or the extras changed (the install is editable,
-# so the code is read from this folder)
-stamp="$(cat pyproject.toml; echo "extras: $EXTRAS")"
-stamp=$(printf '%s' "$stamp" | "$PYTHON" -c 'import hashlib, sys; print(hashlib.sha256(sys.stdin.buffer.read()).hexdigest())')
-if [ "$(cat .venv/.twin-setup 2>/dev/null)" != "$stamp" ] || ! in_venv "import importlib.metadata as m; m.version('twin')"; then
+# twin itself: again only when pyproject.toml changed or an extra is asked for that is not in
+# yet (the install is editable, so the code is read from this folder)
+hash=$("$PYTHON" -c 'import hashlib, sys; print(hashlib.sha256(open(sys.argv[1], "rb").read()).hexdigest())' pyproject.toml)
+had_hash="" had_extras=""
+[ -f .venv/.twin-setup ] && read -r had_hash had_extras < .venv/.twin-setup
+[ "$had_hash" = "$hash" ] || had_extras=""
+missing=""
+for extra in ${EXTRAS//,/ }; do
+    case ",$had_extras," in *",$extra,"*) ;; *) missing="$missing $extra" ;; esac
+done
+if [ "$had_hash" != "$hash" ] || [ -n "$missing" ] ||
+        ! in_venv "import importlib.metadata as m; m.version('twin')"; then
     say "installing twin${EXTRAS:+ with the extras $EXTRAS} into .venv"
     "${pip[@]}" install -e ".${EXTRAS:+[$EXTRAS]}"
-    echo "$stamp" > .venv/.twin-setup
+    for extra in $missing; do had_extras="${had_extras:+$had_extras,}$extra"; done
+    echo "$hash $had_extras" > .venv/.twin-setup
 fi
 say "twin $(.venv/bin/python -c 'from importlib import metadata; print(metadata.version("twin"))') is set up in .venv${EXTRAS:+ (extras: $EXTRAS)}; run commands as .venv/bin/python -m twin.run year_33, or after . .venv/bin/activate as twin-run year_33"
