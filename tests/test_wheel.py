@@ -8,7 +8,9 @@ pip takes the dependencies from its cache or the package registries it is config
 
 from __future__ import annotations
 
+import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -73,21 +75,24 @@ def installed(tmp_path_factory):
 
 
 BASE_RUNS = """
-import sys, yaml, twin
-from twin.cli import EXTRAS
+import contextlib, io, json, sys, twin
 from twin.run import main
 from twin.scenario import shipped_scenarios
 assert twin.__file__.startswith(sys.prefix), twin.__file__          # the wheel's, not a tree's
-def controller(path):
-    c = yaml.safe_load(path.read_text())["controller"]
-    return c if isinstance(c, str) else c["name"]
-runs = [[name, "--out", f"results/{name}-base"] for name, path in shipped_scenarios().items()
-        if controller(path) not in EXTRAS]
+runs = [[name, "--out", f"results/{name}-base"] for name in shipped_scenarios()]
 runs += [["short_33", "--controller", c, "--out", f"results/{c}"]
          for c in ("lqp", "hho", "gwo", "qsens")]
+done, refused = [], {}
 for args in runs:
-    assert main([*args, "--hours", "6", "--no-eval", "--no-plots", "--quiet"]) == 0, args
-print(len(runs), sorted(m for m in {OPTIONAL} if m in sys.modules))
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        rc = main([*args, "--hours", "6", "--no-eval", "--no-plots", "--quiet"])
+    if rc == 0:
+        done.append(args[-1])
+    else:
+        refused[args[-1]] = (rc, err.getvalue())
+print(json.dumps({"done": done, "refused": refused,
+                  "imported": sorted(m for m in {OPTIONAL} if m in sys.modules)}))
 """
 
 
@@ -121,8 +126,17 @@ def test_a_base_install_runs_from_an_empty_directory(installed):
         assert venv.run(script, "--version", cwd=empty).stdout == f"twin {_version()}\n"
     assert "exit status:" in venv.run("twin-run", "--help", cwd=empty).stdout
     res = venv.run("python", "-c", BASE_RUNS.replace("{OPTIONAL}", repr(OPTIONAL)), cwd=empty)
-    n, imported = res.stdout.splitlines()[-1].split(" ", 1)     # after the runs' own lines
-    assert int(n) >= 9 and imported.strip() == "[]"
+    runs = json.loads(res.stdout.splitlines()[-1])              # after the runs' own lines
+    assert runs["imported"] == []
+    # every scenario of a base controller and the base controllers run; the others (ddpg, an
+    # FMU component) are refused before the first hour, saying which package to install
+    assert {f"results/{name}-base" for name in ("year_33", "year_69", "short_33", "battery_33",
+                                                 "replay_118")} <= set(runs["done"])
+    assert {f"results/{c}" for c in ("lqp", "hho", "gwo", "qsens")} <= set(runs["done"])
+    assert "results/year_118-base" in runs["refused"]
+    for out, (rc, err) in runs["refused"].items():
+        assert rc == 2 and re.search(rf"needs the package '({'|'.join(OPTIONAL)})'.*pip install",
+                                     err), (out, err)
     assert sorted(p.name for p in empty.iterdir()) == ["results"]     # nothing else written
 
 
