@@ -157,8 +157,9 @@ BUILTIN = {
 """Short aliases; ``ddpg`` acts with the policy shipped for the network, or ``params:
 {checkpoint: PATH}`` (a policy ``twin.train`` wrote)."""
 OPTIONAL = {"ddpg": ({"torch", "safetensors"},
-                     "pip install torch==2.13.0 && pip install -e '.[learn]' (torch's CPU build "
-                     "first)")}
+                     "pip install torch==2.13.0, then the learn extra: pip install "
+                     "'twin[learn]' (from a checkout: pip install -e '.[learn]'); torch's CPU "
+                     "build first")}
 """Aliases that need optional packages: the packages and how to install them."""
 
 

@@ -129,7 +129,7 @@ def resolve_component(name: str) -> type[Component]:
     (:func:`twin.registry.resolve`); a ValueError says what is known, the nearest name, and
     why an import failed."""
     return resolve(name, PLANT_MODELS, what="component model", base=Component,
-                   optional={"fmu": ({"fmpy", "lxml", "attrs"}, "pip install 'twin[fmu]'")})
+                   optional={"fmu": ({"fmpy", "lxml", "attrs"}, "pip install 'twin[fmu]' (from a checkout: pip install -e '.[fmu]')")})
 
 
 def model_class(section: str, model: str) -> type[Component]:

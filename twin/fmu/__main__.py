@@ -5,23 +5,16 @@
     python -m twin.fmu build-battery [--fmi 2|3|both] [-o fmus]
     python -m twin.fmu check FMU
 
-Exit codes: 0 done; 1 the work failed (a build, an export); 2 bad usage or a bad FMU.
+Exit codes: 0 done; 1 the work failed (a build, an export); 2 bad usage, a bad scenario or
+a bad FMU; 130 interrupted.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-from importlib import metadata
 
 from twin.errors import TwinError
-
-
-def _version() -> str:
-    try:
-        return metadata.version("twin")
-    except metadata.PackageNotFoundError:
-        return "unknown"
 
 
 def check(path: str) -> int:
@@ -50,15 +43,20 @@ def check(path: str) -> int:
     return 0
 
 
+EXIT_CODES = {0: "done",
+              1: "the work failed (a build, an export)",
+              2: "bad usage, a bad scenario or a bad FMU (one message says what and where)",
+              130: "interrupted (Ctrl-C)"}
+
+
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m twin.fmu", formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="FMI in and out: export twin's components and grid as FMI 2.0 "
-                    "co-simulation FMUs, build the battery written in C (FMI 2.0 and 3.0), "
-                    "check an FMU before a scenario runs it (plant component model: fmu).",
-        epilog="Exit codes: 0 done; 1 the work failed; 2 bad usage or a bad FMU. "
-               "See docs/fmu.md.")
-    p.add_argument("--version", action="version", version=f"twin {_version()}")
+    from twin.cli import command_parser, exit_codes_help, help_epilog
+    p = command_parser(
+        "twin.fmu", "twin-fmu",
+        "FMI in and out: export twin's components and grid as FMI 2.0 co-simulation FMUs, "
+        "build the battery written in C (FMI 2.0 and 3.0), check an FMU before a scenario "
+        "runs it (plant component model: fmu). See docs/fmu.md.",
+        help_epilog(exit_codes_help(EXIT_CODES)))
     sub = p.add_subparsers(dest="command", required=True)
     from twin.fmu import cbuild, export
     export.register(sub)
