@@ -17,14 +17,14 @@ from twin.components.replay import ReplayWind
 from twin.components.series_file import read_series
 from twin.components.timeseries import TimeSeriesLoad, TimeSeriesSolar, TimeSeriesWind
 from twin.components.reward import OUTPUTS
-from twin.recorder import Recorder
+from twin.recorder import _METRIC_KINDS, Recorder
 from twin.scenario import ModelSpec, ScenarioError, find_scenario, load_scenario
 from twin.schema import FrozenMap
 
 B, H = 60, 146
 """The year as a batch: row b plays hours b H .. b H + H - 1 (60 x 146 = 8760)."""
 STARTS = [b * H for b in range(B)]
-QUANTILE_COLUMNS = {"renewable_cost", "j_gen", "r_gen", "reward", "objective"}
+QUANTILE_COLUMNS = {"renewable_cost_usd_per_h", "j_gen", "r_gen", "reward", "objective"}
 """Metrics that read the quantiles, which the file's MW are divided by the rating for."""
 STAMPS_2020 = pd.date_range("2020-01-01", periods=HOURS_PER_YEAR, freq="h")
 """The RTS-GMLC year's calendar (29 February in, 31 December out), as the replay's months."""
@@ -110,7 +110,8 @@ def test_a_year_from_the_files_equals_the_replayed_year(replayed):
     file's MW are divided by the rating for them, the replay multiplies its per-unit values)."""
     tw, rec, load = play(timeseries_scenario(replayed))
     src = replayed["rec"]
-    for col in OUTPUTS:
+    for port in OUTPUTS:
+        col = _METRIC_KINDS[port][0]                    # the metrics table's column of the port
         a, b = src.arrays[("metrics", col)], rec.arrays[("metrics", col)]
         if col in QUANTILE_COLUMNS:
             np.testing.assert_allclose(b, a, rtol=1e-14, atol=1e-15, err_msg=col)  # ~5e-16
@@ -121,7 +122,7 @@ def test_a_year_from_the_files_equals_the_replayed_year(replayed):
             np.testing.assert_array_equal(rec.arrays[key], src.arrays[key], err_msg=str(key))
     np.testing.assert_array_equal(load["p"], replayed["load"]["p"])
     np.testing.assert_array_equal(load["q"], replayed["load"]["q"])
-    assert not np.all(src.arrays[("metrics", "renewable_cost")] == 0)   # quantiles mattered
+    assert not np.all(src.arrays[("metrics", "renewable_cost_usd_per_h")] == 0)   # quantiles mattered
 
 
 def components(scenario, starts=(0,)):
@@ -502,7 +503,7 @@ def test_a_twin_resumed_from_a_saved_state_continues_the_same(tmp_path):
     again.scheduler.set_state(saved)
     tail = Recorder(again, ["metrics"], 10, t0_h=20)
     again.run(10, [tail])
-    for col in ("reward", "p_load_mw", "p_renewable_avail_mw", "renewable_cost"):
+    for col in ("reward", "p_load_mw", "p_renewable_avail_mw", "renewable_cost_usd_per_h"):
         np.testing.assert_array_equal(tail.arrays[("metrics", col)],
                                       rec.arrays[("metrics", col)][20:], err_msg=col)
 
