@@ -103,6 +103,13 @@ class FmuComponent(Component):
         self._outputs = [io for io in self._io if io.mapped.port.causality == "output"]
         self._in_slots, self._n_in = _slots(self._inputs)
         self._out_slots, self._n_out = _slots(self._outputs)
+        # what the hour reads of each port, as plain tuples: name, its slots, how it maps
+        self._in_names = tuple(io.mapped.port.name for io in self._inputs)
+        self._in_layout = [(n, *self._in_slots[n], io.mapped.how == "sum", io.index, io.shape)
+                           for n, io in zip(self._in_names, self._inputs)]
+        self._out_layout = [(io.mapped.port.name, *self._out_slots[io.mapped.port.name],
+                             int(io.index[0]) if io.mapped.how == "at" and io.index is not None
+                             else -1, io.shape) for io in self._outputs]
         self._exchanges: list[_Exchange] = []
         self._instances: list[Any] = []
         self._initialised: list[bool] = []
@@ -171,8 +178,7 @@ class FmuComponent(Component):
         self._publish(rows)
 
     def _step(self, t_h: float, dt_h: float) -> None:
-        given = frozenset(io.mapped.port.name for io in self._inputs
-                          if io.mapped.port.name in self._in)
+        given = frozenset(n for n in self._in_names if n in self._in)
         x = self._input_row(given)
         y = np.empty((self.n_scenarios, self._n_out))
         for i, ex in enumerate(self._exchanges):
@@ -184,23 +190,19 @@ class FmuComponent(Component):
         """(B, n_in) every FMU input value of the hour, in the layout of :attr:`_in_slots`."""
         if not given:
             return None
-        x = np.zeros((self.n_scenarios, self._n_in))
-        for io in self._inputs:
-            name = io.mapped.port.name
-            if name in given:
-                a, b = self._in_slots[name]
-                x[:, a:b] = self._input_values(io)
-        return x
-
-    def _input_values(self, io: _Io) -> np.ndarray:
-        """(B, k) the FMU values of one input port from this hour's twin array."""
-        a = np.asarray(self._in[io.mapped.port.name], dtype=float)
         b = self.n_scenarios
-        a = np.broadcast_to(a, (b,) + io.shape) if a.ndim < 1 + len(io.shape) else a
-        if io.mapped.how == "sum":
-            part = a if io.index is None else a[:, io.index]
-            return row_sum(part).reshape(b, 1)
-        return a.reshape(b, -1)
+        x = np.zeros((b, self._n_in))
+        for name, lo, hi, summed, index, shape in self._in_layout:
+            if name not in given:
+                continue
+            a = np.asarray(self._in[name], dtype=float)
+            if a.ndim < 1 + len(shape):                    # an input without the batch axis
+                a = np.broadcast_to(a, (b,) + shape)
+            if summed:
+                x[:, lo] = row_sum(a if index is None else a[:, index])
+            else:
+                x[:, lo:hi] = a.reshape(b, -1)
+        return x
 
     def _read(self, i: int, t_h: float) -> np.ndarray:
         y = np.empty(self._n_out)
@@ -214,14 +216,13 @@ class FmuComponent(Component):
         """Outputs from (B, n_out) FMU values: views of ``y``, which is new every hour."""
         b = self.n_scenarios
         out = {}
-        for io in self._outputs:
-            a, c = self._out_slots[io.mapped.port.name]
-            if io.mapped.how == "at":
-                full = np.zeros((b,) + io.shape)
-                full[:, int(io.index[0])] = y[:, a]            # type: ignore[index]
-                out[io.mapped.port.name] = full
+        for name, lo, hi, at, shape in self._out_layout:
+            if at >= 0:
+                full = np.zeros((b,) + shape)
+                full[:, at] = y[:, lo]
+                out[name] = full
             else:
-                out[io.mapped.port.name] = y[:, a:c].reshape((b,) + io.shape)
+                out[name] = y[:, lo:hi].reshape((b,) + shape)
         self._out = out
 
     def _failed(self, i: int, t_h: float, what: str, status: int) -> None:

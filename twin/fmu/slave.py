@@ -396,6 +396,10 @@ class TwinSlave(Fmi2Slave):
         self._y_at = {by_name[n]: x.offset + j for x in self.output_ports
                       for j, n in enumerate(x.variables)}
         self._picks: dict[tuple, tuple[str, np.ndarray] | None] = {}
+        self._in_plan: list[tuple] | None = None
+        self._in_starts = self._in_ends = np.zeros(0, dtype=np.int64)
+        self._out_names: list[str] | None = None
+        """Per input port: name, its range in _u, its shape, flag, NaN means none, scalars."""
 
     def _pick(self, vrs) -> tuple[str, np.ndarray] | None:
         """Which array (``u`` or ``y``) and positions ``vrs`` are, where they are all inputs or
@@ -470,29 +474,41 @@ class TwinSlave(Fmi2Slave):
         self._read_outputs(self.component)
 
     def _send_inputs(self, comp: Component) -> None:
-        nan_means_none = set(comp.device.settable) if comp.device else set()
+        if self._in_plan is None:
+            nan_means_none = set(comp.device.settable) if comp.device else set()
+            self._in_plan = [(x.port.name, x.offset, x.offset + x.size, (1,) + x.shape,
+                              x.port.unit == "1", x.port.name in nan_means_none, x.variables)
+                             for x in self.input_ports]
+            self._in_starts = np.array([x.offset for x in self.input_ports], dtype=np.int64)
+            self._in_ends = self._in_starts + np.array([x.size for x in self.input_ports],
+                                                       dtype=np.int64)
         given, unset = {}, []
-        for layout in self.input_ports:
-            name = layout.port.name
-            values = self._u[layout.offset:layout.offset + layout.size]
-            missing = np.isnan(values)
-            if name not in nan_means_none and missing.any():
-                if not missing.all():
-                    bad = [v for v, m in zip(layout.variables, missing, strict=True) if m]
-                    raise ValueError(f"input {name}: {', '.join(bad[:5])} are NaN while other "
-                                     "scalars of the port are set; set all or none of them")
+        u = self._u
+        # NaN scalars per port in one pass (a port is given whole, or not at all)
+        counted = np.concatenate(([0], np.cumsum(np.isnan(u))))
+        gaps = (counted[self._in_ends] - counted[self._in_starts]).tolist()
+        for (name, a, b, shape, flag, nan_ok, variables), gap in zip(self._in_plan, gaps):
+            if gap and not nan_ok:
+                if gap != b - a:
+                    bad = [v for v, m in zip(variables, np.isnan(u[a:b]), strict=True) if m]
+                    raise ValueError(f"input {name}: {', '.join(bad[:5])} are NaN while "
+                                     "other scalars of the port are set; set all or none "
+                                     "of them")
                 unset.append(name)         # not given: the component's own default
                 continue
-            array = values.reshape((1,) + layout.shape)
-            given[name] = array != 0.0 if layout.port.unit == "1" else array
-        comp.unset_inputs(unset)
+            array = u[a:b].reshape(shape)
+            given[name] = array != 0.0 if flag else array
+        if unset:
+            comp.unset_inputs(unset)
         comp.set_inputs(given)
 
     def _read_outputs(self, comp: Component) -> None:
         out = comp.outputs()
-        for layout in self.output_ports:
-            value = np.asarray(out[layout.port.name], dtype=float)[0].reshape(-1)
-            self._y[layout.offset:layout.offset + layout.size] = value
+        if self._out_names is None:
+            self._out_names = [x.port.name for x in self.output_ports]
+        if self._y.size:
+            np.concatenate([np.ravel(out[n][0]) for n in self._out_names], out=self._y,
+                           casting="unsafe")
 
     # -- state -------------------------------------------------------------------------------
     def _get_fmu_state(self) -> dict[str, Any]:
