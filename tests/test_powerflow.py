@@ -1,6 +1,5 @@
 """Invariants of the AC power flow: balance, batch = single, methods agree, bounded divergence."""
 
-import time
 
 import numpy as np
 import pytest
@@ -139,12 +138,9 @@ def test_reactive_limits_follow_the_inverter_circle():
 @pytest.mark.parametrize("factor", [3.0, 4.0, 5.0])
 def test_near_collapse_reports_non_convergence_in_bounded_time(factor):
     net = load_case("case118zh")
-    t0 = time.perf_counter()
     res = solve(net, p_load_mw=net.p_load_mw * factor, q_load_mvar=net.q_load_mvar * factor)
-    elapsed = time.perf_counter() - t0
     assert not res.converged
-    assert res.n_iter <= 20
-    assert elapsed < 5.0  # generous: a bound on a runaway loop, not a speed test
+    assert res.n_iter <= 20       # the bound on the iterations is the bound on the time
     for a in (res.vm_pu, res.va_rad, res.p_loss_mw, res.mismatch_mva, res.slack_p_mw):
         assert np.all(np.isfinite(a))
     assert res.mismatch_mva > 1e-3

@@ -16,3 +16,11 @@ import numpy as np
 def row_sum(x) -> np.ndarray:
     """Sum along the last axis, of a C-contiguous copy."""
     return np.ascontiguousarray(x).sum(axis=-1)
+
+
+def shaped(x, shape: tuple[int, ...], dtype=None) -> np.ndarray:
+    """``x`` as an array of ``dtype`` broadcast to ``shape`` (a read-only view): ``x``
+    itself where it has that shape already. The same values as ``np.broadcast_to``, without
+    its cost (microseconds a call) on the hour's paths, where inputs mostly fit."""
+    a = np.asarray(x, dtype=dtype)
+    return a if a.shape == shape else np.broadcast_to(a, shape)

@@ -28,6 +28,7 @@ from typing import Any, ClassVar, Mapping, Sequence
 
 import numpy as np
 
+from twin.arrays import shaped
 from twin.components.base import Component, Port, device_of
 from twin.errors import TwinError
 from twin.grid import Network
@@ -269,7 +270,7 @@ class ControllerStage(Component):
         """The observation of the hour starting at ``t_h`` from the current inputs."""
         inp, net, idx = self._in, self.net, self.idx
         b, g = self.n_scenarios, net.n_gen
-        avail_gen = np.broadcast_to(np.asarray(inp["gen_available"], bool), (b, g))
+        avail_gen = shaped(inp["gen_available"], (b, g), bool)
         p_avail = np.zeros((b, g))
         lo, hi = np.zeros((b, g)), np.zeros((b, g))
         q_w, q_s = inp["wind_p_quantiles_mw"], inp["solar_p_quantiles_mw"]
@@ -331,7 +332,7 @@ class ControllerStage(Component):
                   else np.asarray(act.commit, bool))
         self._out = {"gen_p_mw": p_c, "gen_vm_pu": v_c, "p_avail_mw": obs.p_avail_mw,
                      "p_request_mw": thermal_request(p[:, th], commit, gens.p_max_mw[th]),
-                     "commit_request": np.broadcast_to(commit, (b, th.size)).copy(),
+                     "commit_request": shaped(commit, (b, th.size)).copy(),
                      "n_clipped": clipped.astype(np.int64), **self._device_setpoints(act, b)}
 
     def _device_setpoints(self, act: Action, b: int) -> dict[str, np.ndarray]:

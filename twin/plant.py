@@ -22,6 +22,7 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 
+from twin.arrays import shaped
 from twin.grid import Network, PowerFlowResult, solve_batch
 
 __all__ = ["POWER_FLOW_DEFAULTS", "GRADED_GRID_PORTS", "GRID_RESULTS", "bound_setpoints",
@@ -72,7 +73,7 @@ def dispatch(gen_p_mw, thermal_p_mw, thermal_on, gen_available, thermal_index: n
     fault) and, for a thermal unit, committed (``thermal_on``).
     """
     gen_p = np.array(gen_p_mw, dtype=float)
-    on = np.broadcast_to(np.asarray(gen_available, dtype=bool), gen_p.shape).copy()
+    on = shaped(gen_available, gen_p.shape, bool).copy()
     th = np.asarray(thermal_index, dtype=np.int64)
     if th.size:
         gen_p[:, th] = thermal_p_mw

@@ -29,6 +29,8 @@ different hours (evaluation episodes do).
 
 from __future__ import annotations
 
+import functools
+
 import zlib
 from dataclasses import dataclass
 from typing import ClassVar, Iterable, Mapping, Sequence
@@ -209,13 +211,15 @@ class Component:
         return {}
 
     # -- helpers --------------------------------------------------------------------------
-    @property
-    def input_names(self) -> set[str]:
-        return {p.name for p in self.ports if p.causality == "input"}
+    @functools.cached_property
+    def input_names(self) -> frozenset[str]:
+        """The input ports' names (a component's ports are fixed once it is built)."""
+        return frozenset(p.name for p in self.ports if p.causality == "input")
 
-    @property
-    def output_names(self) -> set[str]:
-        return {p.name for p in self.ports if p.causality == "output"}
+    @functools.cached_property
+    def output_names(self) -> frozenset[str]:
+        """The output ports' names."""
+        return frozenset(p.name for p in self.ports if p.causality == "output")
 
     def hour_of_year(self, t_h: float) -> np.ndarray:
         """Hour of the year (0..8759) of each scenario at run time ``t_h``, shape (B,)."""

@@ -17,6 +17,7 @@ from typing import Mapping
 
 import numpy as np
 
+from twin.arrays import shaped
 from twin.components.base import Component, Port
 from twin.metrics import thermal_cost
 
@@ -156,14 +157,11 @@ class ThermalUnits(Component):
             raise ValueError(f"dt_h must be 1.0 (the unit rules are hourly), got {dt_h!r}")
         shape = (self.n_scenarios, self.n_unit)
         p0, on0, h0 = self._p, self._on, self._hours_in_state
-        request = np.broadcast_to(np.asarray(self._in.get("p_request_mw", p0), dtype=float),
-                                  shape)
-        if not np.all(np.isfinite(request)):
+        request = shaped(self._in.get("p_request_mw", p0), shape, float)
+        if not np.isfinite(request).all():
             raise ValueError("p_request_mw contains NaN or inf")
-        commit = np.broadcast_to(np.asarray(self._in.get("commit_request", on0), dtype=bool),
-                                 shape)
-        available = np.broadcast_to(np.asarray(self._in.get("available", True), dtype=bool),
-                                    shape)
+        commit = shaped(self._in.get("commit_request", on0), shape, bool)
+        available = shaped(self._in.get("available", True), shape, bool)
 
         lo, hi = self._window(p0)
         p1, on1 = thermal_response(request, commit, available, on=on0, p_lo_mw=lo, p_hi_mw=hi,

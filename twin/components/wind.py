@@ -39,6 +39,7 @@ from numpy.polynomial.hermite_e import hermegauss
 from scipy.optimize import brentq
 from scipy.special import log_ndtr, ndtri
 
+from twin.arrays import shaped
 from twin.components.base import HOURS_PER_YEAR, Component, Port
 
 _HOUR = np.arange(HOURS_PER_YEAR)
@@ -98,7 +99,7 @@ def availability(inputs: Mapping[str, np.ndarray], shape: tuple[int, int]) -> np
     """The ``available`` input as a (B, n) bool array; all True when never set."""
     if "available" not in inputs:
         return np.ones(shape, dtype=bool)
-    return np.broadcast_to(np.asarray(inputs["available"], dtype=bool), shape)
+    return shaped(inputs["available"], shape, bool)
 
 
 # -- physics ---------------------------------------------------------------------------------

@@ -95,17 +95,27 @@ def solve_batch(net: Network, *, p_load_mw=None, q_load_mvar=None, gen_p_mw=None
         if slack_vm_pu is not None and np.ndim(slack_vm_pu) == 1:
             rows = max(rows, np.shape(slack_vm_pu)[0])
 
+    def rows_of(a):
+        """``a`` (width,) or (1 | rows, width) as (rows, width): a view, no copy (a plain
+        indexing view where it is enough: np.broadcast_to costs microseconds each call)."""
+        if a.ndim == 2 and a.shape[0] == rows:
+            return a
+        if rows == 1:
+            return a.reshape(1, -1)
+        return np.broadcast_to(a, (rows, a.shape[-1]))
+
     def arg(a, default, width, name, dtype=float):
         if a is None:
-            return np.broadcast_to(default, (rows, width))
+            d = np.asarray(default, dtype=dtype)
+            return rows_of(np.full(width, d) if d.ndim == 0 else d)
         a = np.asarray(a, dtype=dtype)
         if a.shape[-1:] != (width,) or a.ndim > 2 or (a.ndim == 2 and a.shape[0] not in (1, rows)):
             want = f"({width},)" if _single else f"({width},) or (B, {width})"
             raise ValueError(f"{name}: expected shape {want}, got {a.shape}")
-        if dtype is not bool and not np.all(np.isfinite(a)):
+        if dtype is not bool and not np.isfinite(a).all():
             bad = np.argwhere(~np.isfinite(np.atleast_2d(a)))[0]
             raise ValueError(f"{name}: not a finite number at row {bad[0]}, column {bad[1]}")
-        return np.broadcast_to(a, (rows, width))
+        return rows_of(a)
 
     p_load = arg(p_load_mw, net.p_load_mw, n, "p_load_mw")
     q_load = arg(q_load_mvar, net.q_load_mvar, n, "q_load_mvar")
