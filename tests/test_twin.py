@@ -312,7 +312,8 @@ def test_a_component_that_cannot_batch_runs_only_alone(short33):
 def test_timing_is_recorded_per_hour_but_kept_out_of_the_results(short33):
     tw, rec = run(short33.replace(hours=5), tables=("metrics",))
     t = rec.timing_table()
-    assert list(t.columns) == ["t_h", "controller_s", "power_flow_s", "other_components_s"]
+    assert list(t.columns) == ["t_h", "controller_s", "power_flow_s", "other_components_s",
+                               "compile_s"]
     assert len(t) == 5 and (t.power_flow_s > 0).all() and (t.controller_s > 0).all()
     assert "controller_s" not in rec.table("metrics")
 

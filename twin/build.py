@@ -25,6 +25,8 @@ import numpy as np
 from twin.components.base import HOURS_PER_YEAR, Component
 from twin.control import Controller, ControllerStage, resolve_controller
 from twin.grid import Network, load_case
+from twin.grid.kernels import KernelPrep
+from twin.grid.kernels import prepare as prepare_kernels
 from twin.hour import HourModel
 from twin.schema import Scenario, ScenarioError
 from twin.scheduler import InputEvent, Scheduler
@@ -49,6 +51,9 @@ class Twin:
     """Generator positions by kind: ``thermal``, ``wind``, ``pv``, ``renewable``."""
     plant: Plant | None = None
     """What it was built from: the components by role and their connections."""
+    kernels: KernelPrep | None = None
+    """How long making the power flow's compiled kernels ready took at build (compiled on a
+    machine's first run, loaded from numba's cache after; ~0 once done in the process)."""
 
     @property
     def n_scenarios(self) -> int:
@@ -145,8 +150,10 @@ def build(scenario: Scenario, *, seeds: Sequence[int] | None = None,
                 "thermal": {"available": np.ones(idx["thermal"].size, dtype=bool)}}
     events = _fault_events(scenario, net, idx)
     sched = Scheduler(components, connections, events=events, external=external)
+    options = getattr(comps.get("grid"), "options", None) or {}
+    kernels = prepare_kernels(net, batch=len(seeds), method=options.get("method", "auto"))
     return Twin(scenario=scenario, net=net, scheduler=sched, controller=ctrl, seeds=seeds,
-                start_hours=start_hours, index=idx, plant=plant)
+                start_hours=start_hours, index=idx, plant=plant, kernels=kernels)
 
 
 def _controller(scenario: Scenario, net: Network, name: str | None,

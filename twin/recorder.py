@@ -199,12 +199,18 @@ class Recorder:
 
     # -- tables ---------------------------------------------------------------------------
     def timing_table(self) -> pd.DataFrame:
-        """Wall time of each hour's parts, seconds (all scenarios of the hour together)."""
+        """Wall time of each hour's parts, seconds (all scenarios of the hour together), and
+        ``compile_s``: the time the power flow's kernels took to make ready before the first
+        hour recorded (compiled, or loaded from numba's cache), apart from that hour's work."""
         n = self.filled
         t = self.timing[:n]
+        compile_s = np.zeros(n)
+        kernels = getattr(self.twin, "kernels", None)
+        if n and kernels is not None:
+            compile_s[0] = kernels.seconds
         return pd.DataFrame({"t_h": (self.t0_h + np.arange(n)).astype(np.int64),
                              "controller_s": t[:, 0], "power_flow_s": t[:, 1],
-                             "other_components_s": t[:, 2]})
+                             "other_components_s": t[:, 2], "compile_s": compile_s})
 
     def table(self, name: str) -> pd.DataFrame:
         """The long table of ``name`` over the hours recorded so far (dtypes: :meth:`units`)."""

@@ -386,7 +386,11 @@ def _summary(twin: Twin, rec: Recorder, scenario: Scenario, wall: float) -> dict
                                              initial=0.0)),
         "times_s": {"wall": wall, "scheduler_total": times.total,
                     **{f"component_{k}": v for k, v in times.per_component.items()},
-                    "recording": times.observers, "scheduler_overhead": times.scheduler},
+                    "recording": times.observers, "scheduler_overhead": times.scheduler,
+                    # making the power flow's kernels ready at build: apart from the hours' work
+                    "compile": twin.kernels.seconds if twin.kernels else 0.0},
+        "kernels": {"compiled": bool(twin.kernels and twin.kernels.compiled),
+                    "cache_dir": twin.kernels.cache_dir if twin.kernels else ""},
         "events": [[t, label] for t, label in twin.scheduler.event_log if label],
         **extra,
     }

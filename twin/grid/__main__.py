@@ -18,6 +18,7 @@ import numpy as np
 from twin.errors import TwinError
 from twin.cli import command_parser, exit_codes_help, help_epilog
 from twin.grid import SHIPPED_CASES, SHIPPED_SYSTEMS, load_case, solve
+from twin.grid.kernels import KernelPrep, prepare
 from twin.grid.powerflow import METHODS
 
 
@@ -60,6 +61,8 @@ def main(argv: list[str] | None = None) -> int:
         net = load_case(args.case) if args.base_mva is None else load_case(
             args.case, base_mva=args.base_mva)
         active = np.zeros(net.n_gen, bool) if args.units_off else None
+        # compiled (first run on a machine) or loaded from numba's cache, apart from the solve
+        prep = prepare(net, method=args.method)
         t0 = time.perf_counter()
         res = solve(net, p_load_mw=net.p_load_mw * args.load_scale,
                     q_load_mvar=net.q_load_mvar * args.load_scale, gen_in_service=active,
@@ -68,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     except (TwinError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(summary(net, res, elapsed))
+    print(summary(net, res, elapsed, prep))
     if args.csv is not None:
         args.csv.mkdir(parents=True, exist_ok=True)
         res.bus_table().to_csv(args.csv / "bus.csv", index=False)
@@ -79,8 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     return 0 if res.converged else 1
 
 
-def summary(net, res, elapsed_s: float) -> str:
-    """A runpf-like text summary of one result."""
+def summary(net, res, elapsed_s: float, prep: KernelPrep | None = None) -> str:
+    """A runpf-like text summary of one result (``prep``: how the kernels were made ready)."""
     n_on = int(net.in_service.sum())
     lines = [f"twin power flow: {net.name} ({net.n_bus} buses, {n_on} in-service branches, "
              f"{net.n_branch - n_on} open, {net.n_gen} units), base {net.base_mva:g} MVA, "
@@ -93,6 +96,11 @@ def summary(net, res, elapsed_s: float) -> str:
         lines.append(f"DID NOT CONVERGE ({res.status_name} after {res.n_iter} iterations, "
                      f"{how}), largest mismatch {res.mismatch_mva:.3e} MVA; "
                      "the figures below are the last iterate")
+    if prep is not None:
+        lines.append(f"Kernels {'compiled' if prep.compiled else 'ready'} in "
+                     f"{prep.seconds * 1e3:.0f} ms before the solve (not in its time; "
+                     + ("compiled once per machine, cached in numba's folder)" if prep.compiled
+                        else "loaded from numba's cache)"))
     vm = res.vm_pu
     lo, hi = int(np.argmin(vm)), int(np.argmax(vm))
     load = res.p_load_mw.sum(), res.q_load_mvar.sum()

@@ -24,6 +24,9 @@ from twin.grid import _newton, _radial
 from twin.grid.network import Network, describe_loop
 from twin.grid.results import STATUS_NAMES, PowerFlowResult  # noqa: F401 - re-exported
 
+PARALLEL_ROWS = 64
+"""From this many rows on, the radial kernel splits a batch over numba's threads."""
+
 METHODS = ("auto", "radial", "newton")
 
 
@@ -168,7 +171,7 @@ def _run(net: Network, method: str, rows_in: tuple, tol: float, max_iter: int):
         # a parallel region waits for its slowest thread: for a few dozen rows (an
         # optimizer's population) the gain on an idle machine is small and the loss on a
         # busy one large (a thread queued behind another process stalls every call)
-        if rows < 64:
+        if rows < PARALLEL_ROWS:
             _radial._solve_rows(0, rows, order, parent, y_diag, y_cp, y_pc, *inputs, tol,
                                 max_iter, v, status, iters, worst)
         else:
