@@ -140,6 +140,8 @@ class SolarPV(Component):
                                              unit["latitude_deg"])             # (8760, n)
         self._log_kappa_q = (self.clearness_mu[:, None] + sigma_total[:, None]
                              * ndtri((np.arange(self.n_quantiles) + 0.5) / self.n_quantiles))
+        # the clearness quantile points: constants of the units
+        self._kappa_q = np.minimum(np.exp(self._log_kappa_q), self.clearness_max[:, None])
         self._y = np.zeros((0, n))
         self._e = np.zeros((0, n))
         self._t_pub = 0.0
@@ -185,8 +187,7 @@ class SolarPV(Component):
         kappa = np.minimum(np.exp(self._y + self.hourly_sigma * self._e), self.clearness_max)
         irradiance = ghi * kappa
         up = availability(self._in, ghi.shape)
-        kappa_q = np.minimum(np.exp(self._log_kappa_q), self.clearness_max[:, None])
-        g_q = ghi[..., None] * kappa_q                                       # (B, n, Q)
+        g_q = ghi[..., None] * self._kappa_q                                 # (B, n, Q)
         stc = self.stc_irradiance_w_m2
         self._out = {
             "irradiance_w_m2": irradiance,

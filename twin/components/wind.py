@@ -226,6 +226,10 @@ class WindFarm(Component):
         self.phi = np.array([calibrate_phi(self.lag1_autocorr[i], self.weibull_k[i],
                                            self._shift[:, i]) for i in range(n)])
         self._u_normal = ndtri((np.arange(self.n_quantiles) + 0.5) / self.n_quantiles)
+        # the quantile points depend on the hour of the year alone: computed a day at a time
+        # on first use, kept for the run (HOURS_PER_YEAR x n x Q; pages are touched as filled)
+        self._p_q = np.empty((HOURS_PER_YEAR, n, self.n_quantiles))
+        self._p_q_day_ready = np.zeros(HOURS_PER_YEAR // 24, dtype=bool)
         self._z = np.zeros((0, n))
         self._t_pub = 0.0
 
@@ -253,16 +257,28 @@ class WindFarm(Component):
 
     # -- outputs ----------------------------------------------------------------------------
     def _publish(self, t_h: float) -> None:
-        shift = self._shift[self.hour_of_year(t_h)]                       # (B, n)
+        hours = self.hour_of_year(t_h)
+        shift = self._shift[hours]                                        # (B, n)
         speed = weibull_of_normal(shift + self._scale * self._z, self.weibull_k,
                                   self.weibull_c_m_s)
         up = availability(self._in, speed.shape)
-        x_q = shift[..., None] + self._scale[:, None] * self._u_normal    # (B, n, Q)
-        speed_q = weibull_of_normal(x_q, self.weibull_k[:, None], self.weibull_c_m_s[:, None])
         curve = (self.p_rated_mw, self.cut_in_m_s, self.rated_m_s, self.cut_out_m_s)
         self._out = {
             "wind_speed_m_s": speed,
             "p_avail_mw": np.where(up, wind_power_mw(speed, *curve), 0.0),
-            "p_quantiles_mw": np.where(up[..., None], wind_power_mw(
-                speed_q, *(a[:, None] for a in curve)), 0.0),
+            "p_quantiles_mw": np.where(up[..., None], self._power_quantiles(hours), 0.0),
         }
+
+    def _power_quantiles(self, hours: np.ndarray) -> np.ndarray:
+        """(B, n, Q) the units' power at the Q quantile points of the hours ``hours`` (B,):
+        the power curve of the Weibull quantiles of the hour's copula shift, filled a day of
+        the year at a time (the same elementwise arithmetic as an hour alone, so the same bits)."""
+        days = np.unique(hours // 24)
+        for d in days[~self._p_q_day_ready[days]]:
+            h = np.arange(24 * d, 24 * d + 24)
+            x_q = self._shift[h][..., None] + self._scale[:, None] * self._u_normal  # (24, n, Q)
+            speed_q = weibull_of_normal(x_q, self.weibull_k[:, None], self.weibull_c_m_s[:, None])
+            self._p_q[h] = wind_power_mw(speed_q, *(a[:, None] for a in (
+                self.p_rated_mw, self.cut_in_m_s, self.rated_m_s, self.cut_out_m_s)))
+            self._p_q_day_ready[d] = True
+        return self._p_q[hours]
