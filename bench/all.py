@@ -124,6 +124,43 @@ def weather_years(quick: bool) -> list[Figure]:
                    f"B = {b}, time x {100 // b}" if quick else "B = 100")]
 
 
+def _years_part(b: int, seed: int) -> float:
+    """One worker's share of the weather-years (a process of its own, one numba thread)."""
+    import numba
+
+    from twin.build import build
+    from twin.recorder import Recorder
+    from twin.scenario import load_scenario
+
+    numba.set_num_threads(1)
+    warm = build(load_scenario("year_118", hours=24, scenarios=b), controller="nominal")
+    warm.setup()
+    warm.run(24, [])
+    sc = load_scenario("year_118", hours=8760, scenarios=b, seed=seed)
+    t0 = time.perf_counter()
+    tw = build(sc, controller="nominal")
+    tw.setup()
+    tw.run(sc.hours, [Recorder(tw, ["metrics"], sc.hours)])
+    return time.perf_counter() - t0
+
+
+def weather_years_split(quick: bool) -> list[Figure]:
+    """The same years as two processes of B / 2 each, started together (their compile and
+    warm-up not timed): the wall time until both are done."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from twin.scenario import load_scenario
+
+    b = 10 if quick else 100
+    seed = load_scenario("year_118").seed          # the halves: seeds seed .. seed + B - 1
+    with ProcessPoolExecutor(2, mp_context=mp.get_context("spawn")) as pool:
+        walls = list(pool.map(_years_part, [b // 2, b - b // 2], [seed, seed + b // 2]))
+    return [Figure("100 weather-years, 2 processes", max(walls) * (100 / b),
+                   *BEFORE["100 weather-years"],
+                   f"2 x B = {b // 2}" + (f", time x {100 // b}" if quick else ""))]
+
+
 def metaheuristic_steps(steps: int) -> list[Figure]:
     from twin.build import build
     from twin.scenario import load_scenario
@@ -200,7 +237,7 @@ def main(argv=None) -> int:
         elif part == "year":
             figs += nominal_year(repeats)
         elif part == "years":
-            figs += weather_years(args.quick)
+            figs += weather_years(args.quick) + weather_years_split(args.quick)
         elif part == "steps":
             figs += metaheuristic_steps(3 if args.quick else 10)
         elif part == "kernels":
