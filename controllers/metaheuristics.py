@@ -84,19 +84,31 @@ the initial population and after each iteration (non-increasing). ``init``
 warm-starts: its rows (clipped into the box) replace the first rows of the
 random initial population, which is drawn in full either way, so the random
 stream does not depend on ``init``.
+
+Each algorithm is also a *search*, :func:`hho_search` and :func:`gwo_search`: a generator
+that yields every population it needs scored and is sent back its fitness (NaN already
++inf), the same draws in the same order. :func:`harris_hawks` and :func:`grey_wolf` drive
+one with a ``fitness``; :func:`search_together` drives several side by side (one hour's
+scenarios, each with its own ``rng``), all the populations of a round in one ``fitness``
+call, so that B scenarios cost one batched power flow per round instead of B. Each search
+gets the fitness of its own rows, so its result is the one it finds alone, bit for bit.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Generator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["OptimizeResult", "harris_hawks", "grey_wolf"]
+__all__ = ["OptimizeResult", "Search", "harris_hawks", "grey_wolf", "hho_search", "gwo_search",
+           "run_search", "search_together"]
 
 Fitness = Callable[[np.ndarray], np.ndarray]
+Search = Generator[np.ndarray, np.ndarray, "OptimizeResult"]
+"""A running optimizer: yields (P, D) populations, is sent their (P,) fitness, returns the
+result."""
 
 
 @dataclass(frozen=True)
@@ -159,12 +171,50 @@ def _initial(rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray, n_pop: in
     return pop
 
 
-def _evaluate(fitness: Fitness, x: np.ndarray) -> np.ndarray:
-    """One batched call: (P, D) -> (P,) floats, NaN as +inf."""
-    f = np.asarray(fitness(x.copy()), dtype=float)
-    if f.shape != (x.shape[0],):
-        raise ValueError(f"fitness must return shape ({x.shape[0]},), got {f.shape}")
+def _graded(f, n: int) -> np.ndarray:
+    """A fitness call's answer for n rows as (n,) floats, NaN as +inf."""
+    f = np.asarray(f, dtype=float)
+    if f.shape != (n,):
+        raise ValueError(f"fitness must return shape ({n},), got {f.shape}")
     return np.where(np.isnan(f), np.inf, f)
+
+
+def run_search(fitness: Fitness, search: Search) -> OptimizeResult:
+    """Drive one search: every population it yields scored by one ``fitness`` call (on a
+    copy: the fitness cannot disturb the search)."""
+    x = next(search)
+    while True:
+        try:
+            x = search.send(_graded(fitness(x.copy()), x.shape[0]))
+        except StopIteration as done:
+            return done.value
+
+
+def search_together(fitness: Callable[[np.ndarray, np.ndarray], np.ndarray],
+                    searches: Sequence[Search]) -> list[OptimizeResult]:
+    """Drive several searches of one dimension side by side.
+
+    Each round, the populations every unfinished search yielded go to one call
+    ``fitness(owner, x)``: ``x`` (P, D) their rows stacked in the order of ``searches``,
+    ``owner`` (P,) the index of the search each row belongs to; it returns (P,) values. Each
+    search is sent its own rows' values. Returns the searches' results, in their order.
+    """
+    results: list[OptimizeResult | None] = [None] * len(searches)
+    asked = {k: next(s) for k, s in enumerate(searches)}
+    while asked:
+        keys = list(asked)
+        sizes = [asked[k].shape[0] for k in keys]
+        owner = np.repeat(np.asarray(keys, dtype=np.intp), sizes)
+        f = _graded(fitness(owner, np.concatenate([asked[k] for k in keys])), owner.size)
+        start = 0
+        for k, n in zip(keys, sizes):
+            try:
+                asked[k] = searches[k].send(f[start:start + n].copy())
+            except StopIteration as done:
+                results[k] = done.value
+                del asked[k]
+            start += n
+    return [r for r in results if r is not None]
 
 
 def _clip(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -206,16 +256,28 @@ def harris_hawks(fitness: Fitness, lower, upper, *, n_pop: int = 30, n_iter: int
         best fitness per iteration. ``fitness`` is called at most
         ``1 + 2 n_iter`` times.
     """
+    return run_search(fitness, hho_search(lower, upper, n_pop=n_pop, n_iter=n_iter, rng=rng,
+                                          init=init, beta=beta))
+
+
+def hho_search(lower, upper, *, n_pop: int = 30, n_iter: int = 50, rng: np.random.Generator,
+               init=None, beta: float = 1.5) -> Search:
+    """:func:`harris_hawks` as a :data:`Search` (arguments checked here, at once)."""
     _check(rng, n_pop, n_iter, 1, "harris_hawks")
     if not 0.0 < beta < 2.0:
         raise ValueError(f"harris_hawks: beta must lie in (0, 2), got {beta}")
     lo, hi = _box(lower, upper)
-    n_pop, n_iter, dim = int(n_pop), int(n_iter), lo.size
+    return _hho(lo, hi, int(n_pop), int(n_iter), rng, init, beta)
+
+
+def _hho(lo: np.ndarray, hi: np.ndarray, n_pop: int, n_iter: int, rng: np.random.Generator,
+         init, beta: float) -> Search:
+    dim = lo.size
     sigma = _levy_sigma(beta)
     span = hi - lo
 
     x = _initial(rng, lo, hi, n_pop, init)
-    fit = _evaluate(fitness, x)
+    fit = yield x
     n_evals = n_pop
     best = int(np.argmin(fit))
     rabbit, rabbit_f = x[best].copy(), float(fit[best])
@@ -252,7 +314,7 @@ def harris_hawks(fitness: Fitness, lower, upper, *, n_pop: int = 30, n_iter: int
         _clip(cand, lo, hi)
 
         # one call: every hawk's move, and the Y candidate of every diving hawk
-        f_c = _evaluate(fitness, cand)
+        f_c = yield cand
         n_evals += n_pop
         take = ~dive | (f_c < fit)                             # Eqs. (10), (11): Y if better
         x[take] = cand[take]
@@ -265,7 +327,7 @@ def harris_hawks(fitness: Fitness, lower, upper, *, n_pop: int = 30, n_iter: int
             g = rng.standard_normal((2, failed.size, dim))
             z = _clip(cand[failed] + s * (0.01 * g[0] * sigma / np.abs(g[1]) ** (1.0 / beta)),
                       lo, hi)
-            f_z = _evaluate(fitness, z)
+            f_z = yield z
             n_evals += failed.size
             take_z = f_z < fit[failed]                         # else Z if better, else stay
             x[failed[take_z]] = z[take_z]
@@ -303,12 +365,24 @@ def grey_wolf(fitness: Fitness, lower, upper, *, n_pop: int = 30, n_iter: int = 
         fitness per iteration. ``fitness`` is called exactly ``1 + n_iter``
         times.
     """
+    return run_search(fitness, gwo_search(lower, upper, n_pop=n_pop, n_iter=n_iter, rng=rng,
+                                          init=init))
+
+
+def gwo_search(lower, upper, *, n_pop: int = 30, n_iter: int = 50, rng: np.random.Generator,
+               init=None) -> Search:
+    """:func:`grey_wolf` as a :data:`Search` (arguments checked here, at once)."""
     _check(rng, n_pop, n_iter, 3, "grey_wolf")
     lo, hi = _box(lower, upper)
-    n_pop, n_iter, dim = int(n_pop), int(n_iter), lo.size
+    return _gwo(lo, hi, int(n_pop), int(n_iter), rng, init)
+
+
+def _gwo(lo: np.ndarray, hi: np.ndarray, n_pop: int, n_iter: int, rng: np.random.Generator,
+         init) -> Search:
+    dim = lo.size
 
     x = _initial(rng, lo, hi, n_pop, init)
-    fit = _evaluate(fitness, x)
+    fit = yield x
     n_evals = n_pop
     top = np.argsort(fit, kind="stable")[:3]
     leaders, leaders_f = x[top], fit[top]                      # alpha, beta, delta
@@ -332,7 +406,7 @@ def grey_wolf(fitness: Fitness, lower, upper, *, n_pop: int = 30, n_iter: int = 
         x += xk[2]
         x /= 3.0                                               # Eq. (3.7)
         _clip(x, lo, hi)
-        fit = _evaluate(fitness, x)
+        fit = yield x
         n_evals += n_pop
         # leaders: the best three of the old leaders and the new pack (old ones win ties)
         pool_f = np.concatenate((leaders_f, fit))
