@@ -11,8 +11,11 @@ searches the generators' ``[p, v]`` box, paper Eq. (action):
 
 The fitness of a candidate is minus the hour's reward with its penalties
 (paper Eq. reward_func), the exact reward the run then records: the whole
-population is scored at once by :meth:`twin.hour.HourModel.evaluate`, one
-batched AC power flow per optimizer call. One exception: a candidate whose
+population is scored at once by the hour's screen (:mod:`twin.controllers.screen`: what
+:meth:`twin.hour.HourModel.evaluate` gives, bit for bit, with the hour's arguments prepared
+once), one batched AC power flow per optimizer call. The B scenarios' searches run side by
+side (:func:`twin.controllers.metaheuristics.search_together`): one power flow scores every
+scenario's population of a round, and each scenario's search is the one it runs alone. One exception: a candidate whose
 power flow does not converge ranks below every converged one. Its hour scores
 only the power-balance penalty (-10, and no voltage term), which is more than
 an operating point with two violated classes scores (-20 plus a voltage term
@@ -37,8 +40,9 @@ from typing import Any, Callable, ClassVar, Mapping
 
 import numpy as np
 
-from twin.controllers.metaheuristics import OptimizeResult, grey_wolf, harris_hawks
+from twin.controllers.metaheuristics import Search, gwo_search, hho_search, search_together
 from twin.controllers.nominal import NominalController
+from twin.controllers.screen import screen_for
 from twin.control import Action, Controller, Observation
 
 
@@ -49,8 +53,8 @@ DIVERGED = 1e6
 class _SwarmController(Controller):
     """Common part of the population-based controllers (see the module docstring)."""
 
-    optimizer: ClassVar[Callable[..., OptimizeResult]]
-    """Each algorithm's (a staticmethod of the subclass)."""
+    search: ClassVar[Callable[..., Search]]
+    """Each algorithm's search (a staticmethod of the subclass)."""
 
     def __init__(self, net, *, n_pop: int = 30, n_iter: int = 50, warm_start: bool = True,
                  reserve_margin: float = 0.1, screen_max_iter: int = 8) -> None:
@@ -82,72 +86,106 @@ class _SwarmController(Controller):
         base = self.nominal.act(obs)
         n_b, n_g = obs.p_lo_mw.shape
         commit = base.commit
-        th = self.thermal
-        vm_lo, vm_hi = self.net.gens.vm_min_pu, self.net.gens.vm_max_pu
+        boxes = [self._box(obs, base, b) for b in range(n_b)]
+        # The search runs in box coordinates z in [-1, 1] (0 = the box's centre): both
+        # algorithms' moves scale positions about the origin (HHO's soft besiege, Eq. 4, and
+        # J X_rabbit; GWO's C X), a pull toward 0 that in physical units would drag every p
+        # toward 0 MW and every v toward 0 p.u.
+        mid = np.array([(lo + hi) / 2 for lo, hi, _ in boxes])
+        half = np.array([(hi - lo) / 2 for lo, hi, _ in boxes])
+        free = half > 0
+        searches = []
+        for b, (lo, hi, init) in enumerate(boxes):
+            z_init = np.where(free[b], (np.clip(init, lo, hi) - mid[b])
+                              / np.where(free[b], half[b], 1.0), 0.0)
+            z_box = np.where(free[b], 1.0, 0.0)
+            searches.append(type(self).search(-z_box, z_box, n_pop=self.n_pop,
+                                              n_iter=self.n_iter, rng=self.rngs[b],
+                                              init=z_init, **self.params))
+        score = self._scorer(obs, commit)
+
+        def fitness(rows, z):
+            x = mid[rows] + half[rows] * z
+            reward, ok = score(rows, x[:, :n_g], x[:, n_g:])
+            # a collapsed grid ranks below every operating point (see the module docstring)
+            return np.where(ok, -reward, DIVERGED - reward)
+
+        # every scenario's population of a round in one power flow
+        results = search_together(fitness, searches)
         p_out, v_out = np.array(base.p_mw, float), np.array(base.vm_pu, float)
-        fitness = np.zeros(n_b)
-        for b in range(n_b):
-            lo = np.concatenate([obs.p_lo_mw[b], vm_lo])
-            hi = np.concatenate([obs.p_hi_mw[b], vm_hi])
-            if th.size:
-                # units whose output the unit rules fix this hour are fixed dimensions
-                fixed = ~(np.asarray(obs.thermal_on[b], bool)
-                          & (commit[b] if commit is not None else True))
-                p_fix, _ = self.model.thermal_output(obs, b, obs.p_lo_mw[b:b + 1, th],
-                                                     None if commit is None else commit[b])
-                # (inside the stage's bounds: a start-up is asked by commit and lands on p_min)
-                p_fix = np.clip(p_fix[0], obs.p_lo_mw[b, th], obs.p_hi_mw[b, th])
-                lo[th] = np.where(fixed, p_fix, lo[th])
-                hi[th] = np.where(fixed, p_fix, hi[th])
-            init = [np.concatenate([base.p_mw[b], base.vm_pu[b]])]
-            best = self._best[b]
-            if self.warm_start and best is not None:
-                init.insert(0, best)
-            c_b = None if commit is None else commit[b]
-            # The search runs in box coordinates z in [-1, 1] (0 = the box's centre): both
-            # algorithms' moves scale positions about the origin (HHO's soft besiege,
-            # Eq. 4, and J X_rabbit; GWO's C X), a pull toward 0 that in physical units
-            # would drag every p toward 0 MW and every v toward 0 p.u.
-            mid, half = (lo + hi) / 2, (hi - lo) / 2
-            free = half > 0
-            z_box = np.where(free, 1.0, 0.0)
-            z_init = np.where(free, (np.clip(init, lo, hi) - mid) / np.where(free, half, 1.0),
-                              0.0)
-
-            def f(z, b=b, c_b=c_b, mid=mid, half=half):
-                x = mid + half * z
-                r = self.model.evaluate(obs, x[:, :n_g], x[:, n_g:], c_b, scenario=b,
-                                        max_iter=self.screen_max_iter)
-                # a collapsed grid ranks below every operating point (see the docstring)
-                return np.where(r["converged"], -r["reward"], DIVERGED - r["reward"])
-
-            res = type(self).optimizer(f, -z_box, z_box, n_pop=self.n_pop, n_iter=self.n_iter,
-                                       rng=self.rngs[b], init=z_init, **self.params)
-            x = np.clip(mid + half * res.x, lo, hi)
+        fitness_b = np.zeros(n_b)
+        for b, ((lo, hi, _), res) in enumerate(zip(boxes, results)):
+            x = np.clip(mid[b] + half[b] * res.x, lo, hi)
             self.n_evaluations += res.n_evals
             self._best[b] = x.copy()
             p_out[b], v_out[b] = x[:n_g], x[n_g:]
-            fitness[b] = res.f
-            self._report(obs, b, x, c_b)
-        self.last_fitness = fitness
+            fitness_b[b] = res.f
+        self.last_fitness = fitness_b
+        self._report(obs, p_out, v_out, commit)
         return Action(p_mw=p_out, vm_pu=v_out, commit=commit)
 
-    def _report(self, obs: Observation, b: int, x: np.ndarray, commit) -> None:
-        """A message when even the best setpoints found violate a constraint class."""
-        n_g = self.net.n_gen
-        r = self.model.evaluate(obs, x[None, :n_g], x[None, n_g:], commit, scenario=b)
-        bad = [k for k in ("power_balance", "load_voltage", "branch_rating", "gen_q")
-               if r[k][0]]
-        # said when it changes, not every hour of a long spell
-        if bad != self._bad[b]:
-            if bad:
-                self.messages.append(
-                    f"scenario {b}: no setpoints found that meet every constraint "
-                    f"(violated: {', '.join(bad)}); using the least-violating found "
-                    f"(reward {r['reward'][0]:.2f})")
-            else:
-                self.messages.append(f"scenario {b}: every constraint met again")
-            self._bad[b] = bad
+    def _box(self, obs: Observation, base: Action, b: int
+             ) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+        """Scenario b's search box ``[p, v]`` (lower, upper) and its initial points: last
+        hour's best (with ``warm_start``) and the nominal action."""
+        commit = base.commit
+        th = self.thermal
+        lo = np.concatenate([obs.p_lo_mw[b], self.net.gens.vm_min_pu])
+        hi = np.concatenate([obs.p_hi_mw[b], self.net.gens.vm_max_pu])
+        if th.size:
+            # units whose output the unit rules fix this hour are fixed dimensions
+            fixed = ~(np.asarray(obs.thermal_on[b], bool)
+                      & (commit[b] if commit is not None else True))
+            p_fix, _ = self.model.thermal_output(obs, b, obs.p_lo_mw[b:b + 1, th],
+                                                 None if commit is None else commit[b])
+            # (inside the stage's bounds: a start-up is asked by commit and lands on p_min)
+            p_fix = np.clip(p_fix[0], obs.p_lo_mw[b, th], obs.p_hi_mw[b, th])
+            lo[th] = np.where(fixed, p_fix, lo[th])
+            hi[th] = np.where(fixed, p_fix, hi[th])
+        init = [np.concatenate([base.p_mw[b], base.vm_pu[b]])]
+        best = self._best[b]
+        if self.warm_start and best is not None:
+            init.insert(0, best)
+        return lo, hi, init
+
+    def _scorer(self, obs: Observation, commit: np.ndarray | None
+                ) -> Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+        """``score(rows, p, v) -> (reward, converged)`` of candidates of this hour, candidate k
+        of scenario ``rows[k]``: the hour's screen, prepared once (:mod:`twin.controllers.screen`),
+        or, for a plant whose devices the model runs per candidate, the model's ``evaluate``."""
+        screen = screen_for(self.model, obs, commit, max_iter=self.screen_max_iter)
+        if screen is not None:
+            return screen
+        model, max_iter = self.model, self.screen_max_iter
+
+        def score(rows, p, v):
+            reward, ok = np.empty(rows.size), np.empty(rows.size, bool)
+            for b in np.unique(rows):
+                k = rows == b
+                r = model.evaluate(obs, p[k], v[k], None if commit is None else commit[b],
+                                   scenario=int(b), max_iter=max_iter)
+                reward[k], ok[k] = r["reward"], r["converged"]
+            return reward, ok
+        return score
+
+    def _report(self, obs: Observation, p: np.ndarray, v: np.ndarray, commit) -> None:
+        """A message for each scenario whose best setpoints found still violate a constraint
+        class (and when one meets them all again): one evaluation of every scenario's."""
+        n_b = p.shape[0]
+        r = self.model.evaluate(obs, p, v, commit, scenario=np.arange(n_b))
+        for b in range(n_b):
+            bad = [k for k in ("power_balance", "load_voltage", "branch_rating", "gen_q")
+                   if r[k][b]]
+            # said when it changes, not every hour of a long spell
+            if bad != self._bad[b]:
+                if bad:
+                    self.messages.append(
+                        f"scenario {b}: no setpoints found that meet every constraint "
+                        f"(violated: {', '.join(bad)}); using the least-violating found "
+                        f"(reward {r['reward'][b]:.2f})")
+                else:
+                    self.messages.append(f"scenario {b}: every constraint met again")
+                self._bad[b] = bad
 
     def get_state(self) -> dict:
         state = super().get_state()
@@ -172,7 +210,7 @@ class HarrisHawksController(_SwarmController):
     """
 
     alias = "hho"
-    optimizer = staticmethod(harris_hawks)
+    search = staticmethod(hho_search)
 
     def __init__(self, net, *, beta: float = 1.5, **kwargs: Any) -> None:
         if not 0 < beta <= 2:
@@ -191,4 +229,4 @@ class GreyWolfController(_SwarmController):
     """
 
     alias = "gwo"
-    optimizer = staticmethod(grey_wolf)
+    search = staticmethod(gwo_search)

@@ -132,3 +132,97 @@ def test_a_collapsed_grid_never_wins_the_search():
     rec = Recorder(tw, ["metrics"], 6)
     tw.run(6, [rec])
     assert rec.arrays[("metrics", "converged")].all()
+
+
+# Decisions of hho and gwo (default budget, 30 x 50) recorded by the code before the hour's
+# screen and the side-by-side searches (main at 203a295, run as _decisions runs them: the
+# controller stage's gen_p_mw and gen_vm_pu, the metrics' reward and the controller's best
+# fitness, every hour from hour 4000). The new code must give them bit for bit, alone and in a
+# batch of B scenarios.
+DECISIONS = Path(__file__).parent / "data" / "swarm_decisions.json"
+
+
+def _decisions(name, system, seeds, hours, start_hour):
+    sc = load_scenario(SCENARIOS / f"year_{system}.yaml", hours=hours, start_hour=start_hour)
+    tw = build(sc, controller=name, seeds=seeds)
+    tw.setup()
+    seen = []
+
+    def keep(t_h, out):
+        seen.append({"p_mw": np.asarray(out["controller"]["gen_p_mw"]),
+                     "vm_pu": np.asarray(out["controller"]["gen_vm_pu"]),
+                     "reward": np.asarray(out["metrics"]["reward"]),
+                     "fitness": np.array(tw.controller.last_fitness)})
+    tw.run(hours, [keep])
+    return seen
+
+
+def _cases():
+    import json
+    return json.loads(DECISIONS.read_text())
+
+
+@pytest.mark.parametrize("case", _cases(),
+                         ids=lambda c: f"{c['controller']}-{c['system']}-B{len(c['seeds'])}")
+def test_decisions_are_those_of_the_code_before_the_screen(case):
+    seen = _decisions(case["controller"], case["system"], tuple(case["seeds"]), case["hours"],
+                      case["start_hour"])
+    assert len(seen) == len(case["steps"])
+    for got, want in zip(seen, case["steps"]):
+        for key in ("p_mw", "vm_pu", "reward", "fitness"):
+            np.testing.assert_array_equal(got[key], np.array(want[key]), err_msg=key)
+
+
+@pytest.mark.parametrize("system", ["33", "69", "118"])
+def test_the_screen_scores_what_the_hour_model_scores_bit_for_bit(system):
+    from twin.controllers.screen import HourScreen
+    sc = load_scenario(SCENARIOS / f"year_{system}.yaml", hours=2, start_hour=4000)
+    tw = build(sc, controller="nominal", seeds=(1, 2))
+    tw.setup()
+    seen = []
+    tw.run(2, [lambda t_h, out: seen.append(tw.components["controller"].last_observation)])
+    model = tw.controller.model
+    rng = np.random.default_rng(int(system))
+    n_p, n_g, n_t = 40, tw.net.n_gen, model.index["thermal"].size
+    n_ok = []
+    for obs in seen:
+        commit = rng.random((2, n_t)) < 0.7          # some units asked to shut down or start
+        screen = HourScreen(model, obs, commit, max_iter=8)
+        rows = rng.integers(0, 2, n_p)
+        lo, hi = obs.p_lo_mw[rows], obs.p_hi_mw[rows]
+        p = lo + rng.uniform(-0.1, 1.1, (n_p, n_g)) * (hi - lo)     # some beyond the bounds
+        v = rng.uniform(0.99, 1.01, (n_p, n_g))
+        v[::4] = rng.uniform(0.9, 1.1, (n_p // 4, n_g))           # and some that collapse
+        reward, ok = screen(rows, p, v)
+        n_ok.append(ok.sum())
+        for b in (0, 1):
+            k = rows == b
+            ref = model.evaluate(obs, p[k], v[k], commit[b], scenario=b, max_iter=8)
+            np.testing.assert_array_equal(reward[k], ref["reward"])
+            np.testing.assert_array_equal(ok[k], ref["converged"])
+    assert sum(n_ok) > 0
+    if system != "33":                                  # the 33-bus feeder holds them all
+        assert sum(n_ok) < len(seen) * n_p              # and candidates that collapse
+
+
+def test_the_prepared_power_flow_is_solve_batch_bit_for_bit():
+    from twin.grid import load_case, solve_batch
+    from twin.grid.screen import PreparedBatch
+    net = load_case("ieee69")
+    rng = np.random.default_rng(5)
+    loads = net.p_load_mw * rng.uniform(0.5, 1.5, (3, net.n_bus))
+    q_loads = net.q_load_mvar * rng.uniform(0.5, 1.5, (3, net.n_bus))
+    start = np.ones((3, net.n_bus), complex) * rng.uniform(0.98, 1.02, (3, 1))
+    flow = PreparedBatch(net, p_load_mw=loads, q_load_mvar=q_loads, v_init=start, max_iter=8)
+    rows = np.array([2, 0, 0, 1, 2])
+    gen_p = net.gens.p_max_mw * rng.uniform(0, 1, (5, net.n_gen))
+    gen_v = rng.uniform(0.95, 1.05, (5, net.n_gen))
+    on = rng.random((5, net.n_gen)) < 0.9
+    got = flow.solve(rows, gen_p, gen_v, on)
+    want = solve_batch(net, p_load_mw=loads[rows], q_load_mvar=q_loads[rows], gen_p_mw=gen_p,
+                       gen_vm_pu=gen_v, gen_in_service=on, v_init=start[rows], max_iter=8)
+    for name in ("v", "status", "iterations", "gen_p_mw", "gen_q_mvar", "p_loss_mw",
+                 "branch_overload", "gen_q_violation"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+    with pytest.raises(ValueError, match="p_load_mw"):
+        PreparedBatch(net, p_load_mw=loads[:, :5], q_load_mvar=q_loads, v_init=start)

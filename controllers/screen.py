@@ -1,0 +1,141 @@
+"""The reward of candidate setpoints for one hour, prepared once and scored many times.
+
+:meth:`twin.hour.HourModel.evaluate` scores any candidates against any observation: each call
+checks and broadcasts the observation's rows, solves with :func:`twin.grid.solve_batch` (which
+checks and lays out every argument again) and grades every output of the metrics component.
+A population-based optimizer calls it a hundred times an hour for the same observation and
+needs two numbers per candidate: the reward and whether its power flow converged.
+:class:`HourScreen` takes the hour's observation once (every scenario row the optimizers search
+in, their commitment and the power-flow options), and each call then runs only what depends
+on the candidates, through the same functions ``evaluate`` calls, in the same order:
+
+1. :func:`twin.plant.bound_setpoints`, :func:`twin.plant.thermal_request`, the unit rules
+   (:func:`twin.components.thermal.thermal_response`), the fuel cost and
+   :func:`twin.plant.dispatch`;
+2. the power flow of :class:`twin.grid.screen.PreparedBatch` (the rows of ``solve_batch``,
+   laid out once);
+3. the reward of :meth:`twin.components.reward.HourlyMetrics.grade` alone: the violation
+   classes from the result's own flags, :func:`twin.metrics.mismatch_costs` and
+   :func:`twin.metrics.hourly_metrics`.
+
+Candidates of several scenarios go in one call (one power flow for all), each with its row.
+The reward is the one ``evaluate`` gives, bit for bit (``tests/test_swarm.py`` checks it on
+random candidates of three systems). A plant with devices (a battery), whose hour the model
+runs per candidate, is scored by ``evaluate`` itself: :func:`screen_for` returns None there.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from twin import metrics
+from twin.components.thermal import thermal_response
+from twin.grid.screen import PreparedBatch
+from twin.plant import bound_setpoints, dispatch, thermal_request
+
+if TYPE_CHECKING:
+    from twin.control import Observation
+    from twin.hour import HourModel
+
+__all__ = ["HourScreen", "screen_for"]
+
+
+def screen_for(model: "HourModel", obs: "Observation", commit: np.ndarray | None, *,
+               max_iter: int) -> "HourScreen | None":
+    """The hour's screen, or None where the model must run the plant's devices per candidate."""
+    if model.devices:
+        return None
+    return HourScreen(model, obs, commit, max_iter=max_iter)
+
+
+class HourScreen:
+    """Reward and convergence of candidate setpoints of this hour's scenario rows.
+
+    ``commit`` is the thermal commitment asked of every row (B, N_T), None to keep the current
+    one; ``max_iter`` caps the power flow's iterations as ``evaluate``'s does.
+    """
+
+    def __init__(self, model: "HourModel", obs: "Observation", commit: np.ndarray | None, *,
+                 max_iter: int) -> None:
+        net = model.net
+        self.net, self.model = net, model
+        idx = model.index
+        self.th, self.ren = idx["thermal"], idx["renewable"]
+        th = self.th
+        self.p_lo = np.asarray(obs.p_lo_mw, float)
+        self.p_hi = np.asarray(obs.p_hi_mw, float)
+        self.available = np.asarray(obs.gen_available, bool)
+        self.p_avail = np.asarray(obs.p_avail_mw, float)
+        self.p_load = np.asarray(obs.p_load_mw, float)
+        # the thermal units' rows: what thermal_output takes of the observation
+        on = np.asarray(obs.thermal_on, bool)
+        self.on = on
+        self.keep = on if commit is None else np.broadcast_to(np.asarray(commit, bool),
+                                                              on.shape)
+        self.th_lo, self.th_hi = self.p_lo[:, th], self.p_hi[:, th]
+        self.th_available = self.available[:, th]
+        self.may_shut_down = np.asarray(obs.can_shut_down, bool)
+        self.may_start_up = np.asarray(obs.can_start_up, bool)
+        self.p_min_th = net.gens.p_min_mw[th]
+        self.p_max_th = net.gens.p_max_mw[th]
+        # the renewables' forecast points in grading order (wind, then pv), one C-ordered
+        # array, as the metrics component concatenates them
+        quant = np.asarray(obs.p_quantiles_mw)
+        self.quant = np.ascontiguousarray(np.concatenate(
+            [quant[:, idx["wind"]], quant[:, idx["pv"]]], axis=1))
+        opts = model.pf_options
+        self.flow = PreparedBatch(net, p_load_mw=obs.p_load_mw, q_load_mvar=obs.q_load_mvar,
+                                  v_init=obs.v_start_pu, method=opts["method"],
+                                  tol_mva=opts["tol_mva"],
+                                  max_iter=min(max_iter, opts["max_iter"]),
+                                  enforce_q_limits=opts["enforce_q_limits"])
+        grader = model.metrics
+        self.load_bus = grader.load_bus
+        self.weights = grader.weights
+        self.c_mismatch = grader.c_mismatch
+
+    def __call__(self, rows: np.ndarray, p_mw: np.ndarray, vm_pu: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """``(reward, converged)``, each (P,), of candidate setpoints ``p_mw``, ``vm_pu``
+        (P, n_gen), candidate k of scenario row ``rows[k]``."""
+        model = self.model
+        th = self.th
+        p, v = bound_setpoints(self.net, self.p_lo[rows], self.p_hi[rows], p_mw, vm_pu)
+        available = self.available[rows]
+        if th.size:
+            keep = self.keep[rows]
+            request = thermal_request(p[:, th], keep, self.p_max_th)
+            p_th, on_th = thermal_response(request, keep, self.th_available[rows],
+                                           on=self.on[rows], p_lo_mw=self.th_lo[rows],
+                                           p_hi_mw=self.th_hi[rows], p_min_mw=self.p_min_th,
+                                           may_shut_down=self.may_shut_down[rows],
+                                           may_start_up=self.may_start_up[rows])
+            c_th = metrics.thermal_cost(p_th, model.cost_a, model.cost_b, model.cost_c,
+                                        on=on_th)
+            gen_p, in_service = dispatch(p, p_th, on_th, available, th)
+        else:
+            c_th = np.zeros((p.shape[0], 0))
+            gen_p, in_service = dispatch(p, None, None, available, th)
+        res = self.flow.solve(rows, gen_p, v, in_service)
+        model.n_evaluations += p.shape[0]
+        return self._reward(res, rows, c_th)
+
+    def _reward(self, res, rows, c_th) -> tuple[np.ndarray, np.ndarray]:
+        """The reward of :meth:`twin.components.reward.HourlyMetrics.grade`, nothing else."""
+        ok = res.converged
+        gen_p = res.gen_p_mw
+        p_ren = gen_p[:, self.ren]
+        a_ren = self.p_avail[rows][:, self.ren]
+        reserve, pen = metrics.mismatch_costs(p_ren, self.quant[rows], *self.c_mismatch)
+        lb = self.load_bus
+        violations = {"load_voltage": ok & res.vm_violation[:, lb].any(axis=1),
+                      "gen_q": ok & res.gen_q_violation.any(axis=1),
+                      "branch_rating": ok & res.branch_overload.any(axis=1),
+                      "power_balance": ~ok}
+        m = metrics.hourly_metrics(vm_load_pu=res.vm_pu[:, lb],
+                                   p_act_ren_mw=np.minimum(p_ren, a_ren), p_avail_ren_mw=a_ren,
+                                   thermal_cost=c_th, ren_cost=reserve + pen,
+                                   violations=violations, **self.weights)
+        return np.where(ok, m["reward"], m["reward"] - m["r_vol"]), ok
