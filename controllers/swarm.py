@@ -57,8 +57,12 @@ class _SwarmController(Controller):
     """Each algorithm's search (a staticmethod of the subclass)."""
 
     def __init__(self, net, *, n_pop: int = 30, n_iter: int = 50, warm_start: bool = True,
-                 reserve_margin: float = 0.1, screen_max_iter: int = 8) -> None:
+                 reserve_margin: float = 0.1, screen_max_iter: int = 8,
+                 screen: bool = True) -> None:
         super().__init__(net)
+        if not isinstance(screen, bool):
+            raise ValueError(f"{self.alias}: screen must be true or false, got {screen!r}")
+        self.screen = screen
         if not isinstance(screen_max_iter, int) or screen_max_iter < 1:
             raise ValueError(f"{self.alias}: screen_max_iter must be an integer >= 1, got "
                              f"{screen_max_iter!r}")
@@ -152,8 +156,10 @@ class _SwarmController(Controller):
                 ) -> Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
         """``score(rows, p, v) -> (reward, converged)`` of candidates of this hour, candidate k
         of scenario ``rows[k]``: the hour's screen, prepared once (:mod:`twin.controllers.screen`),
-        or, for a plant whose devices the model runs per candidate, the model's ``evaluate``."""
-        screen = screen_for(self.model, obs, commit, max_iter=self.screen_max_iter)
+        or, for a plant whose devices the model runs per candidate (or with ``screen`` off),
+        the model's ``evaluate``, scenario by scenario: the same numbers, more slowly."""
+        screen = (screen_for(self.model, obs, commit, max_iter=self.screen_max_iter)
+                  if self.screen else None)
         if screen is not None:
             return screen
         model, max_iter = self.model, self.screen_max_iter
@@ -206,7 +212,8 @@ class HarrisHawksController(_SwarmController):
     the Lévy flight (1.5), ``warm_start`` (True: last hour's best is a hawk),
     ``reserve_margin`` of the commitment rule (0.1), ``screen_max_iter``
     power-flow iterations of a candidate's screening (8; see
-    :meth:`twin.hour.HourModel.evaluate`).
+    :meth:`twin.hour.HourModel.evaluate`), ``screen`` (True: the hour's prepared screen;
+    False: ``HourModel.evaluate`` per call, the same decisions, for comparison).
     """
 
     alias = "hho"
@@ -225,7 +232,7 @@ class GreyWolfController(_SwarmController):
     Parameters: ``n_pop`` wolves (30), ``n_iter`` iterations (50),
     ``warm_start`` (True: last hour's best is a wolf), ``reserve_margin`` of the
     commitment rule (0.1), ``screen_max_iter`` power-flow iterations of a
-    candidate's screening (8).
+    candidate's screening (8), ``screen`` (True; as ``hho``).
     """
 
     alias = "gwo"

@@ -105,6 +105,8 @@ def test_parameters_are_checked():
         resolve_controller("hho")(net, beta=3.0)
     with pytest.raises(TypeError):
         resolve_controller("gwo")(net, beta=1.5)
+    with pytest.raises(ValueError, match="screen"):
+        resolve_controller("gwo")(net, screen="yes")
 
 
 def test_an_hour_that_cannot_be_served_gets_the_least_violating_setpoints():
@@ -142,9 +144,9 @@ def test_a_collapsed_grid_never_wins_the_search():
 DECISIONS = Path(__file__).parent / "data" / "swarm_decisions.json"
 
 
-def _decisions(name, system, seeds, hours, start_hour):
+def _decisions(name, system, seeds, hours, start_hour, params=None):
     sc = load_scenario(SCENARIOS / f"year_{system}.yaml", hours=hours, start_hour=start_hour)
-    tw = build(sc, controller=name, seeds=seeds)
+    tw = build(sc, controller=name, seeds=seeds, controller_params=params)
     tw.setup()
     seen = []
 
@@ -159,14 +161,19 @@ def _decisions(name, system, seeds, hours, start_hour):
 
 def _cases():
     import json
-    return json.loads(DECISIONS.read_text())
+    cases = json.loads(DECISIONS.read_text())
+    # every case with the screen; two (33 buses, a batch of 3 among them) by the hour model's
+    # evaluate too, the path of a plant with devices
+    return ([(c, True) for c in cases]
+            + [(c, False) for c in cases if c["system"] == "33"])
 
 
-@pytest.mark.parametrize("case", _cases(),
-                         ids=lambda c: f"{c['controller']}-{c['system']}-B{len(c['seeds'])}")
-def test_decisions_are_those_of_the_code_before_the_screen(case):
+@pytest.mark.parametrize("case,screen", _cases(),
+                         ids=lambda c: (f"{c['controller']}-{c['system']}-B{len(c['seeds'])}"
+                                        if isinstance(c, dict) else f"screen={c}"))
+def test_decisions_are_those_of_the_code_before_the_screen(case, screen):
     seen = _decisions(case["controller"], case["system"], tuple(case["seeds"]), case["hours"],
-                      case["start_hour"])
+                      case["start_hour"], {"screen": screen})
     assert len(seen) == len(case["steps"])
     for got, want in zip(seen, case["steps"]):
         for key in ("p_mw", "vm_pu", "reward", "fitness"):
