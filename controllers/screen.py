@@ -91,6 +91,12 @@ class HourScreen:
                                   tol_mva=opts["tol_mva"],
                                   max_iter=min(max_iter, opts["max_iter"]),
                                   enforce_q_limits=opts["enforce_q_limits"])
+        self._by_row = {"p_lo": self.p_lo, "p_hi": self.p_hi, "available": self.available,
+                        "keep": self.keep, "th_available": self.th_available, "on": self.on,
+                        "th_lo": self.th_lo, "th_hi": self.th_hi,
+                        "may_shut_down": self.may_shut_down, "may_start_up": self.may_start_up,
+                        "a_ren": self.p_avail[:, self.ren], "quant": self.quant}
+        self._gathered: dict[bytes, dict[str, np.ndarray]] = {}
         grader = model.metrics
         self.load_bus = grader.load_bus
         self.weights = grader.weights
@@ -102,33 +108,44 @@ class HourScreen:
         (P, n_gen), candidate k of scenario row ``rows[k]``."""
         model = self.model
         th = self.th
-        p, v = bound_setpoints(self.net, self.p_lo[rows], self.p_hi[rows], p_mw, vm_pu)
-        available = self.available[rows]
+        r = self._rows(rows)
+        p, v = bound_setpoints(self.net, r["p_lo"], r["p_hi"], p_mw, vm_pu)
         if th.size:
-            keep = self.keep[rows]
-            request = thermal_request(p[:, th], keep, self.p_max_th)
-            p_th, on_th = thermal_response(request, keep, self.th_available[rows],
-                                           on=self.on[rows], p_lo_mw=self.th_lo[rows],
-                                           p_hi_mw=self.th_hi[rows], p_min_mw=self.p_min_th,
-                                           may_shut_down=self.may_shut_down[rows],
-                                           may_start_up=self.may_start_up[rows])
+            request = thermal_request(p[:, th], r["keep"], self.p_max_th)
+            p_th, on_th = thermal_response(request, r["keep"], r["th_available"], on=r["on"],
+                                           p_lo_mw=r["th_lo"], p_hi_mw=r["th_hi"],
+                                           p_min_mw=self.p_min_th,
+                                           may_shut_down=r["may_shut_down"],
+                                           may_start_up=r["may_start_up"])
             c_th = metrics.thermal_cost(p_th, model.cost_a, model.cost_b, model.cost_c,
                                         on=on_th)
-            gen_p, in_service = dispatch(p, p_th, on_th, available, th)
+            gen_p, in_service = dispatch(p, p_th, on_th, r["available"], th)
         else:
             c_th = np.zeros((p.shape[0], 0))
-            gen_p, in_service = dispatch(p, None, None, available, th)
+            gen_p, in_service = dispatch(p, None, None, r["available"], th)
         res = self.flow.solve(rows, gen_p, v, in_service)
         model.n_evaluations += p.shape[0]
-        return self._reward(res, rows, c_th)
+        return self._reward(res, r, c_th)
 
-    def _reward(self, res, rows, c_th) -> tuple[np.ndarray, np.ndarray]:
+    def _rows(self, rows: np.ndarray) -> dict[str, np.ndarray]:
+        """The observation's rows ``rows`` of every array a call reads, gathered once for each
+        arrangement of rows the optimizers ask (a few dozen an hour: the population sizes)."""
+        key = rows.tobytes()
+        got = self._gathered.get(key)
+        if got is None:
+            got = {name: a[rows] for name, a in self._by_row.items()}
+            for a in got.values():
+                a.setflags(write=False)
+            self._gathered[key] = got
+        return got
+
+    def _reward(self, res, r: dict[str, np.ndarray], c_th) -> tuple[np.ndarray, np.ndarray]:
         """The reward of :meth:`twin.components.reward.HourlyMetrics.grade`, nothing else."""
         ok = res.converged
         gen_p = res.gen_p_mw
         p_ren = gen_p[:, self.ren]
-        a_ren = self.p_avail[rows][:, self.ren]
-        reserve, pen = metrics.mismatch_costs(p_ren, self.quant[rows], *self.c_mismatch)
+        a_ren = r["a_ren"]
+        reserve, pen = metrics.mismatch_costs(p_ren, r["quant"], *self.c_mismatch)
         lb = self.load_bus
         violations = {"load_voltage": ok & res.vm_violation[:, lb].any(axis=1),
                       "gen_q": ok & res.gen_q_violation.any(axis=1),

@@ -61,6 +61,8 @@ class PreparedBatch:
         self._q_set = np.asarray(gens.q_set_mvar, float)
         self._vctl = np.asarray(gens.voltage_control, bool)
         self._slack_vm = float(net.slack_vm_pu)
+        self._gathered: dict[bytes, tuple[np.ndarray, ...]] = {}
+        """Each arrangement of rows asked so far: its rows of the fixed arrays, gathered once."""
 
     def solve(self, rows: np.ndarray, gen_p_mw: np.ndarray, gen_vm_pu: np.ndarray,
               gen_in_service: np.ndarray) -> PowerFlowResult:
@@ -72,10 +74,18 @@ class PreparedBatch:
         net = self.net
         n_p = gen_p_mw.shape[0]
         g = net.n_gen
-        p_load, q_load, v0 = self.p_load[rows], self.q_load[rows], self.v_init[rows]
-        gq = np.broadcast_to(self._q_set, (n_p, g))
-        vctl = np.broadcast_to(self._vctl, (n_p, g))
-        slack_vm = np.full(n_p, self._slack_vm)
+        key = rows.tobytes()
+        fixed = self._gathered.get(key)
+        if fixed is None:
+            # contiguous, as the kernel takes them (no copy per call)
+            fixed = (self.p_load[rows], self.q_load[rows], self.v_init[rows],
+                     np.ascontiguousarray(np.broadcast_to(self._q_set, (n_p, g))),
+                     np.ascontiguousarray(np.broadcast_to(self._vctl, (n_p, g))),
+                     np.full(n_p, self._slack_vm))
+            for a in fixed:
+                a.setflags(write=False)
+            self._gathered[key] = fixed
+        p_load, q_load, v0, gq, vctl, slack_vm = fixed
         if net._shared_gen_buses:
             powerflow._check_shared_setpoints(net, gen_vm_pu, gen_in_service & vctl)
         rows_in = (p_load, q_load, gen_p_mw, gq, gen_vm_pu, gen_in_service, vctl, slack_vm, v0)
