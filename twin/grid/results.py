@@ -269,10 +269,17 @@ class PowerFlowResult:
         gens = net.gens
         pv = self._gen_pv
         q_fixed = self._gen_q_set * (self._gen_on & ~pv)
-        q_bus = self._s_inj.imag + self._q_load - q_fixed @ cg  # to be shared by PV units
         span = gens.q_max_mvar - gens.q_min_mvar
         finite = bool(np.all(np.isfinite(span)))
         q_min = np.where(pv, gens.q_min_mvar if finite else 0.0, 0.0)
+        if not net._shared_gen_buses:
+            # each unit alone at its bus: its share is 1 and the incidence products pick the
+            # unit's own bus, so the same arithmetic in the same order on the units' columns
+            # (the shipped systems; the same bits as the general rule below)
+            b = gens.bus
+            rest = (self._s_inj.imag[:, b] + self._q_load[:, b]) - q_fixed - q_min
+            return q_fixed + q_min + np.where(pv, 1.0, 0.0) * rest
+        q_bus = self._s_inj.imag + self._q_load - q_fixed @ cg  # to be shared by PV units
         w = pv * (np.maximum(span, 1e-9) if finite else 1.0)
         with np.errstate(divide="ignore", invalid="ignore"):
             share = np.where(pv, w / ((w @ cg) @ cg.T), 0.0)
