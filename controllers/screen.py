@@ -97,10 +97,8 @@ class HourScreen:
                         "may_shut_down": self.may_shut_down, "may_start_up": self.may_start_up,
                         "a_ren": self.p_avail[:, self.ren], "quant": self.quant}
         self._gathered: dict[bytes, dict[str, np.ndarray]] = {}
-        grader = model.metrics
+        self.grader = grader = model.metrics
         self.load_bus = grader.load_bus
-        self.weights = grader.weights
-        self.c_mismatch = grader.c_mismatch
 
     def __call__(self, rows: np.ndarray, p_mw: np.ndarray, vm_pu: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
@@ -142,17 +140,8 @@ class HourScreen:
     def _reward(self, res, r: dict[str, np.ndarray], c_th) -> tuple[np.ndarray, np.ndarray]:
         """The reward of :meth:`twin.components.reward.HourlyMetrics.grade`, nothing else."""
         ok = res.converged
-        gen_p = res.gen_p_mw
-        p_ren = gen_p[:, self.ren]
-        a_ren = r["a_ren"]
-        reserve, pen = metrics.mismatch_costs(p_ren, r["quant"], *self.c_mismatch)
         lb = self.load_bus
-        violations = {"load_voltage": ok & res.vm_violation[:, lb].any(axis=1),
-                      "gen_q": ok & res.gen_q_violation.any(axis=1),
-                      "branch_rating": ok & res.branch_overload.any(axis=1),
-                      "power_balance": ~ok}
-        m = metrics.hourly_metrics(vm_load_pu=res.vm_pu[:, lb],
-                                   p_act_ren_mw=np.minimum(p_ren, a_ren), p_avail_ren_mw=a_ren,
-                                   thermal_cost=c_th, ren_cost=reserve + pen,
-                                   violations=violations, **self.weights)
-        return np.where(ok, m["reward"], m["reward"] - m["r_vol"]), ok
+        m, _, _, _ = self.grader.terms(ok, res.gen_p_mw[:, self.ren], r["a_ren"], r["quant"],
+                                       c_th, res.vm_violation[:, lb], res.gen_q_violation,
+                                       res.branch_overload, res.vm_pu[:, lb])
+        return m["reward"], ok

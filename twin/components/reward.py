@@ -78,6 +78,23 @@ class HourlyMetrics(Component):
     def _step(self, t_h: float, dt_h: float) -> None:
         self._out = self.grade(self._in)
 
+    def terms(self, ok, p_ren, a_ren, quant, c_th, vm_bad, q_bad, br_bad, vm_load):
+        """The hour's reward terms (:func:`twin.metrics.hourly_metrics`, the reward of an
+        unconverged hour without its voltage term), its violation classes and the renewables'
+        reserve and penalty costs, from the graded arrays: converged ``ok`` (B,); the
+        renewables' dispatched and available power and quantile points; the thermal units'
+        cost; the load buses', units' and branches' violation flags; the load buses' voltages.
+        What :meth:`grade` and the metaheuristics' screen (``controllers/screen.py``) share."""
+        reserve, pen = metrics.mismatch_costs(p_ren, quant, *self.c_mismatch)
+        violations = {"load_voltage": ok & vm_bad.any(axis=1), "gen_q": ok & q_bad.any(axis=1),
+                      "branch_rating": ok & br_bad.any(axis=1), "power_balance": ~ok}
+        m = metrics.hourly_metrics(vm_load_pu=vm_load, p_act_ren_mw=np.minimum(p_ren, a_ren),
+                                   p_avail_ren_mw=a_ren, thermal_cost=c_th,
+                                   ren_cost=reserve + pen, violations=violations,
+                                   **self.weights)
+        m["reward"] = np.where(ok, m["reward"], m["reward"] - m["r_vol"])
+        return m, violations, reserve, pen
+
     def grade(self, inp) -> dict[str, np.ndarray]:
         """The outputs for inputs ``inp`` (a mapping of this component's input ports).
 
@@ -92,18 +109,12 @@ class HourlyMetrics(Component):
         p_th = gen_p[:, self.thermal]
         c_th = inp["thermal_cost_per_h"]
         quant = np.concatenate([inp["wind_p_quantiles_mw"], inp["solar_p_quantiles_mw"]], axis=1)
-        reserve, pen = metrics.mismatch_costs(p_ren, quant, *self.c_mismatch)
         vm_bad = np.asarray(inp["vm_violation"], bool)[:, self.load_bus]
         q_bad = np.asarray(inp["gen_q_violation"], bool)
         br_bad = np.asarray(inp["branch_overload"], bool)
-        violations = {"load_voltage": ok & vm_bad.any(axis=1), "gen_q": ok & q_bad.any(axis=1),
-                      "branch_rating": ok & br_bad.any(axis=1), "power_balance": ~ok}
         vm_load = inp["vm_pu"][:, self.load_bus]
-        m = metrics.hourly_metrics(vm_load_pu=vm_load, p_act_ren_mw=np.minimum(p_ren, a_ren),
-                                   p_avail_ren_mw=a_ren, thermal_cost=c_th,
-                                   ren_cost=reserve + pen, violations=violations,
-                                   **self.weights)
-        m["reward"] = np.where(ok, m["reward"], m["reward"] - m["r_vol"])
+        m, violations, reserve, pen = self.terms(ok, p_ren, a_ren, quant, c_th, vm_bad, q_bad,
+                                                 br_bad, vm_load)
         m["r_vol"] = np.where(ok, m["r_vol"], 0.0)
         load = inp["p_load_mw"]
         return {
