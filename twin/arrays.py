@@ -14,8 +14,9 @@ import numpy as np
 
 
 def row_sum(x) -> np.ndarray:
-    """Sum along the last axis, of a C-contiguous copy."""
-    return np.ascontiguousarray(x).sum(axis=-1)
+    """Sum along the last axis, of a C-contiguous copy (``np.add.reduce``: what
+    ``ndarray.sum`` runs, without its Python wrapper)."""
+    return np.add.reduce(np.ascontiguousarray(x), axis=-1)
 
 
 def shaped(x, shape: tuple[int, ...], dtype=None) -> np.ndarray:
