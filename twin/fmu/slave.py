@@ -396,10 +396,16 @@ class TwinSlave(Fmi2Slave):
         self._y_at = {by_name[n]: x.offset + j for x in self.output_ports
                       for j, n in enumerate(x.variables)}
         self._picks: dict[tuple, tuple[str, np.ndarray] | None] = {}
+        # every input (output) scalar's value reference in the order of _u (_y): a host that
+        # exchanges all of them in that order (twin's importer does) is answered by one copy
+        self._u_vrs = sorted(self._u_at, key=self._u_at.__getitem__)
+        self._y_vrs = sorted(self._y_at, key=self._y_at.__getitem__)
         self._in_plan: list[tuple] | None = None
-        self._in_starts = self._in_ends = np.zeros(0, dtype=np.int64)
-        self._out_names: list[str] | None = None
-        """Per input port: name, its range in _u, its shape, flag, NaN means none, scalars."""
+        """Per input port: name, where its values sit in the hour's (1, n) row of _u, flag,
+        NaN means none, its first scalar and its scalars (:meth:`_plan_inputs`)."""
+        self._checked = np.zeros(0, dtype=np.int64)
+        """The scalars of _u that must not be NaN alone (:meth:`_send_inputs`)."""
+        self._out_names = [x.port.name for x in self.output_ports]
 
     def _pick(self, vrs) -> tuple[str, np.ndarray] | None:
         """Which array (``u`` or ``y``) and positions ``vrs`` are, where they are all inputs or
@@ -415,12 +421,17 @@ class TwinSlave(Fmi2Slave):
         return self._picks[key]
 
     def get_real(self, vrs):
+        if vrs == self._y_vrs:                  # every output, in order: the usual call
+            return self._y.tolist()
         pick = self._pick(vrs)
         if pick is None:
             return super().get_real(vrs)
         return (self._y if pick[0] == "y" else self._u)[pick[1]].tolist()
 
     def set_real(self, vrs, values):
+        if vrs == self._u_vrs:                  # every input, in order: the usual call
+            self._u[:] = values
+            return
         pick = self._pick(vrs)
         if pick is None or pick[0] != "u":
             return super().set_real(vrs, values)       # names what is not an input
@@ -473,30 +484,47 @@ class TwinSlave(Fmi2Slave):
         self._ready = True
         self._read_outputs(self.component)
 
+    def _plan_inputs(self, comp: Component) -> list[tuple]:
+        """What :meth:`_send_inputs` needs of each input port, made once: its name, the
+        index of its values in the hour's ``(1, n)`` row of ``_u`` (a slice, or a position for
+        a port of one value; ports of two axes are reshaped), whether it is a flag, whether
+        NaN is its value "none" (a device's settable input), and its first and last scalar."""
+        nan_means_none = set(comp.device.settable) if comp.device else set()
+        plan: list[tuple] = []
+        checked: list[int] = []
+        for x in self.input_ports:
+            a, b = x.offset, x.offset + x.size
+            at: Any = (slice(None), a) if not x.shape else (slice(None), slice(a, b))
+            nan_ok = x.port.name in nan_means_none
+            plan.append((x.port.name, at, (1,) + x.shape if len(x.shape) > 1 else None,
+                         x.port.unit == "1", nan_ok, a, b, x.variables))
+            if not nan_ok:
+                checked.extend(range(a, b))
+        self._checked = np.array(checked, dtype=np.int64)
+        return plan
+
     def _send_inputs(self, comp: Component) -> None:
+        """The hour's inputs to the component: views of one copy of ``_u`` (so that nothing
+        it keeps changes with the next fmi2SetReal). A port all NaN is not given, a port
+        partly NaN refused, except for a device's settable inputs, for which NaN is a value."""
         if self._in_plan is None:
-            nan_means_none = set(comp.device.settable) if comp.device else set()
-            self._in_plan = [(x.port.name, x.offset, x.offset + x.size, (1,) + x.shape,
-                              x.port.unit == "1", x.port.name in nan_means_none, x.variables)
-                             for x in self.input_ports]
-            self._in_starts = np.array([x.offset for x in self.input_ports], dtype=np.int64)
-            self._in_ends = self._in_starts + np.array([x.size for x in self.input_ports],
-                                                       dtype=np.int64)
+            self._in_plan = self._plan_inputs(comp)
+        row = self._u.reshape(1, -1).copy()
+        u = row[0]
+        partial = bool(np.isnan(u[self._checked]).any())
         given, unset = {}, []
-        u = self._u
-        # NaN scalars per port in one pass (a port is given whole, or not at all)
-        counted = np.concatenate(([0], np.cumsum(np.isnan(u))))
-        gaps = (counted[self._in_ends] - counted[self._in_starts]).tolist()
-        for (name, a, b, shape, flag, nan_ok, variables), gap in zip(self._in_plan, gaps):
-            if gap and not nan_ok:
-                if gap != b - a:
+        for name, at, shape, flag, nan_ok, a, b, variables in self._in_plan:
+            if partial and not nan_ok:
+                gap = int(np.isnan(u[a:b]).sum())
+                if gap == b - a:
+                    unset.append(name)          # not given: the component's own default
+                    continue
+                if gap:
                     bad = [v for v, m in zip(variables, np.isnan(u[a:b]), strict=True) if m]
                     raise ValueError(f"input {name}: {', '.join(bad[:5])} are NaN while "
                                      "other scalars of the port are set; set all or none "
                                      "of them")
-                unset.append(name)         # not given: the component's own default
-                continue
-            array = u[a:b].reshape(shape)
+            array = row[at] if shape is None else row[:, a:b].reshape(shape)
             given[name] = array != 0.0 if flag else array
         if unset:
             comp.unset_inputs(unset)
@@ -504,10 +532,10 @@ class TwinSlave(Fmi2Slave):
 
     def _read_outputs(self, comp: Component) -> None:
         out = comp.outputs()
-        if self._out_names is None:
-            self._out_names = [x.port.name for x in self.output_ports]
         if self._y.size:
-            np.concatenate([np.ravel(out[n][0]) for n in self._out_names], out=self._y,
+            # B = 1: each output is (1, ...); flattened (axis None), its scalars row-major as
+            # the FMU's variables
+            np.concatenate([out[n] for n in self._out_names], axis=None, out=self._y,
                            casting="unsafe")
 
     # -- state -------------------------------------------------------------------------------
