@@ -103,13 +103,20 @@ class FmuComponent(Component):
         self._outputs = [io for io in self._io if io.mapped.port.causality == "output"]
         self._in_slots, self._n_in = _slots(self._inputs)
         self._out_slots, self._n_out = _slots(self._outputs)
-        # what the hour reads of each port, as plain tuples: name, its slots, how it maps
+        # what the hour reads of each port, as plain tuples: name, where it sits in the
+        # (B, n) rows of FMU values (:func:`_block`), its slots, how it maps
         self._in_names = tuple(io.mapped.port.name for io in self._inputs)
-        self._in_layout = [(n, *self._in_slots[n], io.mapped.how == "sum", io.index, io.shape)
+        self._in_set = frozenset(self._in_names)
+        self._in_layout = [(n, _block(*self._in_slots[n], io.shape), *self._in_slots[n],
+                            io.mapped.how == "sum", io.index, io.shape)
                            for n, io in zip(self._in_names, self._inputs)]
-        self._out_layout = [(io.mapped.port.name, *self._out_slots[io.mapped.port.name],
+        self._out_layout = [(io.mapped.port.name,
+                             _block(*self._out_slots[io.mapped.port.name], io.shape),
+                             *self._out_slots[io.mapped.port.name],
                              int(io.index[0]) if io.mapped.how == "at" and io.index is not None
                              else -1, io.shape) for io in self._outputs]
+        self._x = np.zeros((0, self._n_in))
+        """The hour's FMU input values, one row per scenario; the instances' buffers."""
         self._exchanges: list[_Exchange] = []
         self._instances: list[Any] = []
         self._initialised: list[bool] = []
@@ -171,37 +178,47 @@ class FmuComponent(Component):
             self._exchanges.pop()
         while len(self._instances) < b:
             self._instantiate(len(self._instances))
+        if self._x.shape[0] != b:
+            self._x = np.zeros((b, self._n_in))
         rows = []
         for i in range(b):
+            self._exchanges[i].bind(self._x[i])
             self._call(i, 0.0, "initialise", self._initialise, i)
             rows.append(self._read(i, 0.0))
         self._publish(rows)
 
     def _step(self, t_h: float, dt_h: float) -> None:
-        given = frozenset(n for n in self._in_names if n in self._in)
-        x = self._input_row(given)
+        # set_inputs admits inputs only: as many as there are inputs is all of them
+        given = (self._in_set if len(self._in) == len(self._in_set)
+                 else frozenset(self._in.keys() & self._in_set))
+        x = self._input_rows(given)
         y = np.empty((self.n_scenarios, self._n_out))
         for i, ex in enumerate(self._exchanges):
-            ex.step(x[i] if x is not None else None, given, t_h * STEP_S, dt_h * STEP_S, y[i],
+            ex.step(x is not None, given, t_h * STEP_S, dt_h * STEP_S, y[i],
                     lambda what, status, i=i: self._failed(i, t_h, what, status))
         self._publish_flat(y)
 
-    def _input_row(self, given: frozenset) -> np.ndarray | None:
-        """(B, n_in) every FMU input value of the hour, in the layout of :attr:`_in_slots`."""
+    def _input_rows(self, given: frozenset) -> np.ndarray | None:
+        """(B, n_in) the hour's FMU input values, in the layout of :attr:`_in_slots`, written
+        into the rows the instances send from (slots of ports not given keep old values and
+        are not sent); None where nothing is given."""
         if not given:
             return None
-        b = self.n_scenarios
-        x = np.zeros((b, self._n_in))
-        for name, lo, hi, summed, index, shape in self._in_layout:
+        b, x = self.n_scenarios, self._x
+        for name, block, lo, hi, summed, index, shape in self._in_layout:
             if name not in given:
                 continue
-            a = np.asarray(self._in[name], dtype=float)
-            if a.ndim < 1 + len(shape):                    # an input without the batch axis
-                a = np.broadcast_to(a, (b,) + shape)
+            a = self._in[name]
             if summed:
+                a = np.asarray(a, dtype=float)
+                if a.ndim < 1 + len(shape):               # an input without the batch axis
+                    a = np.broadcast_to(a, (b,) + shape)
                 x[:, lo] = row_sum(a if index is None else a[:, index])
+            elif block is not None:
+                x[block] = a        # (B, ...) or, without the batch axis, broadcast over B
             else:
-                x[:, lo:hi] = a.reshape(b, -1)
+                x[:, lo:hi] = np.broadcast_to(np.asarray(a, dtype=float),
+                                              (b,) + shape).reshape(b, -1)
         return x
 
     def _read(self, i: int, t_h: float) -> np.ndarray:
@@ -216,11 +233,13 @@ class FmuComponent(Component):
         """Outputs from (B, n_out) FMU values: views of ``y``, which is new every hour."""
         b = self.n_scenarios
         out = {}
-        for name, lo, hi, at, shape in self._out_layout:
+        for name, block, lo, hi, at, shape in self._out_layout:
             if at >= 0:
                 full = np.zeros((b,) + shape)
                 full[:, at] = y[:, lo]
                 out[name] = full
+            elif block is not None:
+                out[name] = y[block]
             else:
                 out[name] = y[:, lo:hi].reshape((b,) + shape)
         self._out = out
@@ -352,6 +371,17 @@ def _slots(ios: Sequence[_Io]) -> tuple[dict[str, tuple[int, int]], int]:
     return slots, n
 
 
+def _block(lo: int, hi: int, shape: tuple[int, ...]) -> tuple | None:
+    """Where a port of per-scenario ``shape`` sits in (B, n) rows of FMU values, as an index
+    that gives its (B, ...) array as a view without a reshape: a port of one value is the
+    column ``lo``, a port of one axis the columns ``lo:hi``; None for more axes."""
+    if not shape:
+        return (slice(None), lo)
+    if len(shape) == 1:
+        return (slice(None), slice(lo, hi))
+    return None
+
+
 _REAL = {"Real", "Float64"}
 
 
@@ -359,7 +389,12 @@ class _Exchange:
     """One instance's hour as three C calls where its variables are all Real: set the inputs,
     doStep, get the outputs; value references and buffers made once, called through ctypes
     straight into the FMU's library (fmpy loads and instantiates it; its per-call wrappers
-    build new ctypes arrays every call). Other types go through fmpy's typed calls."""
+    build new ctypes arrays every call). Other types go through fmpy's typed calls.
+
+    The inputs are sent from the instance's row of the component's input values
+    (:meth:`bind`): in an hour that gives every input, the whole row as it is, in the order of
+    the mapping, which for an FMU twin exported is the FMU's own order of its inputs (its
+    slave then takes them in one copy); in other hours the given ports' values, gathered."""
 
     def __init__(self, inst, version: int, inputs: Sequence[_Io], in_slots, outputs: Sequence[_Io],
                  out_slots) -> None:
@@ -378,8 +413,25 @@ class _Exchange:
         self._do.restype = c_int
         self.inputs = {io.mapped.port.name: (io, in_slots[io.mapped.port.name]) for io in inputs}
         self._plans: dict[frozenset, tuple] = {}
+        self._row = np.zeros(0)
         self.outputs = list(outputs)
         self._out = self._group([(io, out_slots[io.mapped.port.name]) for io in outputs])
+
+    def bind(self, row: np.ndarray) -> None:
+        """Send the inputs from ``row`` (this instance's row of the input values, which stays
+        in place from hour to hour)."""
+        if row is self._row:
+            return
+        self._row = row
+        self._plans = {}
+        (vrs, n, _, _, slots), other = plan = self._group(list(self.inputs.values()))
+        if not other and np.array_equal(slots, np.arange(row.size)):
+            # every input Real and each in its own slot: the row itself is the C buffer
+            self._plans[frozenset(self.inputs)] = ((vrs, n, row,
+                                                    row.ctypes.data_as(POINTER(c_double)),
+                                                    None), other)
+        else:
+            self._plans[frozenset(self.inputs)] = plan
 
     def _group(self, pairs) -> tuple:
         """(the Real variables as one call: vrs, buffer, its pointer, slots), (the others)."""
@@ -396,16 +448,21 @@ class _Exchange:
         return ((c_uint * n)(*vrs), n, buf, buf.ctypes.data_as(POINTER(c_double)),
                 np.array(slots, dtype=np.int64)), other
 
-    def step(self, x: np.ndarray | None, given: frozenset, t_s: float, dt_s: float,
-             y: np.ndarray, fail) -> None:
+    def step(self, send: bool, given: frozenset, t_s: float, dt_s: float, y: np.ndarray,
+             fail) -> None:
+        """One hour: the ``given`` inputs from the bound row (``send``: any), doStep over
+        ``dt_s`` from ``t_s``, the outputs into ``y``; ``fail(what, status)`` raises."""
         comp = self.inst.component
-        if x is not None:
+        if send:
             plan = self._plans.get(given)
-            if plan is None:
-                plan = self._plans[given] = self._group([self.inputs[n] for n in sorted(given)])
+            if plan is None:                    # the given ports in the mapping's order
+                plan = self._plans[given] = self._group([v for k, v in self.inputs.items()
+                                                         if k in given])
             (vrs, n, buf, ptr, slots), other = plan
+            x = self._row
             if n:
-                buf[:n] = x[slots]
+                if slots is not None:
+                    buf[:n] = x[slots]
                 status = self._call_set(comp, vrs, n, ptr)
                 if status > 1:
                     fail("setting the inputs", status)
