@@ -6,8 +6,10 @@ What it measures, in one process (``time.perf_counter``, medians over the hours)
   fed the inputs the native battery saw in ``--hours`` hours of ``battery_33`` (recorded
   first), for the native :class:`twin.components.battery.Battery`, the battery written in C as
   an FMI 2.0 and an FMI 3.0 FMU (``twin.fmu.cbuild``), and the native battery exported by twin
-  as a pythonfmu FMU and imported again (the round trip); the **overhead** is the FMU's median
-  minus the native's, against the targets of 5 us (C) and 50 us (pythonfmu round trip);
+  as a pythonfmu FMU and imported again (the round trip), all stepped in lockstep (each hour
+  every component in turn, so that a shared machine's load falls on them alike); the
+  **overhead** is the FMU's median minus the native's, against the targets of 5 us (C) and
+  50 us (pythonfmu round trip);
 - **a year** (8760 h, B = 1, nothing recorded) of ``battery_fmu_33`` (the C battery, FMI 2.0)
   against ``battery_33``: wall time of each and the ratio.
 
@@ -64,14 +66,22 @@ def record_inputs(hours: int) -> list[dict]:
     return per_hour[:hours]
 
 
-def step_times(comp, inputs: list[dict]) -> list[float]:
-    comp.setup([0], [33])
-    out = []
+def step_times(comps: dict, inputs: list[dict]) -> dict[str, list[float]]:
+    """Per-step wall times of each component, all stepped in lockstep: hour by hour, each
+    component in turn (the order rotated every hour), so that the load of a shared machine
+    falls on all of them alike and the medians compare."""
+    for comp in comps.values():
+        comp.setup([0], [33])
+    names = list(comps)
+    out: dict[str, list[float]] = {name: [] for name in names}
     for t, values in enumerate(inputs):
-        t0 = time.perf_counter()
-        comp.set_inputs(values)
-        comp.do_step(float(t), 1.0)
-        out.append(time.perf_counter() - t0)
+        k = t % len(names)
+        for name in names[k:] + names[:k]:
+            comp = comps[name]
+            t0 = time.perf_counter()
+            comp.set_inputs(values)
+            comp.do_step(float(t), 1.0)
+            out[name].append(time.perf_counter() - t0)
     return out
 
 
@@ -113,20 +123,16 @@ def main(argv: list[str] | None = None) -> int:
         inputs = record_inputs(args.hours)
         scenario = load_scenario(SCENARIOS / "battery_33.yaml", hours=args.hours)
         with build(scenario) as twin:
-            native = twin.components["battery"]
+            comps = {"native Battery": twin.components["battery"]}
             net = twin.net
-            rows = {"native Battery": step_times(native, inputs)}
-        for v in (2, 3):
-            comp = fmu_battery(fmus[v], net)
-            try:
-                rows[f"C battery, FMI {v}.0"] = step_times(comp, inputs)
-            finally:
-                comp.close()
-        comp = fmu_battery(exported, net, mapped=False)
         try:
-            rows["pythonfmu round trip"] = step_times(comp, inputs)
+            for v in (2, 3):
+                comps[f"C battery, FMI {v}.0"] = fmu_battery(fmus[v], net)
+            comps["pythonfmu round trip"] = fmu_battery(exported, net, mapped=False)
+            rows = step_times(comps, inputs)
         finally:
-            comp.close()
+            for comp in comps.values():
+                comp.close()
         base = statistics.median(rows["native Battery"]) * 1e6
         scale = REFERENCE_MS / y0 if y0 else float("nan")
         print(f"\nper step, B = 1, {len(inputs)} hours (median; overhead = minus native)")
