@@ -115,6 +115,13 @@ class FmuComponent(Component):
                              *self._out_slots[io.mapped.port.name],
                              int(io.index[0]) if io.mapped.how == "at" and io.index is not None
                              else -1, io.shape) for io in self._outputs]
+        # the usual ports: one value or one axis, each value its own FMU variable
+        self._in_blocks = [(name, block) for name, block, _, _, summed, _, _ in self._in_layout
+                           if block is not None and not summed]
+        self._out_blocks = [(name, block) for name, block, _, _, at, _ in self._out_layout
+                            if block is not None and at < 0]
+        self._out_others = [x for x in self._out_layout if x[1] is None or x[4] >= 0]
+        self._in_others = [x for x in self._in_layout if x[1] is None or x[4]]
         self._x = np.zeros((0, self._n_in))
         """The hour's FMU input values, one row per scenario; the instances' buffers."""
         self._exchanges: list[_Exchange] = []
@@ -204,21 +211,21 @@ class FmuComponent(Component):
         are not sent); None where nothing is given."""
         if not given:
             return None
-        b, x = self.n_scenarios, self._x
-        for name, block, lo, hi, summed, index, shape in self._in_layout:
+        b, x, inp = self.n_scenarios, self._x, self._in
+        every = given is self._in_set
+        for name, block in self._in_blocks:
+            if every or name in given:
+                x[block] = inp[name]   # (B, ...) or, without the batch axis, broadcast over B
+        for name, block, lo, hi, summed, index, shape in self._in_others:
             if name not in given:
                 continue
-            a = self._in[name]
+            a = np.asarray(inp[name], dtype=float)
+            if a.ndim < 1 + len(shape):                   # an input without the batch axis
+                a = np.broadcast_to(a, (b,) + shape)
             if summed:
-                a = np.asarray(a, dtype=float)
-                if a.ndim < 1 + len(shape):               # an input without the batch axis
-                    a = np.broadcast_to(a, (b,) + shape)
                 x[:, lo] = row_sum(a if index is None else a[:, index])
-            elif block is not None:
-                x[block] = a        # (B, ...) or, without the batch axis, broadcast over B
             else:
-                x[:, lo:hi] = np.broadcast_to(np.asarray(a, dtype=float),
-                                              (b,) + shape).reshape(b, -1)
+                x[:, lo:hi] = a.reshape(b, -1)
         return x
 
     def _read(self, i: int, t_h: float) -> np.ndarray:
@@ -231,15 +238,13 @@ class FmuComponent(Component):
 
     def _publish_flat(self, y: np.ndarray) -> None:
         """Outputs from (B, n_out) FMU values: views of ``y``, which is new every hour."""
-        b = self.n_scenarios
-        out = {}
-        for name, block, lo, hi, at, shape in self._out_layout:
+        out = {name: y[block] for name, block in self._out_blocks}
+        for name, block, lo, hi, at, shape in self._out_others:
+            b = self.n_scenarios
             if at >= 0:
                 full = np.zeros((b,) + shape)
                 full[:, at] = y[:, lo]
                 out[name] = full
-            elif block is not None:
-                out[name] = y[block]
             else:
                 out[name] = y[:, lo:hi].reshape((b,) + shape)
         self._out = out

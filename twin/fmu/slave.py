@@ -403,8 +403,13 @@ class TwinSlave(Fmi2Slave):
         self._in_plan: list[tuple] | None = None
         """Per input port: name, where its values sit in the hour's (1, n) row of _u, flag,
         NaN means none, its first scalar and its scalars (:meth:`_plan_inputs`)."""
-        self._checked = np.zeros(0, dtype=np.int64)
-        """The scalars of _u that must not be NaN alone (:meth:`_send_inputs`)."""
+        self._in_views: list[tuple[str, Any]] = []
+        """(name, index) of the ports whose (1, ...) array is ``row[index]``, a view."""
+        self._in_reshaped: list[tuple[str, int, int, tuple[int, ...]]] = []
+        """(name, first, end, shape) of the ports of two axes or more, reshaped."""
+        self._in_flags: list[str] = []
+        self._checked: Any = slice(0, 0)
+        """The scalars of _u that must not be NaN alone: a slice where they are one run."""
         self._out_names = [x.port.name for x in self.output_ports]
 
     def _pick(self, vrs) -> tuple[str, np.ndarray] | None:
@@ -492,15 +497,24 @@ class TwinSlave(Fmi2Slave):
         nan_means_none = set(comp.device.settable) if comp.device else set()
         plan: list[tuple] = []
         checked: list[int] = []
+        self._in_views, self._in_reshaped, self._in_flags = [], [], []
         for x in self.input_ports:
             a, b = x.offset, x.offset + x.size
+            name, nan_ok = x.port.name, x.port.name in nan_means_none
             at: Any = (slice(None), a) if not x.shape else (slice(None), slice(a, b))
-            nan_ok = x.port.name in nan_means_none
-            plan.append((x.port.name, at, (1,) + x.shape if len(x.shape) > 1 else None,
-                         x.port.unit == "1", nan_ok, a, b, x.variables))
+            shape = (1,) + x.shape if len(x.shape) > 1 else None
+            plan.append((name, at, shape, x.port.unit == "1", nan_ok, a, b, x.variables))
+            if shape is None:
+                self._in_views.append((name, at))
+            else:
+                self._in_reshaped.append((name, a, b, shape))
+            if x.port.unit == "1":
+                self._in_flags.append(name)
             if not nan_ok:
                 checked.extend(range(a, b))
-        self._checked = np.array(checked, dtype=np.int64)
+        one_run = checked == list(range(checked[0], checked[-1] + 1)) if checked else True
+        self._checked = (slice(checked[0], checked[-1] + 1) if checked and one_run else
+                         np.array(checked, dtype=np.int64) if checked else slice(0, 0))
         return plan
 
     def _send_inputs(self, comp: Component) -> None:
@@ -510,11 +524,26 @@ class TwinSlave(Fmi2Slave):
         if self._in_plan is None:
             self._in_plan = self._plan_inputs(comp)
         row = self._u.reshape(1, -1).copy()
+        # a sum is NaN where a checked scalar is NaN (or where infinities cancel: the port by
+        # port path then finds none)
+        total = np.add.reduce(row[0, self._checked])
+        if total != total:
+            self._send_some(comp, row)
+            return
+        given = {name: row[at] for name, at in self._in_views}   # the usual hour: every port
+        for name, a, b, shape in self._in_reshaped:
+            given[name] = row[:, a:b].reshape(shape)
+        for name in self._in_flags:
+            given[name] = given[name] != 0.0
+        comp.set_inputs(given)
+
+    def _send_some(self, comp: Component, row: np.ndarray) -> None:
+        """:meth:`_send_inputs` in an hour where some ports are NaN, port by port."""
+        assert self._in_plan is not None
         u = row[0]
-        partial = bool(np.isnan(u[self._checked]).any())
         given, unset = {}, []
         for name, at, shape, flag, nan_ok, a, b, variables in self._in_plan:
-            if partial and not nan_ok:
+            if not nan_ok:
                 gap = int(np.isnan(u[a:b]).sum())
                 if gap == b - a:
                     unset.append(name)          # not given: the component's own default
