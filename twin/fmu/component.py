@@ -120,8 +120,9 @@ class FmuComponent(Component):
                            if block is not None and not summed]
         self._out_blocks = [(name, block) for name, block, _, _, at, _ in self._out_layout
                             if block is not None and at < 0]
-        self._out_others = [x for x in self._out_layout if x[1] is None or x[4] >= 0]
+        # the others: sums, "at" outputs, ports of two axes
         self._in_others = [x for x in self._in_layout if x[1] is None or x[4]]
+        self._out_others = [x for x in self._out_layout if x[1] is None or x[4] >= 0]
         self._x = np.zeros((0, self._n_in))
         """The hour's FMU input values, one row per scenario; the instances' buffers."""
         self._exchanges: list[_Exchange] = []
@@ -238,9 +239,9 @@ class FmuComponent(Component):
 
     def _publish_flat(self, y: np.ndarray) -> None:
         """Outputs from (B, n_out) FMU values: views of ``y``, which is new every hour."""
+        b = self.n_scenarios
         out = {name: y[block] for name, block in self._out_blocks}
         for name, block, lo, hi, at, shape in self._out_others:
-            b = self.n_scenarios
             if at >= 0:
                 full = np.zeros((b,) + shape)
                 full[:, at] = y[:, lo]
@@ -425,8 +426,6 @@ class _Exchange:
     def bind(self, row: np.ndarray) -> None:
         """Send the inputs from ``row`` (this instance's row of the input values, which stays
         in place from hour to hour)."""
-        if row is self._row:
-            return
         self._row = row
         self._plans = {}
         (vrs, n, _, _, slots), other = plan = self._group(list(self.inputs.values()))

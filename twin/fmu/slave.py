@@ -512,9 +512,12 @@ class TwinSlave(Fmi2Slave):
                 self._in_flags.append(name)
             if not nan_ok:
                 checked.extend(range(a, b))
-        one_run = checked == list(range(checked[0], checked[-1] + 1)) if checked else True
-        self._checked = (slice(checked[0], checked[-1] + 1) if checked and one_run else
-                         np.array(checked, dtype=np.int64) if checked else slice(0, 0))
+        if not checked:
+            self._checked = slice(0, 0)
+        elif checked == list(range(checked[0], checked[-1] + 1)):
+            self._checked = slice(checked[0], checked[-1] + 1)
+        else:
+            self._checked = np.array(checked, dtype=np.int64)
         return plan
 
     def _send_inputs(self, comp: Component) -> None:
