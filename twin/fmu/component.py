@@ -217,7 +217,7 @@ class FmuComponent(Component):
         for name, block in self._in_blocks:
             if every or name in given:
                 x[block] = inp[name]   # (B, ...) or, without the batch axis, broadcast over B
-        for name, block, lo, hi, summed, index, shape in self._in_others:
+        for name, _, lo, hi, summed, index, shape in self._in_others:
             if name not in given:
                 continue
             a = np.asarray(inp[name], dtype=float)
@@ -241,7 +241,7 @@ class FmuComponent(Component):
         """Outputs from (B, n_out) FMU values: views of ``y``, which is new every hour."""
         b = self.n_scenarios
         out = {name: y[block] for name, block in self._out_blocks}
-        for name, block, lo, hi, at, shape in self._out_others:
+        for name, _, lo, hi, at, shape in self._out_others:
             if at >= 0:
                 full = np.zeros((b,) + shape)
                 full[:, at] = y[:, lo]
