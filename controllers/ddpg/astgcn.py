@@ -207,12 +207,22 @@ class MGASTGCN(nn.Module):
             if tuple(x.shape) != want:
                 raise ValueError(f"x_{name} has shape {tuple(x.shape)}, expected "
                                  f"(batch, n_nodes, n_features, T_{name[0]}) = {want}")
+        # channels-last inside: features and channels are mixed by flat matrix products
+        return self.channels_last(*(x.to(self.cheb.dtype).transpose(2, 3).contiguous()
+                                    for x in inputs))
+
+    def channels_last(self, h_recent: torch.Tensor, h_daily: torch.Tensor,
+                      h_weekly: torch.Tensor) -> torch.Tensor:
+        """:meth:`forward` of the segments laid out channels-last, (B, N, T, F') each, contiguous
+        and in the encoder's dtype: the layout every ST component works in. The ``ddpg``
+        controller builds its windows this way, so no transposed copy is made each hour; the
+        result is :meth:`forward`'s, bit for bit. Shapes are not checked here."""
+        cfg = self.config
+        batch = h_recent.shape[0]
         keep = self.keep_attention and cfg.attention
         attention: dict[str, list[tuple[torch.Tensor, torch.Tensor]]] = {}
         parts = []
-        for name, x in zip(GRAIN_NAMES, inputs):
-            # channels-last inside: features and channels are mixed by flat matrix products
-            h = x.to(self.cheb.dtype).transpose(2, 3).contiguous()
+        for name, h in zip(GRAIN_NAMES, (h_recent, h_daily, h_weekly)):
             attention[name] = []
             for block in cast(nn.ModuleList, self.blocks[name]):
                 h, s, e = block(h, self.graph, attention=keep)

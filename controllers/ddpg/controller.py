@@ -18,12 +18,15 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
-from twin.controllers.ddpg.networks import NormalisedPolicy
+from torch import nn
+
+from twin.controllers.ddpg.networks import Policy
 from twin.controllers.ddpg.policyfile import (CheckpointError, load_checkpoint, resolve_policy,
                                          shipped_policies)
 from twin.control import Action, Controller, Observation
 from twin.env import ExternalController, history_lookback, window_offsets
 from twin.features import hour_features, node_features
+from twin.nominal import commitment, residual_load
 from twin.sensitivity import Limits
 
 __all__ = ["DDPGController", "snap_bounds", "SNAP"]
@@ -126,9 +129,16 @@ class DDPGController(Controller):
                                           correction=Limits() if correction else None)
         self.flat_keep = np.flatnonzero(self.policy.keep.ravel())
         self._flat_keep_t = torch.as_tensor(self.flat_keep)
-        self._normalised = NormalisedPolicy(self.policy).eval()
+        self._acting = _Acting(self.policy).eval()
+        norm = self.policy.normaliser
+        # the normalisation of X_t's kept entries, gathered once (Normaliser.packed's constants)
+        self._x_mean = norm.mean.reshape(-1)[self._flat_keep_t].contiguous()
+        self._x_scale = norm.scale.reshape(-1)[self._flat_keep_t].contiguous()
+        self._x_clip = norm.clip
         self._offsets_all = np.concatenate(self.offsets)
         self._grain_sizes = [int(o.size) for o in self.offsets]
+        self._dst = _window_slots(self.policy.keep, self._grain_sizes)
+        self._work: _HourBuffers | None = None
         self.last_action: np.ndarray | None = None
         """(B, 2 n_gen) tanh action of the last hour as the policy gave it (before
         :func:`snap_bounds`), for diagnostics."""
@@ -144,42 +154,67 @@ class DDPGController(Controller):
         super().reset(seeds=seeds)
         self._hist, self._filled, self._load = None, 0, None
 
-    def _windows(self) -> list[torch.Tensor]:
-        """[X_t (B, K), recent, daily, weekly (B, N, F', T)], normalised: the history holds
-        normalised hours, so each hour costs one gather and one scatter onto (N, F')."""
+    def _buffers(self, b: int) -> _HourBuffers:
+        """The hour's work arrays for a batch of ``b``, allocated on the first hour."""
+        if self._work is None or self._work.batch != b:
+            n, f = self.policy.keep.shape
+            k_h = 0 if self.policy.hour is None else self.policy.hour.size
+            self._work = _HourBuffers(b, n, f, self._grain_sizes, self.flat_keep.size, k_h)
+        return self._work
+
+    def _windows(self, work: _HourBuffers) -> list[torch.Tensor]:
+        """[X_t (B, K), recent, daily, weekly (B, N, T, F') channels-last], normalised, in
+        ``work``'s arrays: the history holds normalised hours, so each grain costs one gather
+        from it and one scatter onto its (N, T, F') window, whose other entries stay zero."""
         now = self._filled - 1
         assert self._hist is not None                                        # act fills it first
-        b = self._hist.shape[0]
-        n, f = self.policy.keep.shape
+        hist = torch.from_numpy(self._hist)                                  # (B, span, K)
         pos = np.maximum(now - self._offsets_all, 0) % self.span            # oldest X pads the start
-        packed = torch.from_numpy(self._hist[:, pos])                        # (B, T_all, K)
-        full = torch.zeros((b, pos.size, n * f), dtype=torch.float32)
-        full.index_copy_(2, self._flat_keep_t, packed)                       # 15x numpy's scatter
-        grains = full.view(b, pos.size, n, f).split(self._grain_sizes, dim=1)
-        return [packed[:, self._grain_sizes[0] - 1], *(g.permute(0, 2, 3, 1) for g in grains)]
+        start = 0
+        for i, size in enumerate(self._grain_sizes):
+            packed = work.packed[i]                                          # (B, T, K)
+            torch.index_select(hist, 1, torch.from_numpy(pos[start:start + size]), out=packed)
+            work.windows[i].view(work.batch, -1).index_copy_(1, self._dst[i],
+                                                             packed.view(work.batch, -1))
+            start += size
+        work.state[:, :self.flat_keep.size] = work.packed[0][:, -1]         # X_t: the latest hour
+        return [work.state, *work.windows]
 
     def act(self, obs: Observation) -> Action:
         load = (obs.p_load_mw, obs.q_load_mvar) if self._load is None else self._load
         x = node_features(self.net, vm_pu=obs.vm_pu, va_rad=obs.va_rad, p_load_mw=load[0],
                           q_load_mvar=load[1], branch_p_mw=obs.branch_p_mw,
-                          branch_q_mvar=obs.branch_q_mvar).astype(np.float32)
+                          branch_q_mvar=obs.branch_q_mvar)
         b = x.shape[0]
         if self._hist is None:
             self._hist = np.zeros((b, self.span, self.flat_keep.size), dtype=np.float32)
-        z = self.policy.normaliser.packed(torch.from_numpy(x.reshape(b, -1)[:, self.flat_keep]),
-                                          self._flat_keep_t)
-        self._hist[:, self._filled % self.span] = z.numpy()
+        work = self._buffers(b)
+        # the kept entries, rounded to float32 as the history stores them, then normalised
+        raw = torch.from_numpy(x.reshape(b, -1)[:, self.flat_keep].astype(np.float32))
+        _standardise_into(work.row, raw, self._x_mean, self._x_scale, self._x_clip)
+        self._hist[:, self._filled % self.span] = work.row.numpy()
         self._filled += 1
         self._load = (np.array(obs.p_load_mw, float), np.array(obs.q_load_mvar, float))
-        windows = self._windows()
+        windows = self._windows(work)
         hour = self.policy.hour
         if hour is not None:
-            z_t = hour_features(self.net, obs, hour.n_quantiles).astype(np.float32)
-            windows[0] = torch.cat([windows[0], hour(torch.from_numpy(z_t))], dim=-1)
+            z_t = hour_features(self.net, obs, hour.n_quantiles).reshape(b, -1)[:, hour.keep.numpy()]
+            hour.packed_into(torch.from_numpy(z_t.astype(np.float32)), work.hour)
+            work.state[:, self.flat_keep.size:] = work.hour
         a = self._forward(windows).numpy().astype(np.float64)
         self.last_action = a
         self.mapping.pending = snap_bounds(a.copy(), self._renewable, self.snap)
-        return self.mapping.act(obs)
+        return self.mapping.from_normalised(obs, self.mapping.pending, self._commitment(obs))
+
+    def _commitment(self, obs: Observation) -> np.ndarray | None:
+        """The thermal commitment the mapping acts with: ``nominal``'s rule
+        (:func:`twin.nominal.commitment`), what :meth:`ExternalController.act` takes from
+        ``nominal``'s action, without computing the rest of that action."""
+        nominal = self.mapping.nominal
+        if not nominal.thermal.size:
+            return None
+        return commitment(obs, nominal.thermal, residual_load(obs, nominal.renewable),
+                          nominal.reserve_margin)
 
     def _set_threads(self, batch: int) -> None:
         """torch's intra-op threads for a batch: ``threads`` (default 1), or with "auto" one
@@ -212,15 +247,15 @@ class DDPGController(Controller):
             with torch.no_grad(), warnings.catch_warnings():
                 warnings.simplefilter("ignore")                      # tracer warnings
                 try:
-                    fast = torch.jit.freeze(torch.jit.trace(self._normalised, tuple(windows),
+                    fast = torch.jit.freeze(torch.jit.trace(self._acting, tuple(windows),
                                                             check_trace=False).eval())
-                    if not torch.equal(fast(*windows), self._normalised(*windows)):
+                    if not torch.equal(fast(*windows), self._acting(*windows)):
                         fast = None
                 except Exception:                                    # noqa: BLE001 (eager still works)
                     fast = None
             self._traced[b] = fast
         with torch.inference_mode():
-            return (fast or self._normalised)(*windows)
+            return (fast or self._acting)(*windows)
 
     def get_state(self) -> dict:
         state = super().get_state()
@@ -235,3 +270,52 @@ class DDPGController(Controller):
         self._hist = None if state["hist"] is None else np.array(state["hist"], dtype=np.float32)
         self._load = None if state["load"] is None else (np.array(state["load"][0], float),
                                                           np.array(state["load"][1], float))
+
+
+def _standardise_into(out: torch.Tensor, x: torch.Tensor, mean: torch.Tensor, scale: torch.Tensor,
+                      clip: float) -> torch.Tensor:
+    """:class:`~twin.controllers.ddpg.networks.Normaliser`'s standardisation of ``x`` written
+    into ``out``: the same operations in the same order, so its result bit for bit
+    (tests/test_ddpg.py compares the stored history with ``Normaliser.nodes``)."""
+    torch.sub(x, mean, out=out)
+    out.div_(scale)
+    return torch.nan_to_num_(out, nan=0.0, posinf=clip, neginf=-clip).clamp_(-clip, clip)
+
+
+def _window_slots(keep: np.ndarray, grain_sizes: list[int]) -> list[torch.Tensor]:
+    """For each grain of T steps, where the packed (T, K) hours go in its flattened (N, T, F')
+    window: hour t's kept entry (n, f) at n T F' + t F' + f."""
+    n, f = keep.shape
+    node, feature = np.nonzero(keep)                  # row-major, the order of flat_keep
+    return [torch.as_tensor((node[None, :] * t * f + np.arange(t)[:, None] * f
+                             + feature[None, :]).ravel())
+            for t in grain_sizes]
+
+
+class _HourBuffers:
+    """The arrays one hour of :class:`DDPGController` works in, for a batch of ``batch``,
+    allocated once: the normalised new hour (``row``), each grain's packed hours (``packed``,
+    (B, T, K)) and channels-last window (``windows``, (B, N, T, F'), zero where no entry is
+    kept), Z_t's kept entries (``hour``) and the actor's state [X_t, Z_t] (``state``)."""
+
+    def __init__(self, batch: int, n: int, f: int, grain_sizes: list[int], k: int, k_h: int
+                 ) -> None:
+        self.batch = batch
+        self.row = torch.empty((batch, k))
+        self.packed = [torch.empty((batch, t, k)) for t in grain_sizes]
+        self.windows = [torch.zeros((batch, n, t, f)) for t in grain_sizes]
+        self.hour = torch.empty((batch, k_h))
+        self.state = torch.empty((batch, k + k_h))
+
+
+class _Acting(nn.Module):
+    """The policy's action of the controller's normalised state (B, K [+ K_h]) and channels-last
+    windows: :meth:`Policy.act_normalised` without the encoder's transposing copy, traced."""
+
+    def __init__(self, policy: Policy) -> None:
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, x: torch.Tensor, recent: torch.Tensor, daily: torch.Tensor,
+                weekly: torch.Tensor) -> torch.Tensor:
+        return self.policy.actor(x, self.policy.encoder.channels_last(recent, daily, weekly))

@@ -79,6 +79,14 @@ class HourNormaliser(nn.Module):
         return torch.nan_to_num(out, nan=0.0, posinf=self.clip, neginf=-self.clip).clamp(
             -self.clip, self.clip)
 
+    def packed_into(self, flat: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+        """:meth:`packed` written into ``out`` (B, K_h), the same operations in the same order
+        (bit for bit its result), without allocating: the ``ddpg`` controller's hourly path."""
+        torch.sub(flat, self.mean, out=out)
+        out.div_(self.scale)
+        return torch.nan_to_num_(out, nan=0.0, posinf=self.clip, neginf=-self.clip).clamp_(
+            -self.clip, self.clip)
+
     def describe(self) -> dict:
         return {"n_kept": self.size, "n_bus": self.n_bus, "n_quantiles": self.n_quantiles,
                 "n_features": self.n_features}
