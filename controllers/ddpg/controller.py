@@ -247,9 +247,14 @@ class DDPGController(Controller):
             with torch.no_grad(), warnings.catch_warnings():
                 warnings.simplefilter("ignore")                      # tracer warnings
                 try:
+                    # the eager pass first: it fills the modules' caches of what depends on
+                    # the weights alone (kron(W_T, I), V_s and b_s scattered for the dense
+                    # path, the time convolution's matrix), which the trace then holds as
+                    # constants instead of recomputing them at every call
+                    eager = self._acting(*windows)
                     fast = torch.jit.freeze(torch.jit.trace(self._acting, tuple(windows),
                                                             check_trace=False).eval())
-                    if not torch.equal(fast(*windows), self._acting(*windows)):
+                    if not torch.equal(fast(*windows), eager):
                         fast = None
                 except Exception:                                    # noqa: BLE001 (eager still works)
                     fast = None

@@ -191,6 +191,7 @@ class _SpatialAttention(nn.Module):
         self.b_s = nn.Parameter(torch.zeros(shape))
         self.v_s = nn.Parameter(torch.empty(shape).uniform_(-bound, bound))
         self._cache: tuple | None = None
+        self._fold_cache: tuple | None = None
 
     def forward(self, x: torch.Tensor, graph: Graph, *, dense: bool = False):
         """(S on the balls (B, N, D) or None, S (B, N, N) or None).
@@ -200,9 +201,7 @@ class _SpatialAttention(nn.Module):
         scope ``"all"``.
         """
         b, n, t, f = x.shape
-        # sum over time of the (t, f) rows as one product with kron(W_T, I_F) (T * F, F)
-        fold_t = (self.w_t[:, None, None] * torch.eye(f, dtype=x.dtype, device=x.device)).reshape(t * f, f)
-        lhs = (x.reshape(b * n, t * f) @ fold_t).view(b, n, f) @ self.w_ft      # (B, N, T)
+        lhs = (x.reshape(b * n, t * f) @ self._fold_time(x)).view(b, n, f) @ self.w_ft  # (B, N, T)
         rhs = (x.reshape(-1, f) @ self.w_f.view(f, 1)).view(b, n, t)            # (B, N, T)
         if self.scope == "all":
             s = torch.softmax(self.v_s * torch.sigmoid(torch.bmm(lhs, rhs.transpose(1, 2)) + self.b_s), -1)
@@ -217,6 +216,19 @@ class _SpatialAttention(nn.Module):
             p = graph.to_ball(torch.bmm(lhs, rhs.transpose(1, 2)))
         logits = (self.v_s * torch.sigmoid(p + self.b_s)).masked_fill(~graph.valid, float("-inf"))
         return torch.softmax(logits, dim=-1), None
+
+    def _fold_time(self, x: torch.Tensor) -> torch.Tensor:
+        """kron(W_T, I_F) (T * F, F): the sum over time of the (t, f) rows as one product.
+        Without autograd it is built once per weights, as :meth:`_dense_params` is."""
+        f = x.shape[-1]
+        key = (self.w_t._version, self.w_t.data_ptr(), x.dtype, x.device, f)
+        if not torch.is_grad_enabled() and self._fold_cache is not None \
+                and self._fold_cache[0] == key:
+            return self._fold_cache[1]
+        fold = (self.w_t[:, None, None] * torch.eye(f, dtype=x.dtype, device=x.device)
+                ).reshape(-1, f)
+        self._fold_cache = None if torch.is_grad_enabled() else (key, fold)
+        return fold
 
     def _dense_params(self, graph: Graph) -> tuple[torch.Tensor, torch.Tensor]:
         # V_s, b_s scattered to (N, N) for the small-batch path; acting and evaluation run
