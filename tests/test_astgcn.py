@@ -236,6 +236,27 @@ def test_sparse_and_dense_paths_agree(net118, monkeypatch):
     assert torch.allclose(enc(*xs), sparse, atol=1e-5)
 
 
+def test_channels_last_entry_is_forward_bit_for_bit(net33, path):
+    """The ddpg controller hands the encoder its windows channels-last (MGASTGCN.channels_last):
+    the same numbers as forward, to the last bit, with and without autograd (the cached
+    weights-only tensors of inference: kron(W_T, I), V_s and b_s, the time-conv matrix)."""
+    torch.manual_seed(3)
+    enc = encoder_for(net33)
+    xs = _inputs(enc.config, 3, seed=4)
+    last = [x.transpose(2, 3).contiguous() for x in xs]
+    want = enc(*xs)
+    assert torch.equal(enc.channels_last(*last), want)
+    with torch.no_grad():
+        assert torch.equal(enc(*xs), want)
+        assert torch.equal(enc.channels_last(*last), want)      # from the caches, twice
+        assert torch.equal(enc.channels_last(*last), want)
+    with torch.no_grad():
+        for p in enc.parameters():                               # new weights: caches renewed
+            p.mul_(0.5)
+        moved = enc.channels_last(*last)
+    assert not torch.equal(moved, want) and torch.equal(enc(*xs).detach(), moved)
+
+
 # --- temporal convolution ----------------------------------------------------------------
 
 @pytest.mark.parametrize("n_steps, stride", [(8, 1), (16, 2), (15, 2), (32, 8), (16, 4), (10, 4)])

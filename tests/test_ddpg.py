@@ -22,7 +22,7 @@ from twin.build import build  # noqa: E402
 from twin.checkpoint import load_state  # noqa: E402
 from twin.env import TwinEnv  # noqa: E402
 from twin.errors import TwinError  # noqa: E402
-from twin.features import node_features  # noqa: E402
+from twin.features import hour_features, node_features  # noqa: E402
 from twin.grid import load_case  # noqa: E402
 from twin.scenario import load_scenario  # noqa: E402
 
@@ -401,6 +401,44 @@ def test_controller_rebuilds_the_node_features_the_environment_records(env, trai
     a, b = ctrl.act(obs), copy.act(obs)
     np.testing.assert_array_equal(a.p_mw, b.p_mw)
     np.testing.assert_array_equal(a.vm_pu, b.vm_pu)
+
+
+@pytest.mark.parametrize("policy", ["trained", "ieee33"])
+def test_controller_windows_and_mapping_are_the_plain_constructions_bit_for_bit(trained, policy):
+    """The controller's lean hourly path (windows scattered channels-last into arrays kept
+    between hours, X_t's constants gathered once, Z_t standardised in place, the commitment
+    alone) decides exactly as the plain construction: zeroed (B, T, N F') windows permuted
+    to (B, N, F', T) through Policy.act_normalised, and ExternalController.act. Both a v
+    policy trained here and the shipped q policy (Z_t, the correction step)."""
+    from twin.controllers.ddpg.networks import NormalisedPolicy
+
+    path = str(trained[1]) if policy == "trained" else policy
+    scenario = load_scenario(SCENARIOS / "short_33.yaml")
+    twin = build(scenario, seeds=[5, 6, 7], controller=CONTROLLER,
+                 controller_params={"checkpoint": path})
+    twin.setup()
+    twin.run(20)
+    ctrl, stage = twin.controller, twin.components["controller"]
+    obs = stage.observe(20.0)
+    act = ctrl.act(obs)
+    b, (n, f) = 3, ctrl.policy.keep.shape
+    pos = np.maximum(ctrl._filled - 1 - np.concatenate(ctrl.offsets), 0) % ctrl.span
+    packed = torch.from_numpy(ctrl._hist[:, pos])
+    full = torch.zeros((b, pos.size, n * f)).index_copy_(2, torch.as_tensor(ctrl.flat_keep),
+                                                          packed)
+    grains = full.view(b, pos.size, n, f).split([o.size for o in ctrl.offsets], dim=1)
+    x = packed[:, ctrl.offsets[0].size - 1]
+    hour = ctrl.policy.hour
+    if hour is not None:
+        z = hour_features(twin.net, obs, hour.n_quantiles).astype(np.float32)
+        x = torch.cat([x, hour(torch.from_numpy(z))], dim=-1)
+    with torch.no_grad():
+        want = NormalisedPolicy(ctrl.policy)(x, *(g.permute(0, 2, 3, 1) for g in grains))
+    np.testing.assert_array_equal(ctrl.last_action, want.numpy().astype(np.float64))
+    plain = ctrl.mapping.act(obs)                  # nominal's whole action for its commitment
+    np.testing.assert_array_equal(act.p_mw, plain.p_mw)
+    np.testing.assert_array_equal(act.vm_pu, plain.vm_pu)
+    np.testing.assert_array_equal(act.commit, plain.commit)
 
 
 def test_controller_in_the_evaluation_protocol(trained):
