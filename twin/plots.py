@@ -143,6 +143,21 @@ def _bar_style(n_days: int) -> dict:
     return {"width": 1.0, "linewidth": 0} if n_days > 60 else {"width": 0.8}
 
 
+def _bars(ax, x: np.ndarray, heights, style: dict, *, bottom=None, **kw) -> None:
+    """Daily bars of ``heights`` on ``bottom``. Many days touch (:func:`_bar_style`): drawn as
+    one stepped area, the same shape as a year of touching bars without their 365 patches
+    (the plots of a year drew in seconds, patch by patch)."""
+    if style.get("width") != 1.0:
+        ax.bar(x, heights, bottom=bottom, **style, **kw)
+        return
+    h = np.asarray(heights, dtype=float)
+    b = np.zeros_like(h) if bottom is None else np.asarray(bottom, dtype=float)
+    edges = np.append(x - 0.5, x[-1] + 0.5)
+    kw.pop("hatch", None)
+    ax.fill_between(edges, np.append(b, b[-1]), np.append(b + h, (b + h)[-1]), step="post",
+                    linewidth=0, **kw)
+
+
 def _day_x(daily: pd.DataFrame) -> tuple[np.ndarray, bool]:
     """Where each day's bar stands: half a day after its first hour (matplotlib days) where the
     table has timestamps, so that it spans its 24 hours, else the day of the run; and which."""
@@ -353,14 +368,14 @@ def daily_renewables(metrics: pd.DataFrame, path: str | os.PathLike, *, scenario
     top, bottom = fig.subplots(2, 1, sharex=True, height_ratios=(2, 1))
     acc = daily["renewable_mwh"].to_numpy()
     curt = np.clip(daily["renewable_avail_mwh"].to_numpy() - acc, 0.0, None)
-    top.bar(x, acc, color=_C_REN, label="accommodated", **style)
-    top.bar(x, curt, bottom=acc, color=_C_CURT, hatch="//" if len(x) <= 60 else None,
-            label="curtailed", **style)
+    _bars(top, x, acc, style, color=_C_REN, label="accommodated")
+    _bars(top, x, curt, style, bottom=acc, color=_C_CURT, hatch="//" if len(x) <= 60 else None,
+          label="curtailed")
     _day_line(top, x, daily["renewable_avail_mwh"].to_numpy(), style, "available")
     top.set(ylabel="energy (MWh/day)",
             title=_title("Daily renewable energy", title, scenario, controller))
     top.legend(loc="best", fontsize="small", framealpha=0.9)
-    bottom.bar(x, daily["accommodation_pct"].to_numpy(), color=_C_REN, **style)
+    _bars(bottom, x, daily["accommodation_pct"].to_numpy(), style, color=_C_REN)
     bottom.set(ylim=(0, 105), ylabel="accommodation (%)")
     _day_axis(bottom, x, style, calendar)
     return _save(fig, path)
@@ -386,9 +401,9 @@ def generation_mix(metrics: pd.DataFrame, path: str | os.PathLike, *, scenario: 
                                ("thermal_mwh", _C_THERM, "thermal"),
                                ("import_mwh", _C_IMP, "grid import")):
         values = daily[col].to_numpy()
-        ax.bar(x, values, bottom=bottom, color=colour, label=label, **style)
+        _bars(ax, x, values, style, bottom=bottom, color=colour, label=label)
         bottom = bottom + values
-    ax.bar(x, -daily["export_mwh"].to_numpy(), color=_C_EXP, label="grid export", **style)
+    _bars(ax, x, -daily["export_mwh"].to_numpy(), style, color=_C_EXP, label="grid export")
     _day_line(ax, x, daily["load_mwh"].to_numpy(), style, "load")
     ax.axhline(0.0, color="k", linewidth=0.6)
     ax.set(ylabel="energy (MWh/day)",
@@ -439,7 +454,7 @@ def daily_violations(metrics: pd.DataFrame, path: str | os.PathLike, *, scenario
     top = max(int(hours.max()), 1)
     for ax, (col, name) in zip(axes[1:], VIOLATION_CLASSES.items()):
         n = daily[col].to_numpy()
-        ax.bar(x, n, color=_C_LIMIT, **style)
+        _bars(ax, x, n, style, color=_C_LIMIT)
         total = int(n.sum())
         ax.text(0.005, 0.92, f"{name}: {total} h of {int(hours.sum())}" if total
                 else f"{name}: none", transform=ax.transAxes, va="top", fontsize="small",
