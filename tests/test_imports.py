@@ -146,7 +146,7 @@ def test_twin_imports_without_a_cycle():
     # the scenario's schema: what build, checks and the hour model read a scenario with
     ("twin.schema", {"twin.errors"}),
     # the hour's steps: the components and the hour model both build on them
-    ("twin.plant", {"twin.grid"}),
+    ("twin.plant", {"twin.grid", "twin.arrays"}),     # twin.arrays: numpy helpers, a leaf
 ])
 def test_the_modules_others_build_on_import_little(module, allowed):
     graph, where = import_graph()
