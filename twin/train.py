@@ -65,6 +65,15 @@ def _key_values(text: str) -> dict[str, Any]:
     return out
 
 
+def _encoder_option(text: str) -> tuple[str | None, dict[str, Any]]:
+    """``--encoder``: an optional variant first (``mlp``, ``cs,cheb_filters=8``), then
+    EncoderConfig fields as ``k=v``; (the variant or None, the fields)."""
+    head, sep, rest = text.partition(",")
+    if head.strip() and "=" not in head:
+        return head.strip(), _key_values(rest if sep else "")
+    return None, _key_values(text)
+
+
 EXIT_CODES = {0: "done",
               1: "a component failed while training (the checkpoints already written stay)",
               2: "invalid scenario, options, policy file or checkpoint (nothing is trained)",
@@ -110,8 +119,10 @@ def build_parser() -> argparse.ArgumentParser:
                              "(default 16; 0: every row, Algorithm 1 as written)")
     parser.add_argument("--encoder-every", type=int, default=None, metavar="E",
                         help="train the encoder every E critic updates (default 1)")
-    parser.add_argument("--encoder", default="", metavar="K=V,...",
-                        help="EncoderConfig fields, e.g. n_blocks=1,cheb_filters=4")
+    parser.add_argument("--encoder", default="", metavar="[VARIANT,]K=V,...",
+                        help="the encoder variant (sta, the MG-ASTGCN, the default; conv, cs, "
+                             "js, mlp: the ablations of docs/drl_study.md) and/or EncoderConfig "
+                             "fields, e.g. mlp or cs,cheb_filters=4 or n_blocks=1")
     parser.add_argument("--ddpg", default="", metavar="K=V,...",
                         help="further DDPGConfig fields, e.g. buffer_capacity=50000")
     parser.add_argument("--threads", type=int, default=1,
@@ -158,6 +169,9 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(max(1, args.threads))
     try:
         ddpg = _key_values(args.ddpg)
+        variant, encoder = _encoder_option(args.encoder)
+        if variant is not None:
+            ddpg["encoder"] = variant
         for key, value in (("batch_size", args.batch_size), ("encoder_batch", args.encoder_batch),
                            ("encoder_every", args.encoder_every)):
             if value is not None:
@@ -169,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
                             eval_every=args.eval_every, eval_episodes=args.eval_episodes,
                             vol_shaping=args.vol_shaping, init=args.init or "",
                             hinge=args.hinge,
-                            encoder=_key_values(args.encoder), ddpg=ddpg)
+                            encoder=encoder, ddpg=ddpg)
         scenario = load_scenario(args.scenario)
         command = " ".join(["python -m twin.train", *(argv if argv is not None else sys.argv[1:])])
         if args.clone:
@@ -180,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
                                  hour_features=not args.no_hour_features)
             out = Path(args.out) if args.out else default_out(scenario)
             done = clone_policy(scenario, out / "clone" if args.episodes else out, copts,
-                                seed=args.seed, encoder=_key_values(args.encoder), ddpg=ddpg,
+                                seed=args.seed, encoder=encoder, ddpg=ddpg,
                                 command=command, progress=not args.quiet,
                                 log=(lambda *a, **k: None) if args.quiet else print)
             if not args.quiet:

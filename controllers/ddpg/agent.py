@@ -36,9 +36,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from twin.controllers.ddpg.astgcn import MGASTGCN, EncoderConfig
+from twin.controllers.ddpg.astgcn import EncoderConfig
 from twin.controllers.ddpg.buffer import Batch, ReplayBuffer, feature_mask
 from twin.controllers.ddpg.config import DDPGConfig
+from twin.controllers.ddpg.encoders import Encoder, build_encoder, encoder_config_for
 from twin.controllers.ddpg.controller import DDPGController
 from twin.controllers.ddpg.hourstate import HourNormaliser
 from twin.controllers.ddpg.networks import (Actor, Critic, Normaliser, Policy, as_windows,
@@ -77,6 +78,8 @@ class DDPGAgent:
         if tuple(encoder_config.grains) != tuple(grains):
             raise ValueError(f"encoder grains {encoder_config.grains} differ from the "
                              f"environment's {tuple(grains)}")
+        # the variant's own configuration: ``conv`` is the MG-ASTGCN without attention
+        encoder_config = encoder_config_for(config.encoder, encoder_config)
         self.net, self.config, self.encoder_config = net, config, encoder_config
         self.seed = int(seed)
         # three lengths, as annotated (int() of each: numpy integers from a file come in)
@@ -91,7 +94,8 @@ class DDPGAgent:
         with torch.random.fork_rng(devices=[]):
             # the global generator is forked: initialising an agent draws nothing from it
             torch.manual_seed(int(init_ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1)))
-            encoder = MGASTGCN(encoder_config, chebyshev_of(net, encoder_config.k))
+            encoder = build_encoder(config.encoder, encoder_config,
+                                    chebyshev_of(net, encoder_config.k))
             actor = Actor(n_x + n_y, config.hidden, self.action_dim)
             g = self.action_dim // 2
             scale = torch.cat([torch.ones(g), torch.full((g,), float(config.critic_scale_v))])
@@ -123,7 +127,7 @@ class DDPGAgent:
 
     # -- shortcuts ------------------------------------------------------------------------------
     @property
-    def encoder(self) -> MGASTGCN:
+    def encoder(self) -> Encoder:
         return self.policy.encoder
 
     @property
@@ -203,7 +207,7 @@ class DDPGAgent:
         return len(self.buffer) >= self.config.warmup_transitions
 
     # -- learning -------------------------------------------------------------------------------
-    def _encode(self, encoder: MGASTGCN, slot: np.ndarray, hours: np.ndarray) -> torch.Tensor:
+    def _encode(self, encoder: Encoder, slot: np.ndarray, hours: np.ndarray) -> torch.Tensor:
         """y of the windows ending at ``hours``, assembled from the buffer and normalised."""
         fk = self.policy.flat_keep
         n, f = self.keep.shape

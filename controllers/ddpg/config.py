@@ -19,6 +19,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from twin.controllers.ddpg.astgcn import config_dict
+from twin.controllers.ddpg.encoders import DEFAULT_ENCODER, ENCODERS
 
 __all__ = ["DDPGConfig", "default_reward_scale"]
 
@@ -88,6 +89,9 @@ class DDPGConfig:
     """What the second n_gen action entries set (:class:`twin.env.ExternalController`): "q",
     each unit's reactive output inside its capability, or "v", its voltage setpoint (the
     paper's Eq. action). The ``*_v`` options apply to these entries in either mode."""
+    encoder: str = DEFAULT_ENCODER
+    """The encoder variant (:data:`twin.controllers.ddpg.encoders.ENCODERS`): "sta", the
+    MG-ASTGCN; "conv", "cs", "js", "mlp", the ablations of the DRL study (docs/drl_study.md)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
@@ -105,6 +109,8 @@ class DDPGConfig:
             problems.append(f"anchor must be 'prior' or 'policy', got {self.anchor!r}")
         if self.action_mode not in ("q", "v"):
             problems.append(f"action_mode must be 'q' or 'v', got {self.action_mode!r}")
+        if self.encoder not in ENCODERS:
+            problems.append(f"encoder must be one of {', '.join(ENCODERS)}, got {self.encoder!r}")
         if self.action_prior not in ("middle", "nominal"):
             problems.append(f"action_prior must be 'middle' or 'nominal', got {self.action_prior!r}")
         if not 0.0 < self.rho <= 1.0:
@@ -121,7 +127,7 @@ class DDPGConfig:
         """Fields added after training states were first saved, with the defaults (the
         behaviour before them) a state without them ran with."""
         return {"target_noise_v": None, "critic_scale_v": 1.0, "action_mode": "v",
-                "anchor": "prior"}
+                "anchor": "prior", "encoder": DEFAULT_ENCODER}
 
     @classmethod
     def paper(cls, **changes: Any) -> "DDPGConfig":

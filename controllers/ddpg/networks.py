@@ -26,7 +26,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from twin.controllers.ddpg.astgcn import GRAIN_NAMES, MGASTGCN
+from twin.controllers.ddpg.astgcn import GRAIN_NAMES
+from twin.controllers.ddpg.encoders import Encoder
 from twin.controllers.ddpg.hourstate import HourNormaliser
 
 __all__ = ["Normaliser", "Actor", "Critic", "Policy", "NormalisedPolicy", "as_windows",
@@ -153,7 +154,8 @@ class Critic(nn.Module):
 
 
 class Policy(nn.Module):
-    """What ships: normaliser, encoder and actor. ``forward(recent, daily, weekly)`` takes raw
+    """What ships: normaliser, encoder (any variant of :mod:`~twin.controllers.ddpg.encoders`)
+    and actor. ``forward(recent, daily, weekly)`` takes raw
     windows (B, N, F', T) as ``TwinEnv`` observes them and returns the tanh action (B, 2 n_gen).
 
     With ``hour`` (:class:`~twin.controllers.ddpg.hourstate.HourNormaliser`) the state also holds
@@ -162,7 +164,7 @@ class Policy(nn.Module):
 
     flat_keep: torch.Tensor         # a buffer (register_buffer), named for a type checker
 
-    def __init__(self, encoder: MGASTGCN, actor: Actor, normaliser: Normaliser,
+    def __init__(self, encoder: Encoder, actor: Actor, normaliser: Normaliser,
                  keep: np.ndarray, hour: HourNormaliser | None = None) -> None:
         super().__init__()
         self.encoder, self.actor, self.normaliser = encoder, actor, normaliser

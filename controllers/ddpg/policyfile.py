@@ -19,8 +19,9 @@ from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
 
-from twin.controllers.ddpg.astgcn import MGASTGCN, EncoderConfig
+from twin.controllers.ddpg.astgcn import EncoderConfig
 from twin.controllers.ddpg.buffer import feature_mask
+from twin.controllers.ddpg.encoders import DEFAULT_ENCODER, build_encoder, check_kind
 from twin.controllers.ddpg.hourstate import HourNormaliser
 from twin.controllers.ddpg.networks import CLIP, Actor, Normaliser, Policy, chebyshev_of
 import twin
@@ -32,6 +33,7 @@ if TYPE_CHECKING:
     from twin.controllers.ddpg.agent import DDPGAgent
 
 __all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "read_checkpoint_meta",
+           "encoder_kind",
            "shipped_policies", "resolve_policy", "POLICY_DIR", "FORMAT", "FORMAT_VERSION"]
 
 FORMAT = "twin-ddpg-policy"
@@ -54,7 +56,8 @@ def save_checkpoint(path: str | os.PathLike, agent: DDPGAgent, meta: Mapping[str
 
     The header's metadata holds, as JSON under ``"twin"``: the format, the
     network (name, n_bus, n_gen, F'), the encoder configuration
-    (:meth:`EncoderConfig.to_dict`), the actor's layers, the normalisation,
+    (:meth:`EncoderConfig.to_dict`) and variant (``encoder_kind``, one of
+    :data:`~twin.controllers.ddpg.encoders.ENCODERS`), the actor's layers, the normalisation,
     the DDPG hyperparameters, and ``meta`` (training seed, episodes, command
     line, scenario: whatever the trainer passes).
     """
@@ -67,7 +70,8 @@ def save_checkpoint(path: str | os.PathLike, agent: DDPGAgent, meta: Mapping[str
         "format": FORMAT, "version": FORMAT_VERSION,
         "network": agent.net.name, "n_bus": int(agent.net.n_bus), "n_gen": int(agent.net.n_gen),
         "n_features": int(agent.keep.shape[1]), "n_state": int(agent.keep.sum()),
-        "encoder": agent.encoder_config.to_dict(), "hidden": list(agent.config.hidden),
+        "encoder": agent.encoder_config.to_dict(), "encoder_kind": agent.config.encoder,
+        "hidden": list(agent.config.hidden),
         "normalisation": {"kind": "fixed: (|V| - 1) / 0.05; other entries standardised by the "
                                   "first warm-up's mean and std per bus and feature",
                           "clip": policy.normaliser.clip},
@@ -132,6 +136,12 @@ def read_checkpoint_meta(path: str | os.PathLike) -> dict[str, Any]:
     return info
 
 
+def encoder_kind(info: Mapping[str, Any]) -> str:
+    """The encoder variant a policy file's metadata names; files written before the variants
+    existed hold the MG-ASTGCN (``"sta"``)."""
+    return str(info.get("encoder_kind", info.get("ddpg", {}).get("encoder", DEFAULT_ENCODER)))
+
+
 def load_checkpoint(path: str | os.PathLike, *, net=None,
                     encoder_config: EncoderConfig | Mapping[str, Any] | None = None) -> Policy:
     """The policy a :func:`save_checkpoint` file holds, checked against ``net`` and ``encoder_config``.
@@ -164,6 +174,11 @@ def load_checkpoint(path: str | os.PathLike, *, net=None,
         cfg = EncoderConfig.from_dict(info["encoder"])
     except (KeyError, ValueError, TypeError) as exc:
         raise CheckpointError(path, f"bad encoder configuration in the metadata: {exc}") from None
+    kind = encoder_kind(info)
+    try:
+        check_kind(kind)
+    except ValueError as exc:
+        raise CheckpointError(path, f"bad encoder_kind in the metadata: {exc}") from None
     if encoder_config is not None:
         want = (encoder_config.to_dict() if isinstance(encoder_config, EncoderConfig)
                 else EncoderConfig.from_dict(encoder_config).to_dict())
@@ -194,7 +209,7 @@ def load_checkpoint(path: str | os.PathLike, *, net=None,
         hour = None if not hour_info else HourNormaliser.empty(
             int(hour_info["n_kept"]), n_bus=int(hour_info["n_bus"]),
             n_quantiles=int(hour_info["n_quantiles"]))
-        encoder = MGASTGCN(cfg, cheb)
+        encoder = build_encoder(kind, cfg, cheb)
         actor = Actor(int(keep.sum()) + (hour.size if hour is not None else 0) + cfg.out_dim,
                       hidden, 2 * net.n_gen)
         norm = Normaliser(np.zeros((net.n_bus, n)), np.ones((net.n_bus, n)),
