@@ -317,7 +317,7 @@ class DDPGAgent:
 
     # -- state ----------------------------------------------------------------------------------
     def _modules(self) -> dict[str, nn.Module]:
-        mods = {"encoder": self.encoder, "actor": self.actor, "critic": self.critic,
+        mods: dict[str, nn.Module] = {"encoder": self.encoder, "actor": self.actor, "critic": self.critic,
                 "normaliser": self.normaliser, "encoder_target": self.encoder_target,
                 "actor_target": self.actor_target, "critic_target": self.critic_target}
         if self.critic2 is not None and self.critic2_target is not None:
