@@ -7,6 +7,8 @@ that ships), ``best_policy.safetensors`` (the policy of the best evaluation so f
 ``state/`` (for ``--resume``), ``train_log.csv`` (one row per episode) and
 ``train_reward.png`` (paper Fig. att_train_res); docs/training.md says what each holds.
 ``--clone TEACHER`` runs the behaviour-cloning stage first (:mod:`twin.clone`).
+``--encoder VARIANT`` picks the encoder (``sta``, the MG-ASTGCN, by default; ``conv``, ``cs``,
+``js``, ``mlp``: :mod:`twin.controllers.ddpg.encoders`), the same key as ``--ddpg encoder=...``.
 
 ``--vol-shaping W`` and ``--hinge W`` change only the reward the agent learns from
 (:mod:`twin.training.rewards`); every logged reward stays Eq. reward_func. ``--resume``

@@ -92,7 +92,10 @@ def _plots(out: Path, s: np.ndarray, e: np.ndarray, vm: np.ndarray, net, bus: in
     t = e.shape[0]
     fig, (a0, a1) = plt.subplots(2, 1, figsize=(5.2, 5.6), height_ratios=(1, 3), sharex=True)
     steps = np.arange(t) - (t - 1)
-    a0.plot(steps, vm, marker=".")
+    for i, series in zip(sub, vm[sub]):          # the sub-graph's buses; the bus itself bold
+        a0.plot(steps, series, lw=2.0 if i == bus else 0.8, alpha=1.0 if i == bus else 0.6,
+                label=f"bus {int(net.bus_id[i])}" if i == bus else None)
+    a0.legend(fontsize=7, loc="upper left")
     a0.set_ylabel("|V| (p.u.)")
     a0.set_title(f"{title}: temporal attention, recent segment, bus {int(net.bus_id[bus])}",
                  fontsize=9)
@@ -152,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     sub = np.flatnonzero(ball[bus])
-    vm = np.asarray(obs["recent"], dtype=float)[:, bus, 0, :].mean(axis=0)   # |V| is feature 0
+    vm = np.asarray(obs["recent"], dtype=float)[:, :, 0, :].mean(axis=0)     # |V| is feature 0
     out = Path(args.out) if args.out else Path("results") / (scenario.name or net.name) / \
         "study-attention"
     out.mkdir(parents=True, exist_ok=True)

@@ -302,6 +302,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="episodes between DDPG's training checkpoints "
                              f"(default {StudyOptions.checkpoint_every})")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    parser.add_argument("--only-seeds", default="", metavar="LIST",
+                        help="run only these of the seeds (e.g. 2 or 0,1), so that several "
+                             "processes can share a study's runs; the report covers them all")
     parser.add_argument("--report-only", action="store_true",
                         help="train nothing: tables and plots of the runs already finished")
     parser.add_argument("--out", help="output folder (default results/<scenario>/study-drl)")
@@ -332,11 +335,19 @@ def run(args: argparse.Namespace) -> int:
     name = scenario.name or Path(scenario.source).stem
     out = Path(args.out) if args.out else Path("results") / name / "study-drl"
     specs = study_specs(args.seeds, encoders, algorithms, args.sb3_encoder)
+    try:
+        only = {int(x) for x in args.only_seeds.split(",") if x.strip()}
+    except ValueError:
+        print(f"error: --only-seeds {args.only_seeds!r}: seeds are integers", file=sys.stderr)
+        return 2
+    mine = [s for s in specs if not only or s.seed in only]
     if args.report_only:
         results = [json.loads(p.read_text()) for s in specs
                    if (p := out / "runs" / s.name / RESULT_FILE).is_file()]
     else:
-        results = run_study(scenario, out, specs, opts)
+        results = run_study(scenario, out, mine, opts)
+        results += [json.loads(p.read_text()) for s in specs if s not in mine
+                    and (p := out / "runs" / s.name / RESULT_FILE).is_file()]
     write_report(out, results, title=name, eval_hours=opts.eval_hours)
     return 1 if any("error" in r for r in results) else 0
 
