@@ -21,6 +21,9 @@ ROOT = Path(__file__).parents[1]
 FUNCTION_LEVEL_CONTROLLERS = {
     "twin.training.loop": "the training stages build and save the ddpg agent (torch is optional)",
     "twin.clone": "behaviour cloning trains the ddpg agent's networks (torch is optional)",
+    "twin.sb3_policy": "the SB3 features extractor is the ddpg encoder and normaliser",
+    "twin.study.drl": "the DRL study trains ddpg agents and SB3 models on the ddpg encoders",
+    "twin.study.attention": "the attention study reads a ddpg policy file's encoder",
 }
 """twin modules that import the ``twin.controllers`` package inside a function, and why. None may at
 module level: twin is what the controllers build on."""
