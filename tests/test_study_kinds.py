@@ -95,3 +95,19 @@ def test_montecarlo_end_to_end_and_grouping_changes_nothing(tmp_path):
 def test_a_bad_option_is_one_clear_message(argv, message, tmp_path, capsys):
     assert main([*argv, "--out", str(tmp_path / "out"), "--quiet"]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_weights_trains_one_ddpg_policy_per_weight(tmp_path):
+    pytest.importorskip("torch")
+    out = tmp_path / "ddpg"
+    rc = main(["weights", "short_33", "--controllers", "ddpg", "--w-vol", "2", "--w-rer", "",
+               "--grid", "", "--profile", "1:1,2:1", "--episodes", "1", "--episode-hours", "3",
+               "--train-episodes", "1", "--train-hours", "3", "--out", str(out), *COMMON])
+    assert rc == 0
+    runs = pd.read_csv(out / "runs.csv").set_index("w_vol")
+    assert list(runs.index) == [2.0, 1.0]             # the profile's (1, 1) added
+    for w in (1.0, 2.0):
+        policy = runs.loc[w, "policy"]
+        assert policy.startswith(str(out.resolve() / "policies")) and runs.loc[w, "train_s"] > 0
+        assert (out / "policies").is_dir()
+    assert runs.loc[1.0, "policy"] != runs.loc[2.0, "policy"]
