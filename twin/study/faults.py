@@ -23,6 +23,7 @@ import argparse
 import math
 import time
 from pathlib import Path
+from typing import Any, Mapping
 
 import numpy as np
 import pandas as pd
@@ -155,13 +156,16 @@ def draw_faults(units: list[str], max_faults: int, draws: int, seed: int,
 
 
 # -- one run -------------------------------------------------------------------------------
-def fault_scenario(p: dict) -> Scenario:
+def fault_scenario(p: Mapping[str, Any]) -> Scenario:
     """The scenario of one run: the warm-up, then the faults, then the horizon."""
     base: Scenario = p["scenario"]
     warmup = p["warmup_h"]
+    name = p["controller"]
+    # the scenario's parameters belong to the scenario's controller only (as in twin.run)
+    params = base.controller.params if name == base.controller.name else {}
     return base.replace(
         start_hour=(p["fault_hour"] - warmup) % HOURS_PER_YEAR, hours=warmup + p["horizon_h"],
-        seed=p["seed"], scenarios=1, controller=ControllerSpec(p["controller"]),
+        seed=p["seed"], scenarios=1, controller=ControllerSpec(name, params),
         faults=tuple(FaultSpec(u, warmup, p["duration_h"]) for u in p["units"]))
 
 
@@ -221,7 +225,7 @@ def _execute(plan: dict, out: Path, options: SweepOptions) -> bool:
 def response_table(table: pd.DataFrame) -> pd.DataFrame:
     """Per controller and number of faults: draws, mean/std/min/max response time of those that
     recovered, the share never recovered, the mean peak deviation."""
-    rows = []
+    rows: list[dict] = []
     if table.empty:
         return pd.DataFrame(rows)
     for (ctrl, k), g in table.groupby(["controller", "n_faults"], sort=False):

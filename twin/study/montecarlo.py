@@ -25,6 +25,7 @@ import pandas as pd
 
 from twin.build import build
 from twin.components.reward import HourlyMetrics
+from twin.control import resolve_controller
 from twin.recorder import Recorder
 from twin.scenario import Scenario
 from twin.schema import MAX_HOURS
@@ -68,14 +69,16 @@ def _plan(args, scenario: Scenario, problems: list[str]) -> dict:
     ctrl = args.controller or scenario.controller.name
     if args.controller:
         common.controllers(args.controller, "--controller", problems)
-    if problems:
+    if problems:                                    # (a bad --controller stops here)
         return {}
     hours = args.hours or scenario.hours
     seed = scenario.seed if args.seed is None else args.seed
     params = dict(scenario.controller.params) if ctrl == scenario.controller.name else {}
     base = scenario.replace(hours=hours, faults=scenario.faults)
     batch = args.batch
-    if batch is None:
+    if not resolve_controller(ctrl).can_batch:
+        batch = 1                                   # a controller that decides one year at a time
+    elif batch is None:
         workers = 1 if args.serial else (args.cpus or _cpus())
         batch = math.ceil(args.years / workers)
     runs = []

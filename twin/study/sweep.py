@@ -192,7 +192,10 @@ def _on_ray(todo: list[Run], fn: RunFunction, options: SweepOptions, record, log
         fn_ref = ray.put(fn)
         pending.update({task.remote(fn_ref, run): (run, 1) for run in todo})
         while pending:
-            ready, _ = ray.wait(list(pending), num_returns=1)
+            # a bounded wait: Ctrl-C reaches Python between two waits, not after a task ends
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
+            if not ready:
+                continue
             ref = ready[0]
             run, attempt = pending.pop(ref)
             try:
@@ -226,16 +229,17 @@ def _start_ray(options: SweepOptions):
     address = options.address or os.environ.get("RAY_ADDRESS") or None
     if address:
         _check_reachable(address)
-    quiet = dict(include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR)
     try:
         if address:
-            ray.init(address=address, **quiet)
+            ray.init(address=address, include_dashboard=False, log_to_driver=False,
+                     logging_level=logging.ERROR)
         else:
             # numpy's BLAS and torch in each worker on one thread: a task holds one CPU
             one = {k: "1" for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS",
                                     "OPENBLAS_NUM_THREADS")}
             ray.init(num_cpus=options.cpus or os.cpu_count() or 1, runtime_env={"env_vars": one},
-                     object_store_memory=200 * 2 ** 20, **quiet)
+                     object_store_memory=200 * 2 ** 20, include_dashboard=False,
+                     log_to_driver=False, logging_level=logging.ERROR)
     except (ConnectionError, RuntimeError, ValueError) as exc:
         raise SweepError(f"Ray at {address or 'a local start'}: {_first_line(exc)}; "
                          "check the address, or run with --serial") from None

@@ -24,6 +24,7 @@ import dataclasses
 import math
 import time
 from pathlib import Path
+from typing import Any, Mapping
 
 import numpy as np
 import pandas as pd
@@ -164,7 +165,7 @@ def weight_run(run: Run) -> dict:
             "policy": str(params.get("checkpoint", ""))}
 
 
-def _train(sc: Scenario, p: dict) -> tuple[str, float]:
+def _train(sc: Scenario, p: Mapping[str, Any]) -> tuple[str, float]:
     """One ddpg policy for this weight, from the shipped one (the training's own files in
     ``policies/<key>/`` of the results folder); its path and the training's wall time."""
     from twin.training import TrainOptions, train
