@@ -102,12 +102,27 @@ def test_weights_trains_one_ddpg_policy_per_weight(tmp_path):
     out = tmp_path / "ddpg"
     rc = main(["weights", "short_33", "--controllers", "ddpg", "--w-vol", "2", "--w-rer", "",
                "--grid", "", "--profile", "1:1,2:1", "--episodes", "1", "--episode-hours", "3",
-               "--train-episodes", "1", "--train-hours", "3", "--out", str(out), *COMMON])
+               "--train-episodes", "2", "--train-hours", "3",
+               "--train-ddpg", "warmup=4,batch_size=4", "--out", str(out), *COMMON])
     assert rc == 0
     runs = pd.read_csv(out / "runs.csv").set_index("w_vol")
+    assert (runs["train_updates"] > 0).all()
     assert list(runs.index) == [2.0, 1.0]             # the profile's (1, 1) added
     for w in (1.0, 2.0):
         policy = runs.loc[w, "policy"]
         assert policy.startswith(str(out.resolve() / "policies")) and runs.loc[w, "train_s"] > 0
         assert (out / "policies").is_dir()
     assert runs.loc[1.0, "policy"] != runs.loc[2.0, "policy"]
+
+
+@pytest.mark.slow                   # a second training; the message is what it shows
+def test_a_training_budget_that_makes_no_update_is_an_error_not_a_result(tmp_path, capsys):
+    pytest.importorskip("torch")
+    rc = main(["weights", "short_33", "--controllers", "ddpg", "--w-vol", "1", "--w-rer", "",
+               "--grid", "", "--profile", "1:1,1:1", "--episodes", "1", "--episode-hours", "2",
+               "--train-episodes", "1", "--train-hours", "2", "--retries", "0",
+               "--out", str(tmp_path), *COMMON])
+    assert rc == 1
+    runs = pd.read_csv(tmp_path / "runs.csv")
+    assert runs["status"].tolist() == ["failed"]
+    assert "made no update" in runs["error"][0]

@@ -37,6 +37,7 @@ from twin.recorder import Recorder
 from twin.scenario import Scenario
 from twin.study import common
 from twin.study.sweep import Run, SweepOptions, sweep
+from twin.train import _key_values
 
 __all__ = ["add_arguments", "run", "weight_run", "PAPER_GRID"]
 
@@ -66,6 +67,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="ddpg: training episodes per weight, from the shipped policy (10)")
     g.add_argument("--train-hours", type=int, default=128, metavar="T",
                    help="ddpg: hours per training episode (128)")
+    g.add_argument("--train-ddpg", default="", metavar="K=V,...",
+                   help="ddpg: DDPGConfig fields for the training, as python -m twin.train "
+                        "--ddpg takes them (e.g. warmup=128)")
     g.add_argument("--bus", type=int, default=15, metavar="N",
                    help="the bus of the voltage profile (15, as the paper's figure)")
     g.add_argument("--profile", default="1:1,5:1", metavar="V:R,V:R",
@@ -104,6 +108,10 @@ def _plan(args, scenario: Scenario, problems: list[str]) -> dict:
                         ("--train-hours", args.train_hours)):
         if value < 1:
             problems.append(f"{flag}: must be >= 1, got {value}")
+    try:
+        train_ddpg = _key_values(args.train_ddpg)
+    except ValueError as exc:
+        problems.append(f"--train-ddpg: {exc}")
     net = load_case(scenario.network)
     if args.bus not in [int(b) for b in net.bus_id]:
         problems.append(f"--bus: {net.name} has no bus {args.bus} (its buses: "
@@ -117,16 +125,20 @@ def _plan(args, scenario: Scenario, problems: list[str]) -> dict:
     ev = dataclasses.replace(scenario.evaluation, episodes=args.episodes,
                              episode_hours=args.episode_hours)
     base = scenario.replace(evaluation=ev)
+    # the training budget is part of a learning controller's runs only: changing it leaves
+    # the finished runs of the others to be reused
+    train = {"train_episodes": args.train_episodes, "train_hours": args.train_hours,
+             "train_ddpg": train_ddpg}
     runs = [Run(_key(c.name, w), {"scenario": base, "controller": c.name, "w_vol": w[0],
                                   "w_rer": w[1], "w_gen": w[2],
-                                  "train_episodes": args.train_episodes,
-                                  "train_hours": args.train_hours})
+                                  **(train if c.name in LEARNING else {})})
             for c in ctrls for w in weights]
     return {"scenario": base, "runs": runs, "controllers": [c.name for c in ctrls],
             "weights": weights, "bus": args.bus, "w_gen": w_gen,
             "profile": [(v, r, w_gen) for v, r in profile],
             "options": {k: getattr(args, k) for k in ("episodes", "episode_hours",
-                                                      "train_episodes", "train_hours")}}
+                                                      "train_episodes", "train_hours",
+                                                      "train_ddpg")}}
 
 
 def _key(ctrl: str, w: tuple[float, float, float]) -> str:
@@ -148,9 +160,9 @@ def weight_run(run: Run) -> dict:
     p = run.params
     sc = weighted(p["scenario"], p["w_vol"], p["w_rer"], p["w_gen"])
     params: dict = {}
-    train_s = math.nan
+    train_s, updates = math.nan, 0
     if p["controller"] in LEARNING:
-        params["checkpoint"], train_s = _train(sc, p)
+        params["checkpoint"], train_s, updates = _train(sc, p)
     t0 = time.perf_counter()
     res = evaluate_protocol(sc, controller=p["controller"], controller_params=params)
     return {"controller": p["controller"], "w_vol": p["w_vol"], "w_rer": p["w_rer"],
@@ -160,24 +172,32 @@ def weight_run(run: Run) -> dict:
             "alpha_rer_percent": res["alpha_rer_percent"],
             "violated_hours_percent": 100.0 * res["episode_hours_with_violations"]
             / (res["n_episodes"] * res["episode_hours"]),
-            "train_episodes": p["train_episodes"] if p["controller"] in LEARNING else 0,
+            "train_episodes": p.get("train_episodes", 0), "train_updates": updates,
             "train_s": train_s, "eval_s": time.perf_counter() - t0,
             "policy": str(params.get("checkpoint", ""))}
 
 
-def _train(sc: Scenario, p: Mapping[str, Any]) -> tuple[str, float]:
+def _train(sc: Scenario, p: Mapping[str, Any]) -> tuple[str, float, int]:
     """One ddpg policy for this weight, from the shipped one (the training's own files in
-    ``policies/<key>/`` of the results folder); its path and the training's wall time."""
+    ``policies/<key>/`` of the results folder); its path, the training's wall time and its
+    number of updates. A budget too small for one update (the agent waits for its warm-up
+    transitions first) would leave the shipped policy as it is: an error, not a result."""
     from twin.training import TrainOptions, train
 
     out = Path(p["out"]) / "policies" / _key(p["controller"], (p["w_vol"], p["w_rer"],
                                                                p["w_gen"])).replace("/", "_")
     opts = TrainOptions(episodes=p["train_episodes"], seed=0, episode_hours=p["train_hours"],
                         init=str(shipped_policy(load_case(sc.network).name)),
-                        checkpoint_every=max(p["train_episodes"], 1), eval_every=0, hinge=5.0)
+                        checkpoint_every=max(p["train_episodes"], 1), eval_every=0, hinge=5.0,
+                        ddpg=dict(p["train_ddpg"]))
     t0 = time.perf_counter()
     summary = train(sc, out=out, options=opts, progress=False, log=lambda *a, **k: None)
-    return summary["policy"], time.perf_counter() - t0
+    if summary["n_updates"] == 0:
+        raise ValueError(f"ddpg: {p['train_episodes']} training episodes of "
+                         f"{p['train_hours']} h made no update (the agent fills its replay "
+                         "buffer with its warm-up transitions first, 256 by default); give more "
+                         "--train-episodes or --train-hours, or --train-ddpg warmup=N")
+    return summary["policy"], time.perf_counter() - t0, int(summary["n_updates"])
 
 
 # -- what the study writes -----------------------------------------------------------------
@@ -194,6 +214,9 @@ def _execute(plan: dict, out: Path, options: SweepOptions) -> bool:
           f"{plan['options']['train_episodes']} episodes of {plan['options']['train_hours']} h "
           "per weight from the shipped policy. SCORE is the weighted reward's.\n"]
     w_gen = plan["w_gen"]
+    if good.empty:                     # every run failed: the tables have nothing to show
+        good = pd.DataFrame(columns=["controller", "w_vol", "w_rer", "w_gen", "policy",
+                                     "score", "alpha_vol_percent", "alpha_rer_percent"])
     for stem, title, sel, cols in (
             ("table_weights", "Table weights: SCORE and alpha_vol against w_vol (w_RER = 1)",
              (good["w_rer"] == 1) & (good["w_gen"] == w_gen), ["w_vol", "score",
@@ -207,7 +230,7 @@ def _execute(plan: dict, out: Path, options: SweepOptions) -> bool:
             ("table_weight_searching", "Table weight_searching: alpha_vol and alpha_RER per "
              "(w_vol, w_RER, w_gen)", _in_grid(good, plan),
              ["w_vol", "w_rer", "w_gen", "alpha_vol_percent", "alpha_rer_percent", "score"])):
-        t = good[sel][["controller", *cols]] if len(good) else pd.DataFrame()
+        t = good[sel][["controller", *cols]]
         common.write_table(t, out, stem, title)
         md += [f"## {title}\n", common.markdown(t) if len(t) else "(no runs)\n"]
     (out / ".weights.md.tmp").write_text("\n".join(md), encoding="utf-8")
@@ -259,6 +282,7 @@ def voltage_profile(plan: dict, good: pd.DataFrame, out: Path) -> dict:
     ax.set(xlabel="hour of the episode", ylabel=f"|V| of bus {bus}, p.u.",
            title=f"Voltage of bus {bus} under two weights — {sc.name} ({net.name})")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize="small")
+    if series:
+        ax.legend(fontsize="small")
     common.save_figure(fig, out / "voltage.png")
     return {"start_hour": starts[0], "seed": seeds[0]}
