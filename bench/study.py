@@ -55,9 +55,15 @@ def main() -> int:
     tables = [pd.read_csv(Path(args.out) / r["variant"] / "years.csv").drop(
         columns=["run", "attempts"]) for r in rows]
     same = all(t.equals(tables[0]) for t in tables[1:])
-    print(f"per-year tables identical: {same}")
+    # where they are not, how far apart: the largest difference of each number column
+    numeric = [c for c in tables[0].columns if pd.api.types.is_numeric_dtype(tables[0][c])]
+    apart = {r["variant"]: {c: float((t[c] - tables[0][c]).abs().max()) for c in numeric
+                            if not t[c].equals(tables[0][c])}
+             for r, t in zip(rows[1:], tables[1:])}
+    print(f"per-year tables identical: {same}; largest differences to serial: {apart}")
     result = {"scenario": args.scenario, "years": args.years, "hours": args.hours or 8760,
-              "cpus": args.cpus, "variants": rows, "tables_identical": same}
+              "cpus": args.cpus, "variants": rows, "tables_identical": same,
+              "largest_differences_to_serial": apart}
     (Path(args.out) / "bench.json").write_text(json.dumps(result, indent=2) + "\n")
     return 0
 

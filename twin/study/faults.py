@@ -242,15 +242,20 @@ def response_table(table: pd.DataFrame) -> pd.DataFrame:
 
 
 def response_plot(summary: pd.DataFrame, path: Path, title: str) -> None:
-    """Fig. different-response: mean response time (spread as bars) against the number of
-    faulted generators, one line per controller; below, the share of draws never recovered."""
+    """Fig. different-response: mean response time (bars from the least to the largest)
+    against the number of faulted generators, one line per controller, each a little apart so
+    the bars stay readable; below, the share of draws never recovered."""
     fig, (ax, ax2) = common.figure(2, height=3.2)
-    for ctrl, g in summary.groupby("controller", sort=False):
-        ax.errorbar(g["n_faults"], g["response_mean_h"], yerr=g["response_std_h"], marker="o",
-                    capsize=3, label=ctrl)
-        ax2.plot(g["n_faults"], g["never_recovered_percent"], marker="o", label=ctrl)
-    ax.set(ylabel="response time, h (recovered draws)",
+    n = max(summary["controller"].nunique(), 1) if len(summary) else 1
+    for i, (ctrl, g) in enumerate(summary.groupby("controller", sort=False)):
+        x = g["n_faults"] + 0.06 * (i - (n - 1) / 2)
+        mean = g["response_mean_h"]
+        ax.errorbar(x, mean, yerr=[mean - g["response_min_h"], g["response_max_h"] - mean],
+                    marker="o", capsize=3, label=ctrl)
+        ax2.plot(x, g["never_recovered_percent"], marker="o", label=ctrl)
+    ax.set(ylabel="response time, h\n(mean, min to max)",
            title=f"Response to generator faults — {title}")
+    ax2.set_ylim(-3, 103)
     ax2.set(xlabel="faulted generators", ylabel="never recovered, % of draws")
     for a in (ax, ax2):
         a.grid(alpha=0.3)

@@ -130,7 +130,8 @@ def sweep(runs: Sequence[Run], fn: RunFunction, out: str | os.PathLike,
             if rec.get("status") == "ok"}
     todo = [r for r in runs if r.key not in done or done[r.key].get("fingerprint")
             != r.fingerprint()]
-    finished = {r.key: done[r.key] for r in runs if r not in todo}
+    waiting = {r.key for r in todo}
+    finished = {r.key: done[r.key] for r in runs if r.key not in waiting}
     if finished:
         log(f"{len(finished)} of {len(runs)} runs finished already ({path}); "
             f"{len(todo)} to run")
