@@ -1,6 +1,6 @@
 """Benchmark: N weather years through ``python -m twin.study montecarlo``, serial batched against Ray.
 
-    python bench/study.py --years 100 --out /tmp/bench-study [--scenario year_118] [--per-year]
+    python bench/study.py --years 100 --out /tmp/bench-study [--scenario year_118] [--controller nominal] [--per-year]
 
 Runs the study as a user would (a subprocess each): ``--serial`` (all years one batched twin in
 this process), then a local Ray with ``--cpus`` workers (one batched group of years per worker),
@@ -25,7 +25,7 @@ import pandas as pd
 def run_variant(name: str, args, extra: list[str]) -> dict:
     out = Path(args.out) / name
     cmd = [sys.executable, "-m", "twin.study", "montecarlo", args.scenario, "--years",
-           str(args.years), "--out", str(out), "--quiet", *extra]
+           str(args.years), "--controller", args.controller, "--out", str(out), "--quiet", *extra]
     if args.hours:
         cmd += ["--hours", str(args.hours)]
     t0 = time.perf_counter()
@@ -44,6 +44,8 @@ def main() -> int:
     ap.add_argument("--years", type=int, default=100)
     ap.add_argument("--hours", type=int, default=None, help="hours per year (default 8760)")
     ap.add_argument("--scenario", default="year_118")
+    ap.add_argument("--controller", default="nominal",
+                    help="controller (nominal; year_118's own is ddpg)")
     ap.add_argument("--cpus", type=int, default=2)
     ap.add_argument("--per-year", action="store_true", help="also Ray with one task per year")
     ap.add_argument("--out", required=True)
@@ -61,7 +63,7 @@ def main() -> int:
                             if not t[c].equals(tables[0][c])}
              for r, t in zip(rows[1:], tables[1:])}
     print(f"per-year tables identical: {same}; largest differences to serial: {apart}")
-    result = {"scenario": args.scenario, "years": args.years, "hours": args.hours or 8760,
+    result = {"scenario": args.scenario, "controller": args.controller, "years": args.years, "hours": args.hours or 8760,
               "cpus": args.cpus, "variants": rows, "tables_identical": same,
               "largest_differences_to_serial": apart}
     (Path(args.out) / "bench.json").write_text(json.dumps(result, indent=2) + "\n")
