@@ -130,6 +130,14 @@ def test_each_variant_trains_a_step_and_round_trips_through_the_policy_file(env,
         want = agent.policy(*as_windows(obs))
         got = policy(*as_windows(obs))
     assert torch.equal(want, got)
+    # the ddpg controller runs the variant's policy file in a twin (its lean, traced hour)
+    from twin.build import build
+    from twin.scenario import load_scenario
+    tw = build(load_scenario(SCENARIOS / "year_33.yaml", hours=2), controller="ddpg",
+               controller_params={"checkpoint": str(path)})
+    tw.setup()
+    tw.run(2)
+    assert tw.scheduler.now_h == 2.0
 
 
 def test_a_file_naming_an_unknown_variant_is_refused_naming_it(env, tmp_path):

@@ -20,6 +20,7 @@ import torch
 
 from torch import nn
 
+from twin.controllers.ddpg.astgcn import MGASTGCN
 from twin.controllers.ddpg.networks import Policy
 from twin.controllers.ddpg.policyfile import (CheckpointError, load_checkpoint, resolve_policy,
                                          shipped_policies)
@@ -323,4 +324,9 @@ class _Acting(nn.Module):
 
     def forward(self, x: torch.Tensor, recent: torch.Tensor, daily: torch.Tensor,
                 weekly: torch.Tensor) -> torch.Tensor:
-        return self.policy.actor(x, self.policy.encoder.channels_last(recent, daily, weekly))
+        enc = self.policy.encoder
+        if isinstance(enc, MGASTGCN):
+            y = enc.channels_last(recent, daily, weekly)
+        else:              # an encoder variant without the channels-last entry: forward's layout
+            y = enc(recent.transpose(2, 3), daily.transpose(2, 3), weekly.transpose(2, 3))
+        return self.policy.actor(x, y)
