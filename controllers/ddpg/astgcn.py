@@ -32,7 +32,7 @@ from torch import nn
 from twin.controllers.ddpg.stblock import Graph, STBlock, steps_after
 from twin.features import node_feature_size as _feature_size
 
-__all__ = ["EncoderConfig", "MGASTGCN", "encoder_for", "node_feature_size", "config_dict",
+__all__ = ["EncoderConfig", "MGASTGCN", "encoder_for", "grain_layers", "node_feature_size", "config_dict",
            "GRAIN_NAMES", "SCOPES"]
 
 GRAIN_NAMES = ("recent", "daily", "weekly")
@@ -180,20 +180,9 @@ class MGASTGCN(nn.Module):
         self.register_buffer("cheb", cheb_t.to(torch.float32).clone())
         self.graph = Graph(self.cheb)
         self.register_load_state_dict_post_hook(_after_load)
-        self.blocks = nn.ModuleDict()
-        self.fold = nn.ModuleDict()
-        for name, t, stride in zip(GRAIN_NAMES, config.grains, config.time_strides):
-            blocks, f = [], config.n_features
-            for i in range(config.n_blocks):
-                block = STBlock(config.n_nodes, f, t, k=config.k, cheb_filters=config.cheb_filters,
-                                time_filters=config.time_filters, stride=stride if i == 0 else 1,
-                                attention=config.attention, scope=config.attention_scope,
-                                ball_width=self.graph.d)
-                blocks.append(block)
-                f, t = config.time_filters, block.steps_out
-            self.blocks[name] = nn.ModuleList(blocks)
-            self.fold[name] = nn.Linear(t * config.time_filters, config.node_dim)
-        self.fc = nn.Linear(config.n_nodes * len(GRAIN_NAMES) * config.node_dim, config.out_dim)
+        self.blocks, self.fold, self.fc = grain_layers(config, self.graph.d,
+                                                       attention=config.attention,
+                                                       scope=config.attention_scope)
         self.keep_attention = False
         self.last_attention: dict[str, list[tuple[torch.Tensor, torch.Tensor]]] | None = None
 
@@ -232,6 +221,27 @@ class MGASTGCN(nn.Module):
         self.last_attention = attention if keep else None
         fused = torch.cat(parts, dim=-1).reshape(batch, -1)             # concat of Eq. output_ASTGCN
         return torch.relu(self.fc(fused))
+
+
+def grain_layers(config: EncoderConfig, ball_width: int, **block_options: Any
+                 ) -> tuple[nn.ModuleDict, nn.ModuleDict, nn.Linear]:
+    """The layers of Eq. output_ASTGCN: per grain its ``n_blocks`` ST components
+    (:class:`STBlock` with ``block_options``), its fold layer, and the output layer ``fc``,
+    as ``(blocks, fold, fc)``. Made in this order, so the same seed gives the same weights to
+    every encoder built on them (:class:`MGASTGCN`, the similarity variants)."""
+    blocks, fold = nn.ModuleDict(), nn.ModuleDict()
+    for name, t, stride in zip(GRAIN_NAMES, config.grains, config.time_strides):
+        grain, f = [], config.n_features
+        for i in range(config.n_blocks):
+            block = STBlock(config.n_nodes, f, t, k=config.k, cheb_filters=config.cheb_filters,
+                            time_filters=config.time_filters, stride=stride if i == 0 else 1,
+                            ball_width=ball_width, **block_options)
+            grain.append(block)
+            f, t = config.time_filters, block.steps_out
+        blocks[name] = nn.ModuleList(grain)
+        fold[name] = nn.Linear(t * config.time_filters, config.node_dim)
+    fc = nn.Linear(config.n_nodes * len(GRAIN_NAMES) * config.node_dim, config.out_dim)
+    return blocks, fold, fc
 
 
 def _after_load(module: MGASTGCN, _keys) -> None:

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from twin.controllers.ddpg.astgcn import GRAIN_NAMES, MGASTGCN, EncoderConfig
+from twin.controllers.ddpg.astgcn import GRAIN_NAMES, MGASTGCN, EncoderConfig, grain_layers
 from twin.controllers.ddpg.stblock import Graph, STBlock
 
 __all__ = ["ENCODERS", "DEFAULT_ENCODER", "Encoder", "build_encoder", "encoder_config_for",
@@ -117,19 +117,7 @@ class SimilarityEncoder(nn.Module):
         self.register_buffer("cheb", cheb_t.to(torch.float32).clone())
         self.graph = Graph(self.cheb)
         self.register_load_state_dict_post_hook(_rebuild_graph)
-        self.blocks = nn.ModuleDict()
-        self.fold = nn.ModuleDict()
-        for name, t, stride in zip(GRAIN_NAMES, config.grains, config.time_strides):
-            blocks, f = [], config.n_features
-            for i in range(config.n_blocks):
-                block = STBlock(config.n_nodes, f, t, k=config.k, cheb_filters=config.cheb_filters,
-                                time_filters=config.time_filters, stride=stride if i == 0 else 1,
-                                attention=False, ball_width=self.graph.d)
-                blocks.append(block)
-                f, t = config.time_filters, block.steps_out
-            self.blocks[name] = nn.ModuleList(blocks)
-            self.fold[name] = nn.Linear(t * config.time_filters, config.node_dim)
-        self.fc = nn.Linear(config.n_nodes * len(GRAIN_NAMES) * config.node_dim, config.out_dim)
+        self.blocks, self.fold, self.fc = grain_layers(config, self.graph.d, attention=False)
 
     def maps(self, x: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor, torch.Tensor]:
         """(E (B, T, T) or None for one step, X~ = X E, S dense (B, N, N)) of a block's input
