@@ -241,3 +241,33 @@ def test_device_columns_carry_their_ports_units(tmp_path):
     assert unit["battery_soc"] == b"1" and unit["t_h"] == b"h"
     df = pd.read_parquet(tmp_path / "devices.parquet")
     assert (df.filter(like="battery_").dtypes == np.float64).all()
+
+
+def test_figures_drawn_beside_the_year_are_the_ones_drawn_here(short33, tmp_path, monkeypatch):
+    """With the protocol in a second process, that process draws a share of the figures: the
+    same files, byte for byte, as a serial run draws; and where it fails, this process draws
+    its share itself."""
+    sc = short33.replace(hours=30, evaluation=dataclasses.replace(short33.evaluation,
+                                                                  episodes=2, episode_hours=4))
+    runs = {}
+    for how, serial in (("serial", True), ("beside", False)):
+        runs[how] = tmp_path / how
+        summary = twin_run.run_scenario(sc, runs[how], progress=False, plots=True,
+                                        serial=serial, log=lambda s: None)
+        assert summary["evaluation"]["n_episodes"] == 2
+    pngs = sorted(p.name for p in runs["serial"].glob("*.png"))
+    assert len(pngs) == 5 and set(twin_run.BESIDE_FIGURES) < {p[:-4] for p in pngs}
+    for name in pngs:
+        assert (runs["beside"] / name).read_bytes() == (runs["serial"] / name).read_bytes(), name
+
+    from twin import protocol
+
+    monkeypatch.setattr(protocol.Beside, "draw", lambda self, *a: _Failed())
+    twin_run.run_scenario(sc, tmp_path / "fallback", progress=False, plots=True, serial=False,
+                          log=lambda s: None)
+    assert sorted(p.name for p in (tmp_path / "fallback").glob("*.png")) == pngs
+
+
+class _Failed:
+    def get(self):
+        return "error", "the second process died"

@@ -18,7 +18,7 @@ so a reader never sees half a file.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterable, Mapping
+from collections.abc import Collection, Iterable, Mapping
 from pathlib import Path
 
 import matplotlib.dates as mdates
@@ -31,7 +31,7 @@ from twin.results import temp_beside
 
 __all__ = ["daily_energy", "daily_violation_hours", "voltage_quantiles", "colour_half_width",
            "voltage_heatmap", "voltage_profile", "daily_renewables", "generation_mix",
-           "daily_violations", "write_all", "VIOLATION_CLASSES"]
+           "daily_violations", "write_all", "FIGURES", "VIOLATION_CLASSES"]
 
 DPI = 120
 _ENERGY_COLUMNS = ("p_load_mw", "p_renewable_avail_mw", "p_renewable_mw",
@@ -466,29 +466,44 @@ def daily_violations(metrics: pd.DataFrame, path: str | os.PathLike, *, scenario
     return _save(fig, path)
 
 
+FIGURES = ("voltage_heatmap", "voltage_profile", "daily_renewables", "generation_mix",
+           "violations")
+"""The figures :func:`write_all` draws, by file stem, in its order."""
+
+
 def write_all(tables: Mapping[str, pd.DataFrame], out_dir: str | os.PathLike, *,
               title: str = "", controller: str = "", scenario: int = 0,
               vm_limits: tuple[float, float] = (0.95, 1.05),
-              feeder: Mapping[int, int] | None = None) -> list[Path]:
+              feeder: Mapping[int, int] | None = None,
+              figures: Collection[str] | None = None) -> list[Path]:
     """Write every figure the present tables allow into ``out_dir``; return their paths.
 
     ``buses`` gives ``voltage_heatmap.png`` and ``voltage_profile.png``; ``metrics``
     gives ``daily_renewables.png``, ``generation_mix.png`` and ``violations.png``.
     ``title`` (the scenario) and ``controller`` name the run in every title. An
     absent table skips its figures; a present table lacking columns raises.
+    ``figures``: only these of :data:`FIGURES` (default all), e.g. to share the figures
+    between two processes (:class:`twin.protocol.Beside`).
     """
+    want = set(FIGURES if figures is None else figures)
+    if want - set(FIGURES):
+        raise ValueError(f"unknown figures {sorted(want - set(FIGURES))}; known: {list(FIGURES)}")
     out = Path(out_dir)
     written: list[Path] = []
     if (buses := tables.get("buses")) is not None:
-        written.append(voltage_heatmap(buses, out / "voltage_heatmap.png", scenario=scenario,
-                                       title=title, controller=controller, vm_limits=vm_limits))
-        written.append(voltage_profile(buses, out / "voltage_profile.png", scenario=scenario,
-                                       title=title, controller=controller, vm_limits=vm_limits,
-                                       feeder=feeder))
+        if "voltage_heatmap" in want:
+            written.append(voltage_heatmap(buses, out / "voltage_heatmap.png", scenario=scenario,
+                                           title=title, controller=controller,
+                                           vm_limits=vm_limits))
+        if "voltage_profile" in want:
+            written.append(voltage_profile(buses, out / "voltage_profile.png", scenario=scenario,
+                                           title=title, controller=controller,
+                                           vm_limits=vm_limits, feeder=feeder))
     if (metrics := tables.get("metrics")) is not None:
-        for func, name in ((daily_renewables, "daily_renewables.png"),
-                           (generation_mix, "generation_mix.png"),
-                           (daily_violations, "violations.png")):
-            written.append(func(metrics, out / name, scenario=scenario, title=title,
-                                controller=controller))
+        for func, name in ((daily_renewables, "daily_renewables"),
+                           (generation_mix, "generation_mix"),
+                           (daily_violations, "violations")):
+            if name in want:
+                written.append(func(metrics, out / f"{name}.png", scenario=scenario,
+                                    title=title, controller=controller))
     return written

@@ -8,6 +8,7 @@ from __future__ import annotations
 import os
 import sys
 import time
+from collections.abc import Sequence
 from typing import Any, cast
 
 import numpy as np
@@ -117,28 +118,60 @@ def _ignore_interrupt() -> None:
 class Beside:
     """The evaluation protocol in a second process (``spawn``: a fresh interpreter, no state
     shared with this one), started before the year's first hour. The scenario travels to it
-    whole; it writes nothing, and its numbers are those :func:`evaluate_protocol` gives here.
+    whole; the protocol writes nothing, and its numbers are those :func:`evaluate_protocol`
+    gives here.
+
+    ``plots``: the process, idle once the protocol is done, imports the plotting modules while
+    the year goes on, and then draws a share of the year's figures (:meth:`draw`) while this
+    process draws the rest: the figures are those :func:`twin.plots.write_all` draws here.
     """
 
-    def __init__(self, scenario: Scenario) -> None:
+    def __init__(self, scenario: Scenario, *, plots: bool = False) -> None:
         import multiprocessing
 
         self._pool = multiprocessing.get_context("spawn").Pool(1, initializer=_ignore_interrupt)
         self._job = self._pool.apply_async(_protocol_worker, (scenario,))
+        if plots:
+            self._pool.apply_async(_import_plots)         # after the protocol, in its idle time
 
     def ready(self) -> bool:
         return self._job.ready()
 
     def result(self) -> dict:
-        try:
-            status, value = self._job.get()
-        finally:
-            self._pool.close()
-            self._pool.join()
+        """The protocol's summary (waits for it); raises :class:`RunError` with its error."""
+        status, value = self._job.get()
         if status != "ok":
             raise RunError(f"evaluation protocol: {value}")
         return value
 
+    def draw(self, tables: dict, out_dir, figures: Sequence[str], options: dict):
+        """Start drawing ``figures`` of ``tables`` into ``out_dir`` there; the returned job's
+        ``get()`` gives ("ok", paths) or ("error", message)."""
+        return self._pool.apply_async(_plots_worker, (tables, str(out_dir), list(figures),
+                                                      options))
+
+    def close(self) -> None:
+        """Let the process end once its jobs are done, and wait for it."""
+        self._pool.close()
+        self._pool.join()
+
     def stop(self) -> None:
         self._pool.terminate()
         self._pool.join()
+
+
+def _import_plots() -> None:
+    import twin.plots  # noqa: F401 (the import is the work: matplotlib's start)
+
+
+def _plots_worker(tables: dict, out_dir: str, figures: list[str], options: dict
+                  ) -> tuple[str, Any]:
+    """Figures of :func:`twin.plots.write_all` in the second process: their paths, or the
+    error as text."""
+    try:
+        from twin import plots
+
+        return "ok", [str(p) for p in plots.write_all(tables, out_dir, figures=figures,
+                                                      **options)]
+    except Exception as exc:                                # noqa: BLE001 (reported whole)
+        return "error", f"{type(exc).__name__}: {exc}"

@@ -99,8 +99,9 @@ def _run_built(twin: Twin, scenario: Scenario, out_dir: str | Path, *, resume: b
                 f"{scenario.hours}")
         every = scenario.outputs.checkpoint_every_h or scenario.hours
         beside = None
+        draw = scenario.outputs.plots if plots is None else plots
         if evaluate and not (cpus() < 2 if serial is None else serial):
-            beside = Beside(scenario)
+            beside = Beside(scenario, plots=draw)
         bar = _progress(progress, scenario, rec.filled)
         observers = [rec] + ([lambda t, o: bar.update(1)] if bar is not None else [])
         t_start = time.perf_counter()
@@ -136,15 +137,23 @@ def _run_built(twin: Twin, scenario: Scenario, out_dir: str | Path, *, resume: b
                     raise RunError(f"evaluation protocol: {type(exc).__name__}: {exc}") from exc
         except BaseException:
             _write_json(out / "summary.json", summary)          # the year's, kept
+            if beside is not None:
+                beside.stop()
             raise
         _write_json(out / "summary.json", summary)
         _write_events(out / "events.csv", twin)
-        if (scenario.outputs.plots if plots is None else plots):
-            from twin import plots as twin_plots
-            twin_plots.write_all(_mask_diverged(tables), out,
-                                 title=scenario.name or Path(scenario.source).stem,
-                                 controller=scenario.controller.name,
-                                 feeder=_feeder(twin), vm_limits=_vm_limits(twin))
+        try:
+            if draw:
+                _draw(_mask_diverged(tables), out, beside,
+                      dict(title=scenario.name or Path(scenario.source).stem,
+                           controller=scenario.controller.name, feeder=_feeder(twin),
+                           vm_limits=_vm_limits(twin)))
+        finally:
+            if beside is not None:
+                if sys.exc_info()[0] is not None:
+                    beside.stop()
+                else:
+                    beside.close()
         remove_checkpoints(ckpt_dir)
     return summary
 
@@ -266,6 +275,28 @@ def _write_tables(rec: Recorder, out: Path, scenario: Scenario) -> dict:
     timing = rec.timing_table()
     _replace_file(out / "timing.csv", lambda p: timing.to_csv(p, index=False))
     return tables
+
+
+BESIDE_FIGURES = ("voltage_heatmap", "voltage_profile", "generation_mix")
+"""The figures the second process draws where the protocol ran beside the year (about half of
+the drawing time of a year's figures); this process draws the others meanwhile."""
+
+
+def _draw(tables: dict, out: Path, beside: Beside | None, options: dict) -> None:
+    """The year's figures (:func:`twin.plots.write_all`), shared with the second process where
+    there is one; those it could not draw are drawn here, so a failure there loses nothing."""
+    from twin import plots as twin_plots
+
+    job = None
+    if beside is not None:
+        job = beside.draw({k: tables[k] for k in ("buses", "metrics") if k in tables}, out,
+                          BESIDE_FIGURES, options)
+    mine = [f for f in twin_plots.FIGURES if job is None or f not in BESIDE_FIGURES]
+    twin_plots.write_all(tables, out, figures=mine, **options)
+    if job is not None:
+        status, _ = job.get()
+        if status != "ok":                    # e.g. the process died: draw its share here
+            twin_plots.write_all(tables, out, figures=BESIDE_FIGURES, **options)
 
 
 def _mask_diverged(tables: dict) -> dict:
