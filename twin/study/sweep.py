@@ -38,7 +38,7 @@ import numpy as np
 import pandas as pd
 
 __all__ = ["Run", "SweepOptions", "SweepError", "sweep", "add_sweep_arguments", "sweep_options",
-           "RUNS_FILE"]
+           "records", "RUNS_FILE"]
 
 RUNS_FILE = "runs.jsonl"
 """One JSON line per finished run: key, fingerprint, status, attempts, error, wall_s, rows."""
@@ -264,6 +264,13 @@ def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
 
 
 # -- records and the table -----------------------------------------------------------------
+def records(out: str | os.PathLike) -> dict[str, dict]:
+    """The records of ``out``'s ``runs.jsonl`` by key, as a sweep started again reads them
+    (the last line of a key wins), whatever params they ran with: what a study's report reads
+    back without running anything."""
+    return _read_records(Path(out) / RUNS_FILE)
+
+
 def _rows(result) -> list[dict]:
     rows = [result] if isinstance(result, Mapping) else list(result)
     out = []
