@@ -9,6 +9,9 @@ X_t the kept node entries and y_t the encoder variant's output
 reads the same state through the same encoder; only the learning rule differs.
 :func:`sb3_model` builds PPO, SAC or A2C with it; :class:`EpisodeLog` scales the reward as
 DDPG's ``reward_scale`` does and logs each episode as ``train_log.csv`` rows do.
+:func:`sb3_actor` exposes an SB3 policy's noise-free action as the DDPG policy's call
+(windows in, action out, ``encoder`` and ``actor`` parameters), so that
+:func:`twin.clone.fit` behaviour-clones it on a teacher's hours as it clones the DDPG actor.
 
 Why SB3 rather than implementations of our own: its PPO, SAC and A2C are maintained and
 tested against published results, and the encoder plugs in as a features extractor without
@@ -31,7 +34,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
 from twin.envobs import GRAINS
 
-__all__ = ["EncoderExtractor", "EpisodeLog", "sb3_model", "ALGORITHMS"]
+__all__ = ["EncoderExtractor", "EpisodeLog", "ActorMean", "sb3_actor", "sb3_model", "ALGORITHMS"]
 
 ALGORITHMS = ("ppo", "sac", "a2c")
 """The SB3 algorithms of the DRL study."""
@@ -71,7 +74,7 @@ class EncoderExtractor(BaseFeaturesExtractor):
 class EpisodeLog(VecEnvWrapper):
     """Rewards times ``scale`` for the learner; each finished episode of Eq. reward_func's
     unscaled reward as a row (``episode``, ``reward``, ``alpha_vol`` in percent, ``steps``,
-    ``wall_s``) in :attr:`rows`."""
+    ``wall_s``, ``cpu_s``: the process's CPU time, :func:`time.process_time`) in :attr:`rows`."""
 
     def __init__(self, venv: VecEnv, scale: float, n_load: int) -> None:
         super().__init__(venv)
@@ -84,6 +87,7 @@ class EpisodeLog(VecEnvWrapper):
         self._reward, self._steps = np.zeros(n), np.zeros(n, dtype=int)
         self._j_vol: list[list[float]] = [[] for _ in range(n)]
         self._t0 = np.full(n, time.perf_counter())
+        self._cpu0 = np.full(n, time.process_time())
 
     def reset(self):
         self._reset_sums()
@@ -93,7 +97,7 @@ class EpisodeLog(VecEnvWrapper):
         obs, rewards, dones, infos = self.venv.step_wait()
         self._reward += rewards
         self._steps += 1
-        now = time.perf_counter()
+        now, cpu = time.perf_counter(), time.process_time()
         for i, info in enumerate(infos):
             self._j_vol[i].append(float(info.get("j_vol", math.nan)))
             if dones[i]:
@@ -102,9 +106,47 @@ class EpisodeLog(VecEnvWrapper):
                          else math.nan)
                 self.rows.append({"episode": len(self.rows) + 1, "reward": float(self._reward[i]),
                                   "alpha_vol": alpha, "steps": int(self._steps[i]),
-                                  "wall_s": now - float(self._t0[i])})
-                self._reward[i], self._steps[i], self._j_vol[i], self._t0[i] = 0.0, 0, [], now
+                                  "wall_s": now - float(self._t0[i]),
+                                  "cpu_s": cpu - float(self._cpu0[i])})
+                self._reward[i], self._steps[i], self._j_vol[i] = 0.0, 0, []
+                self._t0[i], self._cpu0[i] = now, cpu
         return obs, (rewards * self.scale).astype(np.float32), dones, infos
+
+
+class ActorMean(torch.nn.Module):
+    """An SB3 policy's noise-free action as a function of the raw windows, in the shape of
+    :class:`twin.controllers.ddpg.networks.Policy`'s call: ``encoder`` (its features
+    extractor) and ``actor`` (the layers after it) hold the parameters a behaviour-cloning fit
+    moves; nothing else of the model (PPO's and A2C's value head and log std, SAC's critics)
+    is touched. PPO and A2C: the Gaussian's mean (SB3 clips it to [-1, 1] when it acts); SAC:
+    tanh of the mean, its deterministic action."""
+
+    hour = None                      # reads no Z_t: EncoderExtractor's state is [X_t, y_t]
+
+    def __init__(self, extractor: torch.nn.Module, layers: torch.nn.Module,
+                 head: torch.nn.Module, squash: bool) -> None:
+        super().__init__()
+        self.encoder = extractor
+        self.actor = torch.nn.ModuleList([layers, head])
+        self.squash = squash
+
+    def forward(self, recent: torch.Tensor, daily: torch.Tensor, weekly: torch.Tensor,
+                hour: torch.Tensor | None = None) -> torch.Tensor:
+        features = self.encoder(dict(zip(GRAINS, (recent, daily, weekly))))
+        mean = self.actor[1](self.actor[0](features))
+        return torch.tanh(mean) if self.squash else mean
+
+
+def sb3_actor(model) -> ActorMean:
+    """:class:`ActorMean` of a model of :func:`sb3_model` (its modules, shared, not copied)."""
+    from stable_baselines3 import SAC
+
+    policy = model.policy
+    if isinstance(model, SAC):
+        a = policy.actor
+        return ActorMean(a.features_extractor, a.latent_pi, a.mu, squash=True)
+    return ActorMean(policy.pi_features_extractor, policy.mlp_extractor.policy_net,
+                     policy.action_net, squash=False)
 
 
 def sb3_model(algorithm: str, venv: VecEnv, extractor: dict[str, Any], *, seed: int,

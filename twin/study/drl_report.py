@@ -7,7 +7,9 @@ From the runs' flat results and their folders (``runs/<name>/train_log.csv``,
   fewer have run, as Fig. att_train_res), mean over seeds with a 95 % band;
 - ``eval_reward.png``: the evaluation's reward of each of its first hours (Fig. att_eval_res),
   mean over the evaluation episodes, then over seeds with a 95 % band;
-- ``time_per_episode.csv`` / ``.md``: training wall time per episode (Table drl_time_cost);
+- ``time_per_episode.csv`` / ``.md``: training time per episode (Table drl_time_cost): the CPU
+  time of the run's process (:func:`time.process_time`, the figure to compare on a shared
+  machine) beside the wall time, and a cloned start's cloning stage (CPU seconds, once per run);
 - ``scores.csv`` / ``.md``: SCORE, alpha_vol, alpha_RER and violated hours per group.
 
 Bands and intervals are Student-t 95 % intervals of the mean over seeds (none for one seed).
@@ -120,14 +122,22 @@ def _figure(n_panels: int):
     return plt.subplots(1, n_panels, figsize=(6 * n_panels, 4), squeeze=False)
 
 
+def _start(r: dict[str, Any]) -> str:
+    return r.get("start") or "scratch"          # results written before the starts: scratch
+
+
 def _split(groups: dict[str, list[dict[str, Any]]]) -> list[tuple[str, list[str]]]:
-    """The panels: DDPG's encoder variants, and the algorithms (their shared encoder)."""
-    ddpg = [g for g, rs in groups.items() if rs[0]["algorithm"] == "ddpg"]
-    other = [g for g, rs in groups.items() if rs[0]["algorithm"] != "ddpg"]
+    """The panels: DDPG's encoder variants, the algorithms (their shared encoder), both from
+    scratch; and every group from the cloned policy."""
+    scratch = {g: rs for g, rs in groups.items() if _start(rs[0]) == "scratch"}
+    cloned = [g for g, rs in groups.items() if _start(rs[0]) != "scratch"]
+    ddpg = [g for g, rs in scratch.items() if rs[0]["algorithm"] == "ddpg"]
+    other = [g for g, rs in scratch.items() if rs[0]["algorithm"] != "ddpg"]
     if other:
         enc = groups[other[0]][0]["encoder"]
         other = [g for g in ddpg if groups[g][0]["encoder"] == enc] + other
-    return [(t, p) for t, p in (("encoders (DDPG)", ddpg), ("algorithms", other)) if p]
+    return [(t, p) for t, p in (("encoders (DDPG)", ddpg), ("algorithms", other),
+                                ("from the cloned policy", cloned)) if p]
 
 
 def _curves(out: Path, groups, title: str) -> Path:
@@ -181,19 +191,23 @@ def _tables(out: Path, groups) -> list[Path]:
     time_rows, score_rows = [], []
     for g, rs in groups.items():
         base = {"group": g, "algorithm": rs[0]["algorithm"], "encoder": rs[0]["encoder"],
-                "seeds": len(rs), "episodes": min(r["episodes"] for r in rs)}
-        m, h = mean_ci([r["s_per_episode"] for r in rs])
-        time_rows.append({**base, "s_per_episode": m, "s_per_episode_ci95": h})
+                "start": _start(rs[0]), "seeds": len(rs), "episodes": min(r["episodes"] for r in rs)}
+        row = dict(base)
+        for key in ("cpu_s_per_episode", "s_per_episode", "clone_cpu_s"):
+            row[key], row[f"{key}_ci95"] = mean_ci([r.get(key) for r in rs])
+        time_rows.append(row)
         row = dict(base)
         for key, _ in _METRICS:
             row[key], row[f"{key}_ci95"] = mean_ci([r[key] for r in rs])
         score_rows.append(row)
     paths = []
     for stem, rows, cols in (
-            ("time_per_episode", time_rows, [("s_per_episode", "s per episode", 2)]),
+            ("time_per_episode", time_rows, [("cpu_s_per_episode", "CPU s per episode", 2),
+                                             ("s_per_episode", "wall s per episode", 2),
+                                             ("clone_cpu_s", "cloning stage, CPU s", 1)]),
             ("scores", score_rows, [(k, label, 4 if k.startswith("alpha") else 1)
                                     for k, label in _METRICS])):
-        fields = ["group", "algorithm", "encoder", "seeds", "episodes"]
+        fields = ["group", "algorithm", "encoder", "start", "seeds", "episodes"]
         fields += [f for k, _, _ in cols for f in (k, f"{k}_ci95")]
         buf = io.StringIO()
         w = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
