@@ -66,6 +66,14 @@ def test_finished_runs_are_skipped_and_an_interrupted_one_resumes(study, capsys)
     results = {g: (out / "runs" / f"{g}-s0" / RESULT_FILE).read_text() for g in GROUPS}
     assert main(["drl", SCENARIO, *TINY, "--serial", "--out", str(out)]) == 0   # nothing retrained
     assert {g: (out / "runs" / f"{g}-s0" / RESULT_FILE).read_text() for g in GROUPS} == results
+    # another budget into the same folder: one error before anything runs or is recorded
+    lines = (out / "runs.jsonl").read_text()
+    capsys.readouterr()
+    assert main(["drl", SCENARIO, *TINY, "--episodes", "2", "--serial", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "holds runs of another budget" in err and "episodes (1 there, 2 now)" in err
+    assert err.count("trained differently") == len(GROUPS)
+    assert (out / "runs.jsonl").read_text() == lines
     # a run interrupted after its first checkpoint: its state is there, its result is not
     spec = RunSpec("ddpg", "sta", 0)
     (out / "runs" / spec.name / RESULT_FILE).unlink()

@@ -130,9 +130,7 @@ def run_one(spec: RunSpec, scenario, out: Path, opts: StudyOptions, *,
     if not isinstance(scenario, Scenario):
         scenario = load_scenario(scenario)
     run_dir = out / "runs" / spec.name
-    budget = {**opts.budget(), "start": spec.start, "scenario": _digest(scenario)}
-    if spec.start != "clone":
-        budget = {k: v for k, v in budget.items() if not k.startswith("clone_")}
+    budget = _budget(spec, scenario, opts)
     done = run_dir / RESULT_FILE
     if done.is_file():
         old = json.loads(done.read_text())
@@ -159,6 +157,13 @@ def run_one(spec: RunSpec, scenario, out: Path, opts: StudyOptions, *,
               **extra, **summary, "budget": budget}
     _write_json(done, result)
     return result
+
+
+def _budget(spec: RunSpec, scenario, opts: StudyOptions) -> dict[str, Any]:
+    budget = {**opts.budget(), "start": spec.start, "scenario": _digest(scenario)}
+    if spec.start != "clone":
+        budget = {k: v for k, v in budget.items() if not k.startswith("clone_")}
+    return budget
 
 
 def _digest(scenario) -> str:
@@ -550,12 +555,31 @@ def _plan(args, scenario, problems: list[str]) -> dict[str, Any]:
             "report_only": args.report_only}
 
 
+def _check_folder(scenario, out: Path, specs: list[RunSpec], opts: StudyOptions) -> None:
+    """Before anything runs (or is recorded): every finished run in ``out`` was trained on
+    this budget, or one error lists those that were not."""
+    from twin.results import ResultsError
+
+    problems = []
+    for s in specs:
+        path = out / "runs" / s.name / RESULT_FILE
+        if path.is_file():
+            try:
+                _check_budget(path, json.loads(path.read_text()), _budget(s, scenario, opts))
+            except ValueError as exc:
+                problems.append(str(exc))
+    if problems:
+        raise ResultsError("\n  ".join(["the study folder holds runs of another budget:",
+                                         *problems]))
+
+
 def _execute(plan: dict[str, Any], out: Path, options: SweepOptions) -> bool:
     from twin.study.drl_report import write_report
 
     started = time.time()
     scenario, opts, specs = plan["scenario"], plan["opts"], plan["specs"]
     if not plan["report_only"]:
+        _check_folder(scenario, out, plan["mine"], opts)
         run_study(scenario, out, plan["mine"], opts, options)
         common.write_record(out, "drl", scenario, options, {
             "options": asdict(opts),

@@ -158,7 +158,8 @@ def _curves(out: Path, groups, title: str) -> Path:
         ax.set_ylabel("episode reward, mean of the last min(100, n)")
         ax.set_title(f"{title}: {name}" if title else name)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="lower right")
+        if members:
+            ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
     return _save(fig, out / "curves.png")
 
@@ -174,7 +175,8 @@ def _eval_plot(out: Path, groups, title: str, eval_hours: int) -> Path:
         ax.set_ylabel("reward of the hour (Eq. reward_func)")
         ax.set_title(f"{title}: {name}, evaluation" if title else name)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="lower right")
+        if members:
+            ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
     return _save(fig, out / "eval_reward.png")
 
