@@ -13,7 +13,8 @@ on the candidates, through the same functions ``evaluate`` calls, in the same or
    (:func:`twin.components.thermal.thermal_response`), the fuel cost and
    :func:`twin.plant.dispatch`;
 2. the power flow of :class:`twin.grid.screen.PreparedBatch` (the rows of ``solve_batch``,
-   laid out once);
+   laid out once), and of its result only the flags and voltages the grading reads
+   (:meth:`~twin.grid.screen.PreparedBatch.screen`);
 3. the reward of :meth:`twin.components.reward.HourlyMetrics.grade` alone: the violation
    classes from the result's own flags, :func:`twin.metrics.mismatch_costs` and
    :func:`twin.metrics.hourly_metrics`.
@@ -32,7 +33,7 @@ import numpy as np
 
 from twin import metrics
 from twin.components.thermal import thermal_response
-from twin.grid.screen import PreparedBatch
+from twin.grid.screen import PreparedBatch, Screened
 from twin.plant import bound_setpoints, dispatch, thermal_request
 
 if TYPE_CHECKING:
@@ -121,7 +122,7 @@ class HourScreen:
         else:
             c_th = np.zeros((p.shape[0], 0))
             gen_p, in_service = dispatch(p, None, None, r["available"], th)
-        res = self.flow.solve(rows, gen_p, v, in_service)
+        res = self.flow.screen(rows, gen_p, v, in_service)
         model.n_evaluations += p.shape[0]
         return self._reward(res, r, c_th)
 
@@ -137,7 +138,8 @@ class HourScreen:
             self._gathered[key] = got
         return got
 
-    def _reward(self, res, r: dict[str, np.ndarray], c_th) -> tuple[np.ndarray, np.ndarray]:
+    def _reward(self, res: Screened, r: dict[str, np.ndarray], c_th
+                ) -> tuple[np.ndarray, np.ndarray]:
         """The reward of :meth:`twin.components.reward.HourlyMetrics.grade`, nothing else."""
         ok = res.converged
         lb = self.load_bus

@@ -233,3 +233,49 @@ def test_the_prepared_power_flow_is_solve_batch_bit_for_bit():
         np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
     with pytest.raises(ValueError, match="p_load_mw"):
         PreparedBatch(net, p_load_mw=loads[:, :5], q_load_mvar=q_loads, v_init=start)
+
+
+def _shared_bus(net):
+    """ieee33 with unit S5 moved onto W4's bus (two units holding one bus's voltage)."""
+    import dataclasses
+    bus = np.array(net.gens.bus)
+    bus[net.gens.name.index("S5")] = bus[net.gens.name.index("W4")]
+    return dataclasses.replace(net, gens=dataclasses.replace(net.gens, bus=bus))
+
+
+@pytest.mark.parametrize("case,enforce", [("ieee33", False), ("ieee69", False),
+                                          ("ieee118", False), ("ieee118", True),
+                                          ("shared33", False)])
+def test_the_screened_flags_are_those_of_the_result_bit_for_bit(case, enforce):
+    """PreparedBatch.screen computes on the columns the grading reads what the result derives
+    on all of them: each array equals solve_batch's, on candidates that break every class."""
+    from twin.grid import load_case, solve_batch
+    from twin.grid.screen import PreparedBatch
+    net = _shared_bus(load_case("ieee33")) if case == "shared33" else load_case(case)
+    rng = np.random.default_rng(11)
+    heavy = np.array([[1.0], [1.0], [1.8]])                 # a row that overloads branches
+    loads = net.p_load_mw * rng.uniform(0.5, 1.5, (3, net.n_bus)) * heavy
+    q_loads = net.q_load_mvar * rng.uniform(0.5, 1.5, (3, net.n_bus)) * heavy
+    start = np.ones((3, net.n_bus), complex) * rng.uniform(0.98, 1.02, (3, 1))
+    flow = PreparedBatch(net, p_load_mw=loads, q_load_mvar=q_loads, v_init=start, max_iter=8,
+                         enforce_q_limits=enforce)
+    n_p = 60
+    rows = rng.integers(0, 3, n_p)
+    gen_p = net.gens.p_max_mw * rng.uniform(0, 1, (n_p, net.n_gen))
+    gen_v = rng.uniform(0.99, 1.01, (n_p, net.n_gen))
+    gen_v[::4] = rng.uniform(0.9, 1.1, (n_p // 4, net.n_gen))       # and some that collapse
+    if case == "shared33":                          # one setpoint for the bus they share
+        a, b = net.gens.name.index("W4"), net.gens.name.index("S5")
+        gen_v[:, b] = gen_v[:, a]
+    on = rng.random((n_p, net.n_gen)) < 0.9
+    got = flow.screen(rows, gen_p, gen_v, on)
+    want = solve_batch(net, p_load_mw=loads[rows], q_load_mvar=q_loads[rows], gen_p_mw=gen_p,
+                       gen_vm_pu=gen_v, gen_in_service=on, v_init=start[rows], max_iter=8,
+                       enforce_q_limits=enforce)
+    for name in ("converged", "vm_pu", "vm_violation", "gen_q_violation", "branch_overload",
+                 "gen_p_mw"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+    # both sides of every flag the grading reads (the equality is not of zeros, nor of ones)
+    for name in ("converged", "vm_violation", "gen_q_violation", "branch_overload"):
+        flag = np.asarray(getattr(got, name))
+        assert 0 < flag.sum() < flag.size, name

@@ -154,6 +154,32 @@ def solve_batch(net: Network, *, p_load_mw=None, q_load_mvar=None, gen_p_mw=None
                            _gen_pv=active & vctl, _gen_limited=limited, method=method)
 
 
+def solve_laid_out(net: Network, method: str, rows_in: tuple, *, tol_pu: float, max_iter: int,
+                   enforce_q_limits: bool = False) -> tuple[np.ndarray, ...]:
+    """What :func:`solve_batch` runs once it has checked and laid out its arguments.
+
+    For a caller that lays out many calls' arguments once (:class:`twin.grid.screen.PreparedBatch`):
+    ``rows_in`` is ``(p_load, q_load, gen_p, gen_q, gen_vm, gen_in_service, voltage_control,
+    slack_vm, v_init)``, (B, n_bus) and (B, n_gen) arrays, ``slack_vm`` (B,) and ``v_init``
+    (B, n_bus) or (0, n_bus) for a flat start, every value as ``solve_batch`` would have
+    made it (nothing is checked here but the setpoints of units sharing a bus); ``method``
+    resolved (``radial`` or ``newton``), ``tol_pu`` in per unit of the base power.
+
+    Returns ``(v, status, iterations, mismatch_pu, gen_q, voltage_control, q_limited)``: the
+    solved state and the units' reactive setpoints and control after ``enforce_q_limits``
+    (those given, and no unit limited, without it), the same bits as ``solve_batch``.
+    """
+    p_load, q_load, gp, gq, gv, active, vctl, slack_vm, v0 = rows_in
+    if net._shared_gen_buses:
+        _check_shared_setpoints(net, gv, active & vctl)
+    v, status, iters, worst = _run(net, method, rows_in, tol_pu, int(max_iter))
+    limited = np.zeros(gp.shape, dtype=bool)
+    if enforce_q_limits and net.n_gen:
+        gq, vctl, limited = _enforce_q_limits(net, method, rows_in, tol_pu, int(max_iter), v,
+                                              status, iters, worst)
+    return v, status, iters, worst, gq, vctl, limited
+
+
 def _run(net: Network, method: str, rows_in: tuple, tol: float, max_iter: int):
     """One call of the chosen kernel on every row of ``rows_in``."""
     # contiguous copies: one compiled specialisation of each kernel serves every call
