@@ -100,6 +100,10 @@ class HourScreen:
         self._gathered: dict[bytes, dict[str, np.ndarray]] = {}
         self.grader = grader = model.metrics
         self.load_bus = grader.load_bus
+        # the columns the grading reads, as a slice where they are a run (a view, not a copy;
+        # the grading's sums copy to C order first, twin.arrays.row_sum: the same bits)
+        self._lb_cols = _columns(self.load_bus)
+        self._ren_cols = _columns(self.ren)
 
     def __call__(self, rows: np.ndarray, p_mw: np.ndarray, vm_pu: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
@@ -142,8 +146,16 @@ class HourScreen:
                 ) -> tuple[np.ndarray, np.ndarray]:
         """The reward of :meth:`twin.components.reward.HourlyMetrics.grade`, nothing else."""
         ok = res.converged
-        lb = self.load_bus
-        m, _, _, _ = self.grader.terms(ok, res.gen_p_mw[:, self.ren], r["a_ren"], r["quant"],
+        lb, ren = self._lb_cols, self._ren_cols
+        m, _, _, _ = self.grader.terms(ok, res.gen_p_mw[:, ren], r["a_ren"], r["quant"],
                                        c_th, res.vm_violation[:, lb], res.gen_q_violation,
                                        res.branch_overload, res.vm_pu[:, lb])
         return m["reward"], ok
+
+
+def _columns(index: np.ndarray) -> "np.ndarray | slice":
+    """``index`` as the slice it equals where it is a run of consecutive columns."""
+    index = np.asarray(index)
+    if index.size and np.array_equal(index, np.arange(index[0], index[0] + index.size)):
+        return slice(int(index[0]), int(index[0]) + index.size)
+    return index

@@ -108,8 +108,15 @@ class _SwarmController(Controller):
                                               init=z_init, **self.params))
         score = self._scorer(obs, commit)
 
+        box_rows: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+
         def fitness(rows, z):
-            x = mid[rows] + half[rows] * z
+            # each arrangement of rows (a round's population sizes) gathered once an hour
+            key = rows.tobytes()
+            if key not in box_rows:
+                box_rows[key] = mid[rows], half[rows]
+            mid_r, half_r = box_rows[key]
+            x = mid_r + half_r * z
             reward, ok = score(rows, x[:, :n_g], x[:, n_g:])
             # a collapsed grid ranks below every operating point (see the module docstring)
             return np.where(ok, -reward, DIVERGED - reward)

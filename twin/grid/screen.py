@@ -98,6 +98,7 @@ class PreparedBatch:
         self._ybus_gen = net.ybus[self._gen_bus]
         """The units' buses' rows of the admittance matrix: their injections alone, each the
         sum of the full product's row, in its order."""
+        self._q_kept: dict[bytes, tuple[np.ndarray, ...]] = {}
         span = gens.q_max_mvar - gens.q_min_mvar
         self._q_min = gens.q_min_mvar if bool(np.all(np.isfinite(span))) else 0.0
 
@@ -123,6 +124,26 @@ class PreparedBatch:
         return rows_in, powerflow.solve_laid_out(self.net, self.method, rows_in, tol_pu=self.tol,
                                                  max_iter=self.max_iter,
                                                  enforce_q_limits=self.enforce_q_limits)
+
+    def _q_terms(self, rows, q_load, gq, vctl, gen_in_service) -> tuple[np.ndarray, ...]:
+        """The terms of the units' reactive output that do not depend on the solved state
+        (PowerFlowResult._gen_q): the loads at their buses, the fixed q of PQ units, the lower
+        limits of PV units, their sum and the PV units' weights, for one call's units in
+        service; kept for each arrangement (the same every round of an hour: commitment
+        does not depend on the setpoints) unless ``enforce_q_limits`` changes them per call."""
+        key = None if self.enforce_q_limits else rows.tobytes() + gen_in_service.tobytes()
+        got = self._q_kept.get(key) if key is not None else None
+        if got is None:
+            pv = gen_in_service & vctl
+            q_fixed = gq * (gen_in_service & ~pv)
+            q_min = np.where(pv, self._q_min, 0.0)
+            got = (q_load[:, self._gen_bus], q_fixed, q_min, q_fixed + q_min,
+                   np.where(pv, 1.0, 0.0))
+            if key is not None:
+                if len(self._q_kept) > 256:          # a bound: any pattern of units may come
+                    self._q_kept.clear()
+                self._q_kept[key] = got
+        return got
 
     def solve(self, rows: np.ndarray, gen_p_mw: np.ndarray, gen_vm_pu: np.ndarray,
               gen_in_service: np.ndarray) -> PowerFlowResult:
@@ -166,11 +187,10 @@ class PreparedBatch:
         b = self._gen_bus
         v_b = v[:, b]
         q_inj = (v_b * np.conj((self._ybus_gen @ v.T).T) * net.base_mva).imag
-        pv = gen_in_service & vctl
-        q_fixed = gq * (gen_in_service & ~pv)
-        q_min = np.where(pv, self._q_min, 0.0)
-        rest = (q_inj + rows_in[1][:, b]) - q_fixed - q_min
-        q = q_fixed + q_min + np.where(pv, 1.0, 0.0) * rest
+        q_load, q_fixed, q_min, q_set, pv_1 = self._q_terms(rows, rows_in[1], gq, vctl,
+                                                            gen_in_service)
+        rest = (q_inj + q_load) - q_fixed - q_min
+        q = q_set + pv_1 * rest
         lo, hi = net.gens.q_limits_mvar(gen_p)
         q_bad = ((q < lo - 1e-6) | (q > hi + 1e-6)) & gen_in_service
         return Screened(status == _radial.CONVERGED, vm, vm_bad, q_bad, overload, gen_p)
