@@ -306,11 +306,12 @@ def _hho(lo: np.ndarray, hi: np.ndarray, n_pop: int, n_iter: int, rng: np.random
         jj = np.where(besiege & ~soft, 1.0, jump)[:, None]
         ref = np.where((dive & ~soft)[:, None], x_m, x)
         cand = base - e[:, None] * np.abs(jj * rabbit - ref)
-        # exploration, Eq. (1)
-        xr = x[pick]
-        perch = xr - r1[:, None] * np.abs(xr - 2.0 * r2[:, None] * x)          # q >= 0.5
-        tree = (rabbit - x_m) - r3[:, None] * (lo + r4[:, None] * span)        # q < 0.5
-        cand = np.where(explore[:, None], np.where((q >= 0.5)[:, None], perch, tree), cand)
+        if explore.any():       # |E| < 1 for every hawk from t = T/2 on: nothing to explore
+            # exploration, Eq. (1)
+            xr = x[pick]
+            perch = xr - r1[:, None] * np.abs(xr - 2.0 * r2[:, None] * x)      # q >= 0.5
+            tree = (rabbit - x_m) - r3[:, None] * (lo + r4[:, None] * span)    # q < 0.5
+            cand = np.where(explore[:, None], np.where((q >= 0.5)[:, None], perch, tree), cand)
         _clip(cand, lo, hi)
 
         # one call: every hawk's move, and the Y candidate of every diving hawk
