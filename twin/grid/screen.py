@@ -63,8 +63,9 @@ class PreparedBatch:
     method, tol_mva, max_iter, enforce_q_limits
         As :func:`twin.grid.solve`.
 
-    Every argument is checked here, with the messages of ``solve_batch``; :meth:`solve` checks
-    nothing: it is handed what its caller built (finite setpoints of the right shape).
+    Every argument is checked here, with the messages of ``solve_batch``; :meth:`solve` and
+    :meth:`screen` check nothing: they are handed what their caller built (finite setpoints of
+    the right shape).
     """
 
     def __init__(self, net: Network, *, p_load_mw, q_load_mvar, v_init, method: str = "auto",
@@ -165,13 +166,13 @@ class PreparedBatch:
                gen_in_service: np.ndarray) -> Screened:
         """:meth:`solve`, and of its result only what a candidate's grading reads."""
         net = self.net
-        rows_in, (v, status, _, _, gq, vctl, _) = self._solved(rows, gen_p_mw, gen_vm_pu,
-                                                               gen_in_service)
         if net._shared_gen_buses:
             # units sharing a bus share its reactive power by the general rule of the result
             res = self.solve(rows, gen_p_mw, gen_vm_pu, gen_in_service)
             return Screened(res.converged, res.vm_pu, res.vm_violation, res.gen_q_violation,
                             res.branch_overload, res.gen_p_mw)
+        rows_in, (v, status, _, _, gq, vctl, _) = self._solved(rows, gen_p_mw, gen_vm_pu,
+                                                               gen_in_service)
         vm = np.abs(v)
         vm_bad = (vm < self._vm_low) | (vm > self._vm_high)
         vm_bad[:, net.slack] = False
