@@ -104,6 +104,7 @@ class HourScreen:
         # the grading's sums copy to C order first, twin.arrays.row_sum: the same bits)
         self._lb_cols = _columns(self.load_bus)
         self._ren_cols = _columns(self.ren)
+        self._th_cols = _columns(self.th)
 
     def __call__(self, rows: np.ndarray, p_mw: np.ndarray, vm_pu: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
@@ -114,7 +115,7 @@ class HourScreen:
         r = self._rows(rows)
         p, v = bound_setpoints(self.net, r["p_lo"], r["p_hi"], p_mw, vm_pu)
         if th.size:
-            request = thermal_request(p[:, th], r["keep"], self.p_max_th)
+            request = thermal_request(p[:, self._th_cols], r["keep"], self.p_max_th)
             p_th, on_th = thermal_response(request, r["keep"], r["th_available"], on=r["on"],
                                            p_lo_mw=r["th_lo"], p_hi_mw=r["th_hi"],
                                            p_min_mw=self.p_min_th,
