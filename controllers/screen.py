@@ -13,7 +13,8 @@ on the candidates, through the same functions ``evaluate`` calls, in the same or
    (:func:`twin.components.thermal.thermal_response`), the fuel cost and
    :func:`twin.plant.dispatch`;
 2. the power flow of :class:`twin.grid.screen.PreparedBatch` (the rows of ``solve_batch``,
-   laid out once);
+   laid out once), and of its result only the flags and voltages the grading reads
+   (:meth:`~twin.grid.screen.PreparedBatch.screen`);
 3. the reward of :meth:`twin.components.reward.HourlyMetrics.grade` alone: the violation
    classes from the result's own flags, :func:`twin.metrics.mismatch_costs` and
    :func:`twin.metrics.hourly_metrics`.
@@ -32,7 +33,7 @@ import numpy as np
 
 from twin import metrics
 from twin.components.thermal import thermal_response
-from twin.grid.screen import PreparedBatch
+from twin.grid.screen import PreparedBatch, Screened
 from twin.plant import bound_setpoints, dispatch, thermal_request
 
 if TYPE_CHECKING:
@@ -99,6 +100,11 @@ class HourScreen:
         self._gathered: dict[bytes, dict[str, np.ndarray]] = {}
         self.grader = grader = model.metrics
         self.load_bus = grader.load_bus
+        # the columns the grading reads, as a slice where they are a run (a view, not a copy;
+        # the grading's sums copy to C order first, twin.arrays.row_sum: the same bits)
+        self._lb_cols = _columns(self.load_bus)
+        self._ren_cols = _columns(self.ren)
+        self._th_cols = _columns(self.th)
 
     def __call__(self, rows: np.ndarray, p_mw: np.ndarray, vm_pu: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
@@ -109,7 +115,7 @@ class HourScreen:
         r = self._rows(rows)
         p, v = bound_setpoints(self.net, r["p_lo"], r["p_hi"], p_mw, vm_pu)
         if th.size:
-            request = thermal_request(p[:, th], r["keep"], self.p_max_th)
+            request = thermal_request(p[:, self._th_cols], r["keep"], self.p_max_th)
             p_th, on_th = thermal_response(request, r["keep"], r["th_available"], on=r["on"],
                                            p_lo_mw=r["th_lo"], p_hi_mw=r["th_hi"],
                                            p_min_mw=self.p_min_th,
@@ -121,7 +127,7 @@ class HourScreen:
         else:
             c_th = np.zeros((p.shape[0], 0))
             gen_p, in_service = dispatch(p, None, None, r["available"], th)
-        res = self.flow.solve(rows, gen_p, v, in_service)
+        res = self.flow.screen(rows, gen_p, v, in_service)
         model.n_evaluations += p.shape[0]
         return self._reward(res, r, c_th)
 
@@ -137,11 +143,20 @@ class HourScreen:
             self._gathered[key] = got
         return got
 
-    def _reward(self, res, r: dict[str, np.ndarray], c_th) -> tuple[np.ndarray, np.ndarray]:
+    def _reward(self, res: Screened, r: dict[str, np.ndarray], c_th
+                ) -> tuple[np.ndarray, np.ndarray]:
         """The reward of :meth:`twin.components.reward.HourlyMetrics.grade`, nothing else."""
         ok = res.converged
-        lb = self.load_bus
-        m, _, _, _ = self.grader.terms(ok, res.gen_p_mw[:, self.ren], r["a_ren"], r["quant"],
+        lb, ren = self._lb_cols, self._ren_cols
+        m, _, _, _ = self.grader.terms(ok, res.gen_p_mw[:, ren], r["a_ren"], r["quant"],
                                        c_th, res.vm_violation[:, lb], res.gen_q_violation,
                                        res.branch_overload, res.vm_pu[:, lb])
         return m["reward"], ok
+
+
+def _columns(index: np.ndarray) -> "np.ndarray | slice":
+    """``index`` as the slice it equals where it is a run of consecutive columns."""
+    index = np.asarray(index)
+    if index.size and np.array_equal(index, np.arange(index[0], index[0] + index.size)):
+        return slice(int(index[0]), int(index[0]) + index.size)
+    return index
