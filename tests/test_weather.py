@@ -227,3 +227,69 @@ def test_wind_bad_arguments_name_the_argument(kwargs, name):
 def test_solar_bad_arguments_name_the_argument(kwargs, name):
     with pytest.raises(ValueError, match=name):
         make_solar(**kwargs)
+
+
+# -- weather drawn a block of hours ahead ----------------------------------------------------
+def test_wind_block_draws_are_the_hours_drawn_one_at_a_time():
+    """The AR(1) of the module docstring stepped hour by hour from the component's own
+    generator, one standard_normal(n) an hour, gives the published speeds bit for bit."""
+    from twin.components.base import component_rng
+
+    wind = make_wind()
+    got = run(wind, 60, start_h=(300,), seeds=(3,))["wind_speed_m_s"][:, 0]
+    rng = component_rng(3, "wind")
+    z = rng.standard_normal(N_UNITS)
+    innovation = np.sqrt(1.0 - wind.phi**2)
+    for t in range(60):
+        if t > 0:
+            z = wind.phi * z + innovation * rng.standard_normal(N_UNITS)
+        speed = weibull_of_normal(wind._shift[300 + t] + wind._scale * z, wind.weibull_k,
+                                  wind.weibull_c_m_s)
+        assert np.array_equal(got[t], speed), t
+
+
+@FACTORIES
+def test_a_jump_of_hours_equals_stepping_each(make):
+    every = run(make(), 80, start_h=(2000,), seeds=(6,))
+    comp = make()
+    comp.setup(start_h=[2000], seeds=[6])
+    for t in (0, 1, 23, 24, 25, 70, 70, 79):         # across block ends, and a repeated hour
+        comp.do_step(float(t), 1.0)
+        for key, value in comp.outputs().items():
+            assert np.array_equal(value, every[key][t]), (key, t)
+
+
+@FACTORIES
+@pytest.mark.parametrize("saved_at", [24, 37])
+def test_a_state_saved_inside_a_block_or_without_the_draws_ahead_continues(make, saved_at):
+    """Saved at hour 37 the state carries the block's draws still to come; at 24 (a block's
+    end) it has none, as a state saved before blocks existed: both continue identically."""
+    whole = run(make(), 100, start_h=(5000,), seeds=(2,))
+    first = make()
+    run(first, saved_at + 1, start_h=(5000,), seeds=(2,))
+    state = copy.deepcopy(first.get_state())
+    key = "eps_ahead" if "z" in state else "draws_ahead"
+    assert state[key].shape[0] == (0 if saved_at == 24 else 24 - saved_at % 24)
+    if saved_at == 24:
+        del state[key]
+    resumed = make()
+    resumed.setup(start_h=[5000], seeds=[2])
+    resumed.set_state(state)
+    rest = run(resumed, 100 - saved_at - 1, t0=saved_at + 1, setup=False)
+    for key in whole:
+        assert np.array_equal(rest[key], whole[key][saved_at + 1:]), key
+
+
+@FACTORIES
+def test_a_fault_inside_a_block_acts_in_its_hour(make):
+    free = run(make(n=3), 48, start_h=(4000,), seeds=(8,))
+    comp = make(n=3)
+    comp.setup(start_h=[4000], seeds=[8])
+    run(comp, 30, setup=False)
+    comp.set_inputs({"available": np.array([[True, False, True]])})
+    faulted = run(comp, 18, t0=30, setup=False)
+    assert np.all(faulted["p_avail_mw"][:, :, 1] == 0.0)
+    assert np.all(faulted["p_quantiles_mw"][:, :, 1] == 0.0)
+    assert np.any(free["p_quantiles_mw"][30:, :, 1] > 0.0)
+    for key in ("p_avail_mw", "p_quantiles_mw"):
+        assert np.array_equal(faulted[key][:, :, [0, 2]], free[key][30:, :, [0, 2]]), key

@@ -29,8 +29,8 @@ from scipy.optimize import brentq
 from scipy.special import ndtr, ndtri
 
 from twin.components.base import HOURS_PER_YEAR, Component, Port
-from twin.components.wind import (availability, check, hours_to_advance, per_unit,
-                                   raise_problems, unit_arrays)
+from twin.components.wind import (BLOCK_H, Ahead, availability, check, hours_to_advance,
+                                   per_unit, raise_problems, unit_arrays)
 
 DEFAULT_MEAN_CLEARNESS = 0.7
 """Mean clearness (after clipping) that the default ``clearness_mu`` gives."""
@@ -84,7 +84,11 @@ class SolarPV(Component):
     Stepping: hourly (``dt_h`` must be 1). After setup and after
     ``do_step(0, 1)`` the outputs describe the state drawn at setup; each later
     hour draws one ``standard_normal((2, n))`` per scenario (row 0 the daily
-    innovation, used only when the day changes; row 1 the hourly noise).
+    innovation, used only when the day changes; row 1 the hourly noise), drawn and
+    transformed :data:`twin.components.wind.BLOCK_H` hours ahead as the wind farm's are
+    (one ``standard_normal((BLOCK_H, 2, n))``: the same numbers); the hour's ``available``
+    input acts when the hour is published. The quantile points depend on the hour of the
+    year alone and are computed a day of the year at a time, on first use.
     """
 
     ports: ClassVar[tuple[Port, ...]] = (
@@ -142,56 +146,106 @@ class SolarPV(Component):
                              * ndtri((np.arange(self.n_quantiles) + 0.5) / self.n_quantiles))
         # the clearness quantile points: constants of the units
         self._kappa_q = np.minimum(np.exp(self._log_kappa_q), self.clearness_max[:, None])
+        self._p_q = np.empty((HOURS_PER_YEAR, n, self.n_quantiles))
+        self._p_q_day_ready = np.zeros(HOURS_PER_YEAR // 24, dtype=bool)
         self._y = np.zeros((0, n))
         self._e = np.zeros((0, n))
         self._t_pub = 0.0
+        self._ahead = Ahead.empty(("eps", "y", "e"), (0, n))
 
     # -- protocol ---------------------------------------------------------------------------
-    def _draw(self) -> np.ndarray:
-        """One (2, n) standard-normal draw per scenario, shape (2, B, n)."""
-        return np.stack([rng.standard_normal((2, self.n_units)) for rng in self.rngs], axis=1)
+    def _draw(self, shape: tuple[int, ...] = ()) -> np.ndarray:
+        """``shape`` + (2, n) standard normals per scenario, shape ``shape`` + (2, B, n)."""
+        return np.stack([rng.standard_normal(shape + (2, self.n_units)) for rng in self.rngs],
+                        axis=len(shape) + 1)
 
     def _setup(self) -> None:
         draw = self._draw()
         self._y = self.clearness_mu + self.clearness_sigma * draw[0]
         self._e = draw[1]
         self._t_pub = 0.0
+        self._ahead = self._block(0.0, self._y, self._e, self._draw((0,)))
         self._publish(0.0)
 
     def _step(self, t_h: float, dt_h: float) -> None:
-        psi = self.daily_autocorr
-        innovation = self.clearness_sigma * np.sqrt(1.0 - psi**2)
-        for i in range(hours_to_advance(t_h, dt_h, self._t_pub)):
-            draw = self._draw()
-            new_day = (self.hour_of_year(self._t_pub + i + 1) % 24 == 0)[:, None]
-            ar = self.clearness_mu + psi * (self._y - self.clearness_mu) + innovation * draw[0]
-            self._y = np.where(new_day, ar, self._y)
-            self._e = draw[1]
+        hours_to_advance(t_h, dt_h, self._t_pub)
+        while t_h > self._ahead.last_h:
+            a = self._ahead
+            self._ahead = self._block(a.last_h, a.last("y", self._y), a.last("e", self._e),
+                                      self._draw((BLOCK_H,)))
+        if t_h > self._t_pub:
+            self._y, self._e = self._ahead.row("y", t_h), self._ahead.row("e", t_h)
         self._t_pub = float(t_h)
         self._publish(t_h)
 
+    def _block(self, t0_h: float, y: np.ndarray, e: np.ndarray, draws: np.ndarray) -> Ahead:
+        """The hours ``t0_h + 1 ..`` after the state ``y``, ``e`` for the draws (m, 2, B, n):
+        the daily log-clearness and hourly noise of each, its irradiance and power (before
+        availability)."""
+        psi = self.daily_autocorr
+        innovation = self.clearness_sigma * np.sqrt(1.0 - psi**2)
+        m = draws.shape[0]
+        t = (t0_h + 1 + np.arange(m)).astype(np.int64)
+        hours = (self.start_h[None, :] + t[:, None]) % HOURS_PER_YEAR           # (m, B)
+        ys = np.empty((m,) + y.shape)
+        for j in range(m):
+            ar = self.clearness_mu + psi * (y - self.clearness_mu) + innovation * draws[j, 0]
+            y = np.where((hours[j] % 24 == 0)[:, None], ar, y)
+            ys[j] = y
+        es = np.ascontiguousarray(draws[:, 1])
+        irradiance, power = self._irradiance_power(hours, ys, es)
+        return Ahead(t0_h, {"eps": draws, "y": ys, "e": es, "irradiance": irradiance,
+                            "power": power})
+
+    def _irradiance_power(self, hours: np.ndarray, y: np.ndarray, e: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray]:
+        """Irradiance and power for the states ``y``, ``e`` at hours of year ``hours``."""
+        kappa = np.minimum(np.exp(y + self.hourly_sigma * e), self.clearness_max)
+        irradiance = self._ghi_clear[hours] * kappa
+        return irradiance, self.p_rated_mw * np.minimum(irradiance / self.stc_irradiance_w_m2,
+                                                        1.0)
+
     def _get_state(self) -> dict:
         return {"log_clearness_day": self._y.copy(), "hourly_noise": self._e.copy(),
-                "t_published_h": self._t_pub}
+                "t_published_h": self._t_pub,
+                "draws_ahead": self._ahead.after("eps", self._t_pub).copy()}
 
     def _set_state(self, state: Mapping) -> None:
         shape = (self.n_scenarios, self.n_units)
         self._y = np.array(state["log_clearness_day"], dtype=float).reshape(shape)
         self._e = np.array(state["hourly_noise"], dtype=float).reshape(shape)
         self._t_pub = float(state["t_published_h"])
+        # drawn before the state was saved, for the hours after it (none in an older state)
+        draws = np.array(state.get("draws_ahead", self._draw((0,))), dtype=float)
+        self._ahead = self._block(self._t_pub, self._y, self._e,
+                                  draws.reshape((-1, 2) + shape))
         self._publish(self._t_pub)
 
     # -- outputs ----------------------------------------------------------------------------
     def _publish(self, t_h: float) -> None:
-        ghi = self._ghi_clear[self.hour_of_year(t_h)]                       # (B, n)
-        kappa = np.minimum(np.exp(self._y + self.hourly_sigma * self._e), self.clearness_max)
-        irradiance = ghi * kappa
-        up = availability(self._in, ghi.shape)
-        g_q = ghi[..., None] * self._kappa_q                                 # (B, n, Q)
-        stc = self.stc_irradiance_w_m2
-        self._out = {
-            "irradiance_w_m2": irradiance,
-            "p_avail_mw": np.where(up, self.p_rated_mw * np.minimum(irradiance / stc, 1.0), 0.0),
-            "p_quantiles_mw": np.where(up[..., None], self.p_rated_mw[:, None]
-                                       * np.minimum(g_q / stc[:, None], 1.0), 0.0),
-        }
+        hours = self.hour_of_year(t_h)
+        if t_h > self._ahead.t0_h:
+            irradiance = self._ahead.row("irradiance", t_h)
+            power = self._ahead.row("power", t_h)
+        else:                                 # the hour drawn at setup or saved in a state
+            irradiance, power = self._irradiance_power(hours, self._y, self._e)
+        quantiles = self._power_quantiles(hours)
+        up = availability(self._in, irradiance.shape)
+        if not up.all():
+            power = np.where(up, power, 0.0)
+            quantiles = np.where(up[..., None], quantiles, 0.0)
+        self._out = {"irradiance_w_m2": irradiance, "p_avail_mw": power,
+                     "p_quantiles_mw": quantiles}
+
+    def _power_quantiles(self, hours: np.ndarray) -> np.ndarray:
+        """(B, n, Q) the units' power at the Q clearness quantile points in the hours
+        ``hours`` (B,), filled a day of the year at a time (elementwise: the same bits as an
+        hour alone)."""
+        days = hours // 24
+        for d in np.unique(days[~self._p_q_day_ready[days]]):
+            h = np.arange(24 * d, 24 * d + 24)
+            g_q = self._ghi_clear[h][..., None] * self._kappa_q                  # (24, n, Q)
+            self._p_q[h] = self.p_rated_mw[:, None] * np.minimum(
+                g_q / self.stc_irradiance_w_m2[:, None], 1.0)
+            self._p_q_day_ready[d] = True
+        return self._p_q[hours]

@@ -103,6 +103,41 @@ def availability(inputs: Mapping[str, np.ndarray], shape: tuple[int, int]) -> np
 
 
 # -- physics ---------------------------------------------------------------------------------
+BLOCK_H = 24
+"""Hours of weather a component draws and transforms at once (a day); changes no number."""
+
+
+class Ahead:
+    """Rows of arrays for the hours ``t0_h + 1 .. t0_h + m`` (leading axis m), computed ahead.
+
+    What a weather component drew and transformed before publishing it hour by hour; the
+    arrays are never written after they are made, so a published row may be a view.
+    """
+
+    def __init__(self, t0_h: float, rows: dict[str, np.ndarray]) -> None:
+        self.t0_h = float(t0_h)
+        self.rows = rows
+        self.last_h = self.t0_h + next(iter(rows.values())).shape[0]
+
+    @classmethod
+    def empty(cls, keys: tuple[str, ...], shape: tuple[int, ...]) -> "Ahead":
+        """No rows yet (before setup)."""
+        return cls(0.0, {k: np.zeros((0,) + shape) for k in keys})
+
+    def row(self, key: str, t_h: float) -> np.ndarray:
+        """The row of hour ``t_h`` (``t0_h < t_h <= last_h``)."""
+        return self.rows[key][int(t_h - self.t0_h) - 1]
+
+    def last(self, key: str, before: np.ndarray) -> np.ndarray:
+        """The last row, or ``before`` (the state at ``t0_h``) when there are none."""
+        a = self.rows[key]
+        return a[-1] if a.shape[0] else before
+
+    def after(self, key: str, t_h: float) -> np.ndarray:
+        """The rows of the hours after ``t_h`` (what is drawn ahead of it)."""
+        return self.rows[key][int(t_h - self.t0_h):]
+
+
 def wind_power_mw(v_m_s, p_rated_mw, cut_in_m_s, rated_m_s, cut_out_m_s) -> np.ndarray:
     """Power curve: 0 below cut-in and from cut-out on, p_rated from rated to cut-out.
 
@@ -170,6 +205,12 @@ class WindFarm(Component):
     Stepping: hourly (``dt_h`` must be 1). After setup and after
     ``do_step(0, 1)`` the outputs describe the state drawn at setup; each later
     hour advances the AR(1) once, one ``standard_normal(n)`` per scenario.
+
+    The weather does not depend on control, so it is drawn and transformed
+    :data:`BLOCK_H` hours ahead (:class:`Ahead`): one ``standard_normal((BLOCK_H, n))``
+    per scenario gives the same numbers as that many draws of ``(n,)``, and the
+    elementwise arithmetic of a block row is that of the hour alone. The hour's
+    ``available`` input still acts when the hour is published.
     """
 
     ports: ClassVar[tuple[Port, ...]] = (
@@ -232,49 +273,79 @@ class WindFarm(Component):
         self._p_q_day_ready = np.zeros(HOURS_PER_YEAR // 24, dtype=bool)
         self._z = np.zeros((0, n))
         self._t_pub = 0.0
+        self._ahead = Ahead.empty(("eps", "z"), (0, n))
 
     # -- protocol ---------------------------------------------------------------------------
     def _setup(self) -> None:
         self._z = np.stack([rng.standard_normal(self.n_units) for rng in self.rngs])
         self._t_pub = 0.0
+        self._ahead = self._block(0.0, self._z, np.zeros((0, self.n_scenarios, self.n_units)))
         self._publish(0.0)
 
     def _step(self, t_h: float, dt_h: float) -> None:
-        innovation = np.sqrt(1.0 - self.phi**2)
-        for _ in range(hours_to_advance(t_h, dt_h, self._t_pub)):
-            eps = np.stack([rng.standard_normal(self.n_units) for rng in self.rngs])
-            self._z = self.phi * self._z + innovation * eps
+        hours_to_advance(t_h, dt_h, self._t_pub)
+        while t_h > self._ahead.last_h:
+            eps = np.stack([rng.standard_normal((BLOCK_H, self.n_units)) for rng in self.rngs],
+                           axis=1)                                        # (BLOCK_H, B, n)
+            self._ahead = self._block(self._ahead.last_h, self._ahead.last("z", self._z), eps)
+        if t_h > self._t_pub:
+            self._z = self._ahead.row("z", t_h)
         self._t_pub = float(t_h)
         self._publish(t_h)
 
     def _get_state(self) -> dict:
-        return {"z": self._z.copy(), "t_published_h": self._t_pub}
+        return {"z": self._z.copy(), "t_published_h": self._t_pub,
+                "eps_ahead": self._ahead.after("eps", self._t_pub).copy()}
 
     def _set_state(self, state: Mapping) -> None:
         self._z = np.array(state["z"], dtype=float).reshape(self.n_scenarios, self.n_units)
         self._t_pub = float(state["t_published_h"])
+        # drawn before the state was saved, for the hours after it (none in an older state)
+        eps = np.array(state.get("eps_ahead", np.zeros((0, self.n_scenarios, self.n_units))),
+                       dtype=float).reshape(-1, self.n_scenarios, self.n_units)
+        self._ahead = self._block(self._t_pub, self._z, eps)
         self._publish(self._t_pub)
+
+    def _block(self, t0_h: float, z0: np.ndarray, eps: np.ndarray) -> "Ahead":
+        """The hours ``t0_h + 1 ..`` after state ``z0`` for the innovations ``eps`` (m, B, n):
+        their AR(1) states, speeds and power (before availability)."""
+        innovation = np.sqrt(1.0 - self.phi**2)
+        z = np.empty_like(eps)
+        for j in range(eps.shape[0]):
+            z0 = self.phi * z0 + innovation * eps[j]
+            z[j] = z0
+        t = t0_h + 1 + np.arange(eps.shape[0])
+        hours = (self.start_h[None, :] + t.astype(np.int64)[:, None]) % HOURS_PER_YEAR
+        speed, power = self._speed_power(hours, z)
+        return Ahead(t0_h, {"eps": eps, "z": z, "speed": speed, "power": power})
+
+    def _speed_power(self, hours: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Speed and power-curve output for states ``z`` at hours of year ``hours`` (z's lead axes)."""
+        speed = weibull_of_normal(self._shift[hours] + self._scale * z, self.weibull_k,
+                                  self.weibull_c_m_s)
+        curve = (self.p_rated_mw, self.cut_in_m_s, self.rated_m_s, self.cut_out_m_s)
+        return speed, wind_power_mw(speed, *curve)
 
     # -- outputs ----------------------------------------------------------------------------
     def _publish(self, t_h: float) -> None:
         hours = self.hour_of_year(t_h)
-        shift = self._shift[hours]                                        # (B, n)
-        speed = weibull_of_normal(shift + self._scale * self._z, self.weibull_k,
-                                  self.weibull_c_m_s)
+        if t_h > self._ahead.t0_h:
+            speed, power = self._ahead.row("speed", t_h), self._ahead.row("power", t_h)
+        else:                                 # the hour drawn at setup or saved in a state
+            speed, power = self._speed_power(hours, self._z)
+        quantiles = self._power_quantiles(hours)
         up = availability(self._in, speed.shape)
-        curve = (self.p_rated_mw, self.cut_in_m_s, self.rated_m_s, self.cut_out_m_s)
-        self._out = {
-            "wind_speed_m_s": speed,
-            "p_avail_mw": np.where(up, wind_power_mw(speed, *curve), 0.0),
-            "p_quantiles_mw": np.where(up[..., None], self._power_quantiles(hours), 0.0),
-        }
+        if not up.all():
+            power = np.where(up, power, 0.0)
+            quantiles = np.where(up[..., None], quantiles, 0.0)
+        self._out = {"wind_speed_m_s": speed, "p_avail_mw": power, "p_quantiles_mw": quantiles}
 
     def _power_quantiles(self, hours: np.ndarray) -> np.ndarray:
         """(B, n, Q) the units' power at the Q quantile points of the hours ``hours`` (B,):
         the power curve of the Weibull quantiles of the hour's copula shift, filled a day of
         the year at a time (the same elementwise arithmetic as an hour alone, so the same bits)."""
-        days = np.unique(hours // 24)
-        for d in days[~self._p_q_day_ready[days]]:
+        days = hours // 24
+        for d in np.unique(days[~self._p_q_day_ready[days]]):
             h = np.arange(24 * d, 24 * d + 24)
             x_q = self._shift[h][..., None] + self._scale[:, None] * self._u_normal  # (24, n, Q)
             speed_q = weibull_of_normal(x_q, self.weibull_k[:, None], self.weibull_c_m_s[:, None])
