@@ -177,3 +177,27 @@ def test_alpha_vol_leaves_out_hours_without_an_operating_point():
     assert s["alpha_vol_percent"] == pytest.approx(0.4 / 2 * 100)
     assert s["score"] == pytest.approx(((1 - 10) + (2 + 3)) / 2)
     assert s["alpha_rer_percent"] == pytest.approx(80.0)
+
+
+def _mismatch_numpy(p, w, c_r, c_p):
+    """The costs as numpy computes them over the (.., Q) array: the numbers the compiled
+    rows must give bit for bit."""
+    gap = p[..., None] - w
+    return (c_r * np.mean(np.maximum(gap, 0.0), axis=-1),
+            c_p * np.mean(np.maximum(-gap, 0.0), axis=-1))
+
+
+@pytest.mark.parametrize("q", [1, 5, 7, 8, 9, 16, 31, 32, 33, 64, 127, 128, 129, 200, 300])
+def test_mismatch_costs_equal_numpys_pairwise_mean_bit_for_bit(q):
+    rng = np.random.default_rng(q)
+    for shape in [(1, 30), (4, 30), (100, 30), (3,)]:
+        w = rng.standard_normal(shape + (q,)) * 10.0 ** rng.integers(-6, 6, shape + (q,))
+        w[..., : q // 3] = 0.0                           # atoms at 0, as night PV has
+        p = np.where(rng.random(shape) < 0.2, 0.0, rng.standard_normal(shape) * 50.0)
+        p.flat[0] = w.flat[1] if q > 1 else w.flat[0]  # a tie: the gap is exactly 0
+        if q > 2:
+            w.flat[2] = np.nan
+        got = mismatch_costs(p, w, 1.5, 3.0)
+        for g, ref in zip(got, _mismatch_numpy(p, w, 1.5, 3.0)):
+            assert np.array_equal(g, ref, equal_nan=True)
+            assert np.array_equal(np.signbit(g), np.signbit(ref))

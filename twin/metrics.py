@@ -59,6 +59,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from twin.arrays import mismatch_rows
 from twin.arrays import row_sum as _sum
 
 __all__ = ["thermal_cost", "mismatch_costs", "hourly_metrics",
@@ -105,10 +106,13 @@ def mismatch_costs(p_sched_mw: np.ndarray, p_quantiles_mw: np.ndarray,
     if w.ndim != p.ndim + 1 or w.shape[:-1] != p.shape or w.shape[-1] == 0:
         raise ValueError(f"p_quantiles_mw has shape {w.shape}; expected {p.shape + ('Q',)} "
                          f"with Q >= 1 (one row of quantile points per scheduled unit)")
-    gap = p[..., None] - w
-    reserve = c_reserve * np.mean(np.maximum(gap, 0.0), axis=-1)
-    penalty = c_penalty * np.mean(np.maximum(-gap, 0.0), axis=-1)
-    return reserve, penalty
+    rows = p.size
+    reserve, penalty = np.empty(rows), np.empty(rows)
+    mismatch_rows(np.ascontiguousarray(p).reshape(rows),
+                   np.ascontiguousarray(w).reshape(rows, w.shape[-1]),
+                   float(c_reserve), float(c_penalty), reserve, penalty)
+    return reserve.reshape(p.shape), penalty.reshape(p.shape)
+
 
 
 def hourly_metrics(*, vm_load_pu: np.ndarray, p_act_ren_mw: np.ndarray,

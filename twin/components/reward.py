@@ -62,6 +62,8 @@ class HourlyMetrics(Component):
         self.load_bus = np.setdiff1d(np.arange(net.n_bus), [net.slack])
         self.weights = dict(w_vol=w_vol, w_rer=w_rer, w_gen=w_gen, penalty=penalty)
         self.c_mismatch = (c_reserve, c_penalty)
+        # load (or, once per machine, compile) the costs' kernel at build, not in the first hour
+        metrics.mismatch_costs(np.zeros((1, 1)), np.zeros((1, 1, 1)))
 
     @property
     def n_load(self) -> int:
