@@ -24,6 +24,17 @@ def row_sum(x) -> np.ndarray:
     return np.add.reduce(np.ascontiguousarray(x), axis=-1)
 
 
+def columns(idx) -> np.ndarray | slice:
+    """The indices ``idx`` as a slice where they are a contiguous ascending run (a network's
+    units of one kind usually are), else as they are: ``x[:, columns(idx)]`` has the values
+    of ``x[:, idx]`` and is a view, without fancy indexing's copy and its cost on the hour's
+    paths. Reduce it with :func:`row_sum` (a view's rows are not contiguous)."""
+    a = np.asarray(idx, dtype=np.int64).reshape(-1)
+    if a.size and np.array_equal(a, np.arange(a[0], a[0] + a.size)):
+        return slice(int(a[0]), int(a[0]) + a.size)
+    return a
+
+
 def shaped(x, shape: tuple[int, ...], dtype=None) -> np.ndarray:
     """``x`` as an array of ``dtype`` broadcast to ``shape`` (a read-only view): ``x``
     itself where it has that shape already. The same values as ``np.broadcast_to``, without

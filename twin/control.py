@@ -28,7 +28,7 @@ from typing import Any, ClassVar, Mapping, Sequence
 
 import numpy as np
 
-from twin.arrays import shaped
+from twin.arrays import columns, shaped
 from twin.components.base import Component, Port, device_of
 from twin.errors import TwinError
 from twin.grid import Network
@@ -230,6 +230,8 @@ class ControllerStage(Component):
                       + self.device_ports(devices, device_inputs))
         kind = np.array(net.gens.kind)
         self.idx = {k: np.flatnonzero(kind == k) for k in ("thermal", "wind", "pv")}
+        self._cols = {k: columns(v) for k, v in self.idx.items()}
+        self._p_max_th = net.gens.p_max_mw[self.idx["thermal"]]
         self.last_observation: Observation | None = None
 
     @staticmethod
@@ -268,7 +270,7 @@ class ControllerStage(Component):
 
     def observe(self, t_h: float) -> Observation:
         """The observation of the hour starting at ``t_h`` from the current inputs."""
-        inp, net, idx = self._in, self.net, self.idx
+        inp, net, idx, cols = self._in, self.net, self.idx, self._cols
         b, g = self.n_scenarios, net.n_gen
         avail_gen = shaped(inp["gen_available"], (b, g), bool)
         p_avail = np.zeros((b, g))
@@ -276,18 +278,16 @@ class ControllerStage(Component):
         q_w, q_s = inp["wind_p_quantiles_mw"], inp["solar_p_quantiles_mw"]
         n_q = q_w.shape[-1] if idx["wind"].size else q_s.shape[-1]
         quant = np.zeros((b, g, n_q))
-        th = idx["thermal"]
-        if th.size:
-            up = avail_gen[:, th]
-            p_avail[:, th] = np.where(up, net.gens.p_max_mw[th], 0.0)
+        if idx["thermal"].size:
+            th = cols["thermal"]
+            p_avail[:, th] = np.where(avail_gen[:, th], self._p_max_th, 0.0)
             lo[:, th] = inp["thermal_p_lo_mw"]
             hi[:, th] = inp["thermal_p_hi_mw"]
             quant[:, th] = p_avail[:, th, None]
         for kind, key in (("wind", "wind"), ("pv", "solar")):
-            k = idx[kind]
-            if k.size:
-                p_avail[:, k] = inp[f"{key}_p_avail_mw"]
-                hi[:, k] = p_avail[:, k]
+            if idx[kind].size:
+                k = cols[kind]
+                p_avail[:, k] = hi[:, k] = inp[f"{key}_p_avail_mw"]
                 quant[:, k] = inp[f"{key}_p_quantiles_mw"]
         return Observation(
             t_h=t_h, hour_of_year=self.hour_of_year(t_h), p_load_mw=inp["p_load_mw"],
@@ -319,20 +319,20 @@ class ControllerStage(Component):
         if p.shape != (b, g) or v.shape != (b, g):
             raise ValueError(f"controller {type(self.controller).__name__} returned p {p.shape}"
                              f" and v {v.shape}; expected ({b}, {g}) each")
-        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
+        if not (np.isfinite(p).all() and np.isfinite(v).all()):
             raise ValueError(f"controller {type(self.controller).__name__} returned a "
                              "non-finite setpoint")
-        gens = self.net.gens
         p_c, v_c = bound_setpoints(self.net, obs.p_lo_mw, obs.p_hi_mw, p, v)
         tol = 1e-9
         clipped = ((np.abs(p_c - p) > tol * (1 + np.abs(p))).sum(axis=1)
                    + (np.abs(v_c - v) > tol).sum(axis=1))
-        th = self.idx["thermal"]
+        n_th = self.idx["thermal"].size
         commit = (np.asarray(obs.thermal_on, bool) if act.commit is None
                   else np.asarray(act.commit, bool))
         self._out = {"gen_p_mw": p_c, "gen_vm_pu": v_c, "p_avail_mw": obs.p_avail_mw,
-                     "p_request_mw": thermal_request(p[:, th], commit, gens.p_max_mw[th]),
-                     "commit_request": shaped(commit, (b, th.size)).copy(),
+                     "p_request_mw": thermal_request(p[:, self._cols["thermal"]], commit,
+                                                     self._p_max_th),
+                     "commit_request": shaped(commit, (b, n_th)).copy(),
                      "n_clipped": clipped.astype(np.int64), **self._device_setpoints(act, b)}
 
     def _device_setpoints(self, act: Action, b: int) -> dict[str, np.ndarray]:

@@ -21,16 +21,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from twin.arrays import row_sum
+from twin.arrays import columns, row_sum
 from twin.control import Action, Controller, Observation
 
 
-def residual_load(obs: Observation, renewable: np.ndarray) -> np.ndarray:
+def residual_load(obs: Observation, renewable: np.ndarray | slice) -> np.ndarray:
     """(B,) load minus the available renewable power."""
     return row_sum(obs.p_load_mw) - row_sum(obs.p_avail_mw[:, renewable])
 
 
-def commitment(obs: Observation, thermal: np.ndarray, residual_mw: np.ndarray,
+def commitment(obs: Observation, thermal: np.ndarray | slice, residual_mw: np.ndarray,
                reserve_margin: float = 0.1) -> np.ndarray:
     """(B, N_T) thermal commitment: the largest available units until their ratings cover
     ``residual_mw`` (1 + ``reserve_margin``); the others are asked to shut down.
@@ -41,13 +41,14 @@ def commitment(obs: Observation, thermal: np.ndarray, residual_mw: np.ndarray,
     """
     p_max = np.asarray(obs.p_avail_mw)[:, thermal]        # p_max when up, 0 when failed
     rank = np.argsort(-p_max, axis=1, kind="stable")
-    cap = np.take_along_axis(p_max, rank, axis=1)
+    rows = np.arange(rank.shape[0])[:, None]               # (what take_along_axis builds)
+    cap = p_max[rows, rank]
     covered_before = np.cumsum(cap, axis=1) - cap
-    up = np.take_along_axis(np.asarray(obs.gen_available)[:, thermal], rank, axis=1)
+    up = np.asarray(obs.gen_available)[:, thermal][rows, rank]
     want_ranked = up & (covered_before < np.asarray(residual_mw)[:, None]
                         * (1.0 + reserve_margin))
     commit = np.empty_like(want_ranked)
-    np.put_along_axis(commit, rank, want_ranked, axis=1)
+    commit[rows, rank] = want_ranked
     return commit
 
 
@@ -70,15 +71,16 @@ class NominalController(Controller):
         th = self.thermal
         self.p_max_th = gens.p_max_mw[th]
         self.renewable = np.flatnonzero(self.kind != "thermal")
+        self._th_cols, self._ren_cols = columns(th), columns(self.renewable)
 
     def act(self, obs: Observation) -> Action:
         p = np.array(obs.p_hi_mw, dtype=float)            # renewables: all they have
         vm = np.full(p.shape, self.vm_pu)
-        th = self.thermal
-        if not th.size:
+        if not self.thermal.size:
             return Action(p_mw=p, vm_pu=vm)
-        residual = residual_load(obs, self.renewable)
-        commit = commitment(obs, self.thermal, residual, self.reserve_margin)
+        th = self._th_cols
+        residual = residual_load(obs, self._ren_cols)
+        commit = commitment(obs, th, residual, self.reserve_margin)
         # dispatch: the residual shared in proportion to the ratings of the committed units
         on = np.asarray(obs.thermal_on, bool) & commit
         devices = None

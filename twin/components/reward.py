@@ -21,6 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from twin import metrics
+from twin.arrays import columns, row_sum
 from twin.components.base import Component, Port
 from twin.grid import Network
 
@@ -60,6 +61,9 @@ class HourlyMetrics(Component):
         self.pv = np.flatnonzero(kind == "pv")
         self.renewable = np.concatenate([self.wind, self.pv])
         self.load_bus = np.setdiff1d(np.arange(net.n_bus), [net.slack])
+        # the same columns as slices where they are runs (views, not copies, each hour)
+        self._cols = {"renewable": columns(self.renewable), "thermal": columns(self.thermal),
+                      "load_bus": columns(self.load_bus)}
         self.weights = dict(w_vol=w_vol, w_rer=w_rer, w_gen=w_gen, penalty=penalty)
         self.c_mismatch = (c_reserve, c_penalty)
         # load (or, once per machine, compile) the costs' kernel at build, not in the first hour
@@ -86,10 +90,24 @@ class HourlyMetrics(Component):
         reserve and penalty costs, from the graded arrays: converged ``ok`` (B,); the
         renewables' dispatched and available power and quantile points; the thermal units'
         cost; the load buses', units' and branches' violation flags; the load buses' voltages.
-        What :meth:`grade` and the metaheuristics' screen (``controllers/screen.py``) share."""
-        reserve, pen = metrics.mismatch_costs(p_ren, quant, *self.c_mismatch)
-        violations = {"load_voltage": ok & vm_bad.any(axis=1), "gen_q": ok & q_bad.any(axis=1),
-                      "branch_rating": ok & br_bad.any(axis=1), "power_balance": ~ok}
+        ``quant`` (B, N_R, Q), or a tuple of its parts along the units (wind's, then PV's:
+        the costs of each part's rows are those of the whole). What :meth:`grade` and the
+        metaheuristics' screen (``controllers/screen.py``) share."""
+        if isinstance(quant, tuple):            # the rows of each part: the same numbers
+            parts = []
+            at = 0
+            for q in quant:
+                parts.append(metrics.mismatch_costs(p_ren[:, at:at + q.shape[1]], q,
+                                                    *self.c_mismatch))
+                at += q.shape[1]
+            reserve = np.concatenate([r for r, _ in parts], axis=1)
+            pen = np.concatenate([c for _, c in parts], axis=1)
+        else:
+            reserve, pen = metrics.mismatch_costs(p_ren, quant, *self.c_mismatch)
+        any_row = np.logical_or.reduce
+        violations = {"load_voltage": ok & any_row(vm_bad, axis=1),
+                      "gen_q": ok & any_row(q_bad, axis=1),
+                      "branch_rating": ok & any_row(br_bad, axis=1), "power_balance": ~ok}
         m = metrics.hourly_metrics(vm_load_pu=vm_load, p_act_ren_mw=np.minimum(p_ren, a_ren),
                                    p_avail_ren_mw=a_ren, thermal_cost=c_th,
                                    ren_cost=reserve + pen, violations=violations,
@@ -104,40 +122,39 @@ class HourlyMetrics(Component):
         to score candidate setpoints with exactly the reward the run records.
         """
         ok = np.asarray(inp["converged"], dtype=bool)
+        cols = self._cols
         gen_p = inp["gen_p_mw"]
-        avail = inp["p_avail_mw"]
-        p_ren = gen_p[:, self.renewable]
-        a_ren = avail[:, self.renewable]
-        p_th = gen_p[:, self.thermal]
+        p_ren = gen_p[:, cols["renewable"]]
+        a_ren = inp["p_avail_mw"][:, cols["renewable"]]
         c_th = inp["thermal_cost_per_h"]
-        quant = np.concatenate([inp["wind_p_quantiles_mw"], inp["solar_p_quantiles_mw"]], axis=1)
-        vm_bad = np.asarray(inp["vm_violation"], bool)[:, self.load_bus]
+        quant = (inp["wind_p_quantiles_mw"], inp["solar_p_quantiles_mw"])   # renewable's order
+        vm_bad = np.asarray(inp["vm_violation"], bool)[:, cols["load_bus"]]
         q_bad = np.asarray(inp["gen_q_violation"], bool)
         br_bad = np.asarray(inp["branch_overload"], bool)
-        vm_load = inp["vm_pu"][:, self.load_bus]
+        vm_load = inp["vm_pu"][:, cols["load_bus"]]
         m, violations, reserve, pen = self.terms(ok, p_ren, a_ren, quant, c_th, vm_bad, q_bad,
                                                  br_bad, vm_load)
         m["r_vol"] = np.where(ok, m["r_vol"], 0.0)
-        load = inp["p_load_mw"]
+        bad_ok = ok[:, None]
         return {
             "reward": m["reward"], "r_vol": m["r_vol"], "r_rer": m["r_rer"], "r_gen": m["r_gen"],
             "penalty": m["penalty"], "n_violated": m["n_violated"],
             "j_vol": np.where(ok, m["j_vol"], np.nan),
             "j_rer": m["j_rer"], "j_gen": m["j_gen"], "objective": m["objective"],
             **violations,
-            "n_vm_violations": (vm_bad & ok[:, None]).sum(axis=1),
-            "n_gen_q_violations": (q_bad & ok[:, None]).sum(axis=1),
-            "n_branch_overloads": (br_bad & ok[:, None]).sum(axis=1),
-            "p_load_mw": np.ascontiguousarray(load).sum(axis=1),
-            "p_renewable_avail_mw": np.ascontiguousarray(a_ren).sum(axis=1),
-            "p_renewable_mw": np.ascontiguousarray(p_ren).sum(axis=1),
-            "p_curtailed_mw": np.ascontiguousarray(np.maximum(a_ren - p_ren, 0.0)).sum(axis=1),
-            "p_thermal_mw": np.ascontiguousarray(p_th).sum(axis=1),
+            "n_vm_violations": (vm_bad & bad_ok).sum(axis=1),
+            "n_gen_q_violations": (q_bad & bad_ok).sum(axis=1),
+            "n_branch_overloads": (br_bad & bad_ok).sum(axis=1),
+            "p_load_mw": row_sum(inp["p_load_mw"]),
+            "p_renewable_avail_mw": row_sum(a_ren),
+            "p_renewable_mw": row_sum(p_ren),
+            "p_curtailed_mw": row_sum(np.maximum(a_ren - p_ren, 0.0)),
+            "p_thermal_mw": row_sum(gen_p[:, cols["thermal"]]),
             "p_slack_mw": np.asarray(inp["slack_p_mw"], float),
             "p_loss_mw": np.asarray(inp["p_loss_mw"], float),
             "balance_error_mw": np.asarray(inp["balance_error_mw"], float),
-            "thermal_cost": np.ascontiguousarray(c_th).sum(axis=1),
-            "renewable_cost": np.ascontiguousarray(reserve + pen).sum(axis=1),
-            "vm_min_pu": np.where(ok, vm_load.min(axis=1), np.nan),
-            "vm_max_pu": np.where(ok, vm_load.max(axis=1), np.nan),
+            "thermal_cost": row_sum(c_th),
+            "renewable_cost": row_sum(reserve + pen),
+            "vm_min_pu": np.where(ok, np.minimum.reduce(vm_load, axis=1), np.nan),
+            "vm_max_pu": np.where(ok, np.maximum.reduce(vm_load, axis=1), np.nan),
         }

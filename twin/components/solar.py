@@ -242,7 +242,8 @@ class SolarPV(Component):
         ``hours`` (B,), filled a day of the year at a time (elementwise: the same bits as an
         hour alone)."""
         days = hours // 24
-        for d in np.unique(days[~self._p_q_day_ready[days]]):
+        ready = self._p_q_day_ready[days]
+        for d in ([] if ready.all() else np.unique(days[~ready])):
             h = np.arange(24 * d, 24 * d + 24)
             g_q = self._ghi_clear[h][..., None] * self._kappa_q                  # (24, n, Q)
             self._p_q[h] = self.p_rated_mw[:, None] * np.minimum(

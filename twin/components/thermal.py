@@ -142,6 +142,8 @@ class ThermalUnits(Component):
         self.cost_a = _per_unit(cost_a, n, "cost_a")
         self.cost_b = _per_unit(cost_b, n, "cost_b")
         self.cost_c = _per_unit(cost_c, n, "cost_c")
+        self._window_now = (np.zeros((0, n)), np.zeros((0, n)))
+        """The ramp window of the state last published (what the next step starts from)."""
 
     # -- protocol -------------------------------------------------------------------------
     def _setup(self) -> None:
@@ -163,11 +165,13 @@ class ThermalUnits(Component):
         commit = shaped(self._in.get("commit_request", on0), shape, bool)
         available = shaped(self._in.get("available", True), shape, bool)
 
-        lo, hi = self._window(p0)
+        # the window and the flags of the state this step starts from: what the last publish
+        # computed from it
+        lo, hi = self._window_now
+        out = self._out
         p1, on1 = thermal_response(request, commit, available, on=on0, p_lo_mw=lo, p_hi_mw=hi,
-                                   p_min_mw=self.p_min_mw,
-                                   may_shut_down=self._may_shut_down(p0, on0, h0),
-                                   may_start_up=~on0 & (h0 >= self.min_down_h))
+                                   p_min_mw=self.p_min_mw, may_shut_down=out["can_shut_down"],
+                                   may_start_up=out["can_start_up"])
 
         self._p = p1
         self._on = on1
@@ -198,7 +202,7 @@ class ThermalUnits(Component):
 
     def _publish(self) -> None:
         p, on, h = self._p, self._on, self._hours_in_state
-        lo, hi = self._window(p)
+        lo, hi = self._window_now = self._window(p)
         cost = thermal_cost(p, self.cost_a, self.cost_b, self.cost_c, on=on)
         self._out = {
             "p_mw": p,

@@ -345,7 +345,8 @@ class WindFarm(Component):
         the power curve of the Weibull quantiles of the hour's copula shift, filled a day of
         the year at a time (the same elementwise arithmetic as an hour alone, so the same bits)."""
         days = hours // 24
-        for d in np.unique(days[~self._p_q_day_ready[days]]):
+        ready = self._p_q_day_ready[days]
+        for d in ([] if ready.all() else np.unique(days[~ready])):
             h = np.arange(24 * d, 24 * d + 24)
             x_q = self._shift[h][..., None] + self._scale[:, None] * self._u_normal  # (24, n, Q)
             speed_q = weibull_of_normal(x_q, self.weibull_k[:, None], self.weibull_c_m_s[:, None])
