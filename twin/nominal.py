@@ -40,7 +40,7 @@ def commitment(obs: Observation, thermal: np.ndarray | slice, residual_mw: np.nd
     go first. The thermal units enforce minimum up and down times themselves.
     """
     p_max = np.asarray(obs.p_avail_mw)[:, thermal]        # p_max when up, 0 when failed
-    rank = np.argsort(-p_max, axis=1, kind="stable")
+    rank = (-p_max).argsort(axis=1, kind="stable")
     rows = np.arange(rank.shape[0])[:, None]               # (what take_along_axis builds)
     cap = p_max[rows, rank]
     covered_before = np.cumsum(cap, axis=1) - cap
@@ -88,11 +88,12 @@ class NominalController(Controller):
             floor = row_sum(np.where(on, obs.p_lo_mw[:, th], 0.0))
             devices, residual = storage_first(obs, residual, floor)
         share = np.where(on, self.p_max_th, 0.0)
-        total = row_sum(share)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            target = np.where(total[:, None] > 0,
-                              share / total[:, None] * np.maximum(residual, 0.0)[:, None], 0.0)
-        p[:, th] = np.clip(target, obs.p_lo_mw[:, th], obs.p_hi_mw[:, th])
+        total = row_sum(share)[:, None]
+        some = total > 0                        # else no unit is on: nothing to share
+        part = np.divide(share, total, out=np.zeros_like(share), where=some)
+        target = np.where(some, part * np.maximum(residual, 0.0)[:, None], 0.0)
+        # np.clip's numbers, without its wrapper's cost
+        p[:, th] = np.minimum(np.maximum(target, obs.p_lo_mw[:, th]), obs.p_hi_mw[:, th])
         return Action(p_mw=p, vm_pu=vm, commit=commit, devices=devices)
 
 

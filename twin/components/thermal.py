@@ -54,7 +54,8 @@ def thermal_response(p_request_mw, commit, available, *, on, p_lo_mw, p_hi_mw, p
     shut = on & ~commit & may_shut_down
     start = ~on & commit & may_start_up & available
     on1 = ((on & ~shut) | start) & available
-    p1 = np.where(commit, np.clip(p_request_mw, p_lo_mw, p_hi_mw), p_lo_mw)
+    # np.clip's numbers (max, then min), without its wrapper's cost on the hour's path
+    p1 = np.where(commit, np.minimum(np.maximum(p_request_mw, p_lo_mw), p_hi_mw), p_lo_mw)
     p1 = np.where(start, p_min_mw, p1)
     return np.where(on1, p1, 0.0), on1
 
