@@ -14,11 +14,13 @@ feedback, e.g. the controller observing last hour's voltages); the order is
 the topological order of the undelayed connections, ties kept in the order
 the components were given.
 
-Within one SimPy time, events run in the order they were scheduled; each
-process schedules its next step right after stepping, so the order of the
-first hour is kept for the whole run. Scheduled input changes (a generator
-failure and its repair) are SimPy processes too and act at the start of their
-hour, before any component steps.
+The hour is one SimPy process that steps the components in that order, then
+lets the observers see it, and waits for the next hour (one event an hour, not
+one per component: the hour's order is the same, and the event loop's cost is
+paid once). Within one SimPy time, events run in the order they were scheduled;
+scheduled input changes (a generator failure and its repair) are SimPy
+processes created before the hour's and scheduled earlier, so they act at the
+start of their hour, before any component steps.
 
 A run may also stop inside an hour, just before one component steps (its
 inputs set): ``run(hours, pause_before=name)``, the way an FMI master holds a
@@ -216,9 +218,7 @@ class Scheduler:
         for ev in self.events:
             if ev.t_h > self.now_h or (ev.t_h == self.now_h and not resumed):
                 env.process(self._event_process(env, ev))
-        for k, name in enumerate(self.order):
-            env.process(self._component_process(env, self.components[name], wait=k < resumed))
-        env.process(self._observer_process(env, observers))
+        env.process(self._hour_process(env, observers, resumed))
         target = self.now_h + hours
         end = target + (self.dt_h if pause_before is not None else 0.0)
         if pause_before is not None and resumed and hours == 0:
@@ -250,51 +250,50 @@ class Scheduler:
             values[con.dst_port] = values[con.dst_port] + value if add else value
         return values
 
-    def _component_process(self, env: simpy.Environment, comp: Component, wait: bool = False):
-        name = comp.name
+    def _hour_process(self, env: simpy.Environment, observers, phase: int = 0):
+        """Each hour: every component from ``phase`` on (0, or where a paused hour resumes)
+        steps in order, then the observers see the hour."""
         spent = self.times.per_component
-        if wait:                        # it stepped in the paused hour before the pause
-            yield env.timeout(self.dt_h)
         while self._failure is None and self._paused_at is None:
             t_h = env.now
             if self._hour_start != t_h:
-                # first component of the hour: freeze last hour's outputs for delayed feeds
+                # the hour's first step: freeze last hour's outputs for delayed feeds
                 self._previous = {n: dict(o) for n, o in self._outputs.items()}
                 self._hour_start = t_h
                 self.hour_times = {}
-            t = time.perf_counter()
-            try:
-                comp.set_inputs(self._inputs(name, self._previous))
-                if name == self._pause_before and t_h == self._pause_hour:
-                    # hold it here: stop the run before any other event of this time (an
-                    # urgent stop event, as simpy's own run(until=...) schedules one)
-                    self._paused_at, self._phase = t_h, self.order.index(name)
-                    stop = env.event()
-                    stop.callbacks.append(simpy.core.StopSimulation.callback)
-                    stop._ok, stop._value = True, None
-                    env.schedule(stop, simpy.events.URGENT)
+            for k in range(phase, len(self.order)):
+                name = self.order[k]
+                comp = self.components[name]
+                t = time.perf_counter()
+                try:
+                    comp.set_inputs(self._inputs(name, self._previous))
+                    if name == self._pause_before and t_h == self._pause_hour:
+                        # hold it here: stop the run before any other event of this time
+                        # (an urgent stop event, as simpy's own run(until=...) schedules one)
+                        self._paused_at, self._phase = t_h, k
+                        stop = env.event()
+                        stop.callbacks.append(simpy.core.StopSimulation.callback)
+                        stop._ok, stop._value = True, None
+                        env.schedule(stop, simpy.events.URGENT)
+                        return
+                    comp.do_step(t_h, self.dt_h)
+                except ComponentError as exc:
+                    # stop this hour here: nothing downstream may step on stale inputs
+                    self._failure = exc
                     return
-                comp.do_step(t_h, self.dt_h)
-            except ComponentError as exc:
-                # stop this hour here: nothing downstream may step on stale inputs
-                self._failure = exc
-                return
-            self._outputs[name] = dict(comp.outputs())
-            if comp.messages:
-                self.event_log.extend((t_h, f"{name}: {m}") for m in comp.messages)
-                comp.messages = []
-            dt = time.perf_counter() - t
-            spent[name] += dt
-            self.hour_times[name] = dt
-            if self.trace is not None:
-                self.trace.append((t_h, name))
-            yield env.timeout(self.dt_h)
-
-    def _observer_process(self, env: simpy.Environment, observers):
-        while self._failure is None and self._paused_at is None:
+                self._outputs[name] = dict(comp.outputs())
+                if comp.messages:
+                    self.event_log.extend((t_h, f"{name}: {m}") for m in comp.messages)
+                    comp.messages = []
+                dt = time.perf_counter() - t
+                spent[name] += dt
+                self.hour_times[name] = dt
+                if self.trace is not None:
+                    self.trace.append((t_h, name))
+            phase = 0
             t = time.perf_counter()
             for obs in observers:
-                obs(env.now, self._outputs)
+                obs(t_h, self._outputs)
             self.times.observers += time.perf_counter() - t
             yield env.timeout(self.dt_h)
 
