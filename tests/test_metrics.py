@@ -201,3 +201,26 @@ def test_mismatch_costs_equal_numpys_pairwise_mean_bit_for_bit(q):
         for g, ref in zip(got, _mismatch_numpy(p, w, 1.5, 3.0)):
             assert np.array_equal(g, ref, equal_nan=True)
             assert np.array_equal(np.signbit(g), np.signbit(ref))
+
+
+def test_pairwise_sum_adds_in_numpys_order():
+    """Every length up to past two halvings, on values of mixed magnitude (where the order
+    shows in the last bits)."""
+    from twin.arrays import pairwise_sum
+
+    rng = np.random.default_rng(5)
+    for n in list(range(0, 300)) + [1000, 4097, 20000]:
+        x = rng.standard_normal(n) * 10.0 ** rng.integers(-8, 8, n)
+        assert pairwise_sum(x, 0, n) == np.add.reduce(x), n
+        if n > 3:
+            assert pairwise_sum(x, 3, n - 3) == np.add.reduce(x[3:]), n
+
+
+def test_columns_is_a_slice_of_a_run_and_the_indices_otherwise():
+    from twin.arrays import columns
+
+    x = np.arange(24.0).reshape(2, 12)
+    assert columns(np.array([4, 5, 6])) == slice(4, 7)
+    for idx in ([4, 5, 6], [0, 2, 3], [3, 2], [7]):
+        assert np.array_equal(x[:, columns(np.array(idx))], x[:, idx])
+    assert isinstance(columns(np.array([0, 2])), np.ndarray)
