@@ -136,15 +136,16 @@ class HourlyMetrics(Component):
                                                  br_bad, vm_load)
         m["r_vol"] = np.where(ok, m["r_vol"], 0.0)
         bad_ok = ok[:, None]
+        count = np.add.reduce                   # what .sum runs: int64 counts of bools
         return {
             "reward": m["reward"], "r_vol": m["r_vol"], "r_rer": m["r_rer"], "r_gen": m["r_gen"],
             "penalty": m["penalty"], "n_violated": m["n_violated"],
             "j_vol": np.where(ok, m["j_vol"], np.nan),
             "j_rer": m["j_rer"], "j_gen": m["j_gen"], "objective": m["objective"],
             **violations,
-            "n_vm_violations": (vm_bad & bad_ok).sum(axis=1),
-            "n_gen_q_violations": (q_bad & bad_ok).sum(axis=1),
-            "n_branch_overloads": (br_bad & bad_ok).sum(axis=1),
+            "n_vm_violations": count(vm_bad & bad_ok, axis=1),
+            "n_gen_q_violations": count(q_bad & bad_ok, axis=1),
+            "n_branch_overloads": count(br_bad & bad_ok, axis=1),
             "p_load_mw": row_sum(inp["p_load_mw"]),
             "p_renewable_avail_mw": row_sum(a_ren),
             "p_renewable_mw": row_sum(p_ren),
