@@ -1,9 +1,8 @@
 """The co-simulation master: a SimPy environment that steps components hour by hour.
 
 The scheduler knows time, ordering and the component protocol
-(:mod:`twin.components.base`), and no physics. Components are SimPy
-processes; each hour they step in dependency order, the order of the
-connections between their ports:
+(:mod:`twin.components.base`), and no physics. Each hour the components
+step in dependency order, the order of the connections between their ports:
 
     weather and load -> controller -> thermal units -> power flow -> metrics
 
