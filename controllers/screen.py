@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from twin import metrics
+from twin.arrays import columns
 from twin.components.thermal import thermal_response
 from twin.grid.screen import PreparedBatch, Screened
 from twin.plant import bound_setpoints, dispatch, thermal_request
@@ -102,9 +103,9 @@ class HourScreen:
         self.load_bus = grader.load_bus
         # the columns the grading reads, as a slice where they are a run (a view, not a copy;
         # the grading's sums copy to C order first, twin.arrays.row_sum: the same bits)
-        self._lb_cols = _columns(self.load_bus)
-        self._ren_cols = _columns(self.ren)
-        self._th_cols = _columns(self.th)
+        self._lb_cols = columns(self.load_bus)
+        self._ren_cols = columns(self.ren)
+        self._th_cols = columns(self.th)
 
     def __call__(self, rows: np.ndarray, p_mw: np.ndarray, vm_pu: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
@@ -153,10 +154,3 @@ class HourScreen:
                                        res.branch_overload, res.vm_pu[:, lb])
         return m["reward"], ok
 
-
-def _columns(index: np.ndarray) -> "np.ndarray | slice":
-    """``index`` as the slice it equals where it is a run of consecutive columns."""
-    index = np.asarray(index)
-    if index.size and np.array_equal(index, np.arange(index[0], index[0] + index.size)):
-        return slice(int(index[0]), int(index[0]) + index.size)
-    return index
