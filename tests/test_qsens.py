@@ -122,6 +122,26 @@ def test_correction_pulls_a_noisy_action_back_inside(teacher_hours):
     assert after <= before // 10
 
 
+def test_correction_given_the_units_output_is_the_same_bit_for_bit(teacher_hours):
+    # the ddpg controller hands correct() the units' output it computed for the q window:
+    # the step must come out exactly as when correct() derives it, passes and all
+    tw, seen = teacher_hours
+    model, net = tw.controller.model, tw.net
+    rng = np.random.default_rng(1)
+    passes = 0
+    for obs, act, q in seen:
+        units = model.unit_output(obs, act.p_mw, act.commit)
+        lo, hi = q_window(net, units[0])
+        noisy = np.where(units[1], q + 0.2 * (hi - lo) * rng.standard_normal(q.shape), 0.0)
+        alone = correct(model, obs, act.p_mw, noisy, act.commit)
+        given = correct(model, obs, act.p_mw, noisy, act.commit, units=units)
+        for name in ("p_mw", "q_mvar", "vm_pu", "changed", "inside"):
+            assert np.array_equal(getattr(alone, name), getattr(given, name)), name
+        assert alone.n_power_flows == given.n_power_flows
+        passes += int(alone.changed.sum())
+    assert passes >= 10                 # the Newton passes ran, not only the first power flow
+
+
 def test_a_batch_equals_its_rows_alone_bit_for_bit(teacher_hours):
     tw, seen = teacher_hours
     net, model = tw.net, tw.controller.model

@@ -100,7 +100,8 @@ class ExternalController(Controller):
         lo, hi = q_window(self.net, p_out)
         q = lo + u_2 * (hi - lo)
         if self.correction is not None:
-            fixed = correct(self.model, obs, p, q, commit, limits=self.correction)
+            fixed = correct(self.model, obs, p, q, commit, limits=self.correction,
+                            units=(p_out, on))
             self.last_q_mvar = fixed.q_mvar
             return Action(p_mw=fixed.p_mw, vm_pu=fixed.vm_pu, commit=commit)
         held = v_setpoints(self.model, obs, p, q, commit, units=(p_out, on))

@@ -313,7 +313,7 @@ class HourModel:
         rows = np.arange(np.shape(obs.p_lo_mw)[0])
         p, _ = bound_setpoints(self.net, obs.p_lo_mw, obs.p_hi_mw, np.asarray(p_mw, float),
                                np.ones_like(np.asarray(p_mw, float)))
-        p, in_service, *_ = self._units(obs, rows, p, obs.gen_available, commit)
+        p, in_service, *_ = self._units(obs, rows, p, obs.gen_available, commit, cost=False)
         return p, in_service
 
     def warm_start(self, obs: Observation) -> np.ndarray:
@@ -321,19 +321,20 @@ class HourModel:
         grid published (:func:`twin.plant.next_start`)."""
         return np.asarray(obs.v_start_pu)
 
-    def _units(self, obs, s, p, available, commit):
+    def _units(self, obs, s, p, available, commit, *, cost: bool = True):
         """Bounded setpoints ``p`` to what the power flow takes: every unit's output and
-        service flag (:func:`twin.plant.dispatch`), the thermal fuel cost, and the thermal
-        units' output and commitment."""
+        service flag (:func:`twin.plant.dispatch`), the thermal fuel cost (None with
+        ``cost=False``), and the thermal units' output and commitment."""
         th = self.index["thermal"]
-        c_th = np.zeros((p.shape[0], th.size))
         if not th.size:
+            c_th = np.zeros((p.shape[0], 0))
             return dispatch(p, None, None, available, th) + (c_th, c_th, c_th > 0)
         on = np.asarray(obs.thermal_on, bool)[s]
         keep = on if commit is None else np.broadcast_to(np.asarray(commit, bool), on.shape)
         request = thermal_request(p[:, th], keep, self.net.gens.p_max_mw[th])
         p_th, on_th = self.thermal_output(obs, s, request, keep)
-        c_th = metrics.thermal_cost(p_th, self.cost_a, self.cost_b, self.cost_c, on=on_th)
+        c_th = (metrics.thermal_cost(p_th, self.cost_a, self.cost_b, self.cost_c, on=on_th)
+                if cost else None)
         gen_p, in_service = dispatch(p, p_th, on_th, available, th)
         return gen_p, in_service, c_th, p_th, on_th
 

@@ -59,18 +59,20 @@ class QSetpoints:
 
 def v_setpoints(model: "HourModel", obs: Observation, p_mw: np.ndarray, q_mvar: np.ndarray,
                 commit: np.ndarray | None = None, *,
-                units: tuple[np.ndarray, np.ndarray] | None = None) -> QSetpoints:
+                units: tuple[np.ndarray, np.ndarray] | None = None,
+                window: tuple[np.ndarray, np.ndarray] | None = None) -> QSetpoints:
     """The v setpoints (B, n_gen) under which every unit puts out ``q_mvar`` this hour.
 
     ``p_mw`` are the active requests (held inside the hour's bounds, thermal rules
     applied, as the run does); ``q_mvar`` is held inside each unit's :func:`q_window`
     at the output it then has. Rows whose power flow does not converge get 1.0 p.u.
     (the flat start) at every unit; a unit out of service gets 1.0 too (it holds nothing).
-    ``units``: ``model.unit_output(obs, p_mw, commit)`` where the caller has it already.
+    ``units``: ``model.unit_output(obs, p_mw, commit)`` where the caller has it already;
+    ``window``: ``q_window(net, units[0])`` likewise.
     """
     net = model.net
     p, on = model.unit_output(obs, p_mw, commit) if units is None else units
-    lo, hi = q_window(net, p)
+    lo, hi = q_window(net, p) if window is None or units is None else window
     q = np.where(on, np.clip(np.asarray(q_mvar, float), lo, hi), 0.0)
     opts = model.pf_options
     res = solve_batch(net, p_load_mw=obs.p_load_mw, q_load_mvar=obs.q_load_mvar, gen_p_mw=p,

@@ -9,6 +9,7 @@ power flow, and leaves an action that is already inside them untouched.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -54,8 +55,21 @@ class Correction:
         return self.setpoints.vm_pu
 
 
+_MAPS: "weakref.WeakKeyDictionary[Network, tuple]" = weakref.WeakKeyDictionary()
+
+
 def _maps(net: Network, sens: Sensitivities, renewable: np.ndarray):
-    """The z-space maps: the q block scaled by each unit's q width, the p block by p_max."""
+    """The z-space maps: the q block scaled by each unit's q width, the p block by p_max.
+    They depend on the network alone: built on a network's first pass and kept."""
+    key = renewable.tobytes()
+    got = _MAPS.get(net)
+    if got is None or got[0] != key:
+        got = (key, _build_maps(net, sens, renewable))
+        _MAPS[net] = got
+    return got[1]
+
+
+def _build_maps(net: Network, sens: Sensitivities, renewable: np.ndarray):
     gens = net.gens
     lo0, hi0 = q_window(net, np.zeros(net.n_gen))
     q_scale = np.maximum(hi0 - lo0, 1e-6)
@@ -67,52 +81,98 @@ def _maps(net: Network, sens: Sensitivities, renewable: np.ndarray):
     mf = np.concatenate([sens.flow_per_unit * q_scale[:, None],
                           sens.flow_per_unit[renewable] * p_scale[:, None]])
     is_p = np.concatenate([np.zeros(net.n_gen, bool), np.ones(renewable.size, bool)])
+    for a in (mv, mf, is_p, q_scale, p_scale):
+        a.setflags(write=False)
     return (mv, mf, is_p), q_scale, p_scale
 
 
 def optimise(model: "HourModel", obs: Observation, p_mw: np.ndarray, q_mvar: np.ndarray,
              commit: np.ndarray | None, limits: Limits, *, w_vm: float, w_anchor: float,
              q_ref_mvar: np.ndarray | None, curtail: bool, w_curtail: float, rho: float,
-             iterations: int, passes: int, only_outside: bool) -> Correction:
+             iterations: int, passes: int, only_outside: bool,
+             units: tuple[np.ndarray, np.ndarray] | None = None) -> Correction:
     """The passes shared by :func:`correct` (``w_vm = 0``, anchored at the proposal, rows
-    inside the limits skipped) and the ``qsens`` controller (voltages toward 1.0 p.u.)."""
+    inside the limits skipped) and the ``qsens`` controller (voltages toward 1.0 p.u.).
+    ``units``: ``model.unit_output(obs, p_mw, commit)`` where the caller has it already."""
     net = model.net
     sens = sensitivities(net)
     ren = model.index["renewable"]
-    maps, q_scale, p_scale = _maps(net, sens, ren)
-    p_out, on = model.unit_output(obs, p_mw, commit)
+    p_out, on = model.unit_output(obs, p_mw, commit) if units is None else units
     lo, hi = q_window(net, p_out)
     width = hi - lo
     a = limits.accept if only_outside else 1.0
     q_in = np.where(on, np.clip(np.asarray(q_mvar, float), lo + a * limits.q_margin * width,
                                 hi - a * limits.q_margin * width), 0.0)
-    qs = v_setpoints(model, obs, p_out, q_in, commit, units=(p_out, on))
-    n_pf = p_out.shape[0]
+    qs = v_setpoints(model, obs, p_out, q_in, commit, units=(p_out, on), window=(lo, hi))
     st = state_of(sens, qs.result)
     ok = inside(sens, st, limits, limits.accept)
     p_req = np.array(p_mw, dtype=float)
     p_req[:, ren] = p_out[:, ren]
-    q_new = q_in.copy()
-    changed = np.zeros(p_out.shape[0], dtype=bool)
-    todo = np.flatnonzero(~ok) if only_outside else np.arange(p_out.shape[0])
-    # the box: q in the window shrunk by the margin; renewables between their lower bound
-    # and the proposal (curtailment only, never more than asked)
-    q_lo = np.where(on, lo + limits.q_margin * width, 0.0) / q_scale
-    q_hi = np.where(on, hi - limits.q_margin * width, 0.0) / q_scale
-    p_lo = (np.minimum(obs.p_lo_mw[:, ren], p_out[:, ren]) if curtail else p_out[:, ren]) / p_scale
-    p_hi = p_out[:, ren] / p_scale
-    z_ref_q = (q_in if q_ref_mvar is None else np.asarray(q_ref_mvar, float)) / q_scale
-    # curtailment costs w_curtail per unit of the accommodation ratio p / p_avail that it
-    # takes (the reward's r_RER is a sum over units of exp(ratio): a MW off a unit with little
-    # available costs more), and also its square: without curvature in p the Newton model
-    # sees it as free, jumps to a deep curtailment and unwinds it one damped step at a time
-    avail = np.asarray(obs.p_avail_mw, float)[:, ren]
-    per_ratio = np.minimum(p_scale / np.maximum(avail, 1e-9), 1e3)     # ratio per unit of z
     n_b = p_out.shape[0]
-    w_a = np.concatenate([np.full((n_b, net.n_gen), w_anchor),
-                          max(w_anchor, 1.0) * per_ratio ** 2], axis=1)
-    w_c = np.concatenate([np.zeros((n_b, net.n_gen)), w_curtail * per_ratio], axis=1)
-    p_lo = np.where(avail > 1e-6, p_lo, p_hi)           # next to nothing available: not a choice
+    todo = np.flatnonzero(~ok) if only_outside else np.arange(n_b)
+    first = Correction(p_mw=p_req, q_mvar=q_in, setpoints=qs, changed=np.zeros(n_b, dtype=bool),
+                       inside=ok, n_power_flows=n_b)
+    if not todo.size:                      # every row inside: the proposal's power flow is final
+        return first
+    box = _Box(model, obs, p_out, on, (lo, hi), limits, q_ref_mvar=q_ref_mvar, curtail=curtail,
+               w_anchor=w_anchor, w_curtail=w_curtail)
+    return _passes(model, obs, commit, limits, first, st, todo, box, w_vm=w_vm, rho=rho,
+                   iterations=iterations, passes=passes)
+
+
+class _Box:
+    """The programme's bounds, anchor and weights in z space for every row (one pass's
+    :class:`~twin.sensitivity.newton.Problem` takes its rows' part), of the units' output
+    ``p_out``, service flags ``on`` and q ``window`` at that output."""
+
+    def __init__(self, model: "HourModel", obs: Observation, p_out: np.ndarray, on: np.ndarray,
+                 window: tuple[np.ndarray, np.ndarray], limits: Limits, *,
+                 q_ref_mvar: np.ndarray | None, curtail: bool, w_anchor: float,
+                 w_curtail: float) -> None:
+        net = model.net
+        ren = model.index["renewable"]
+        self.maps, self.q_scale, self.p_scale = _maps(net, sensitivities(net), ren)
+        q_scale, p_scale = self.q_scale, self.p_scale
+        self.p_out, self.on = p_out, on
+        lo, hi = window
+        width = hi - lo
+        # the box: q in the window shrunk by the margin; renewables between their lower bound
+        # and the proposal (curtailment only, never more than asked)
+        self.q_lo = np.where(on, lo + limits.q_margin * width, 0.0) / q_scale
+        self.q_hi = np.where(on, hi - limits.q_margin * width, 0.0) / q_scale
+        p_lo = (np.minimum(obs.p_lo_mw[:, ren], p_out[:, ren]) if curtail
+                else p_out[:, ren]) / p_scale
+        self.p_hi = p_out[:, ren] / p_scale
+        self.q_ref = None if q_ref_mvar is None else np.asarray(q_ref_mvar, float) / q_scale
+        # curtailment costs w_curtail per unit of the accommodation ratio p / p_avail that it
+        # takes (the reward's r_RER is a sum over units of exp(ratio): a MW off a unit with
+        # little available costs more), and also its square: without curvature in p the
+        # Newton model sees it as free, jumps to a deep curtailment and unwinds it one damped
+        # step at a time
+        avail = np.asarray(obs.p_avail_mw, float)[:, ren]
+        per_ratio = np.minimum(p_scale / np.maximum(avail, 1e-9), 1e3)   # ratio per unit of z
+        n_b = p_out.shape[0]
+        self.w_a = np.concatenate([np.full((n_b, net.n_gen), w_anchor),
+                                   max(w_anchor, 1.0) * per_ratio ** 2], axis=1)
+        self.w_c = np.concatenate([np.zeros((n_b, net.n_gen)), w_curtail * per_ratio], axis=1)
+        # next to nothing available: not a choice
+        self.p_lo = np.where(avail > 1e-6, p_lo, self.p_hi)
+
+
+def _passes(model: "HourModel", obs: Observation, commit: np.ndarray | None, limits: Limits,
+            first: Correction, st: State, todo: np.ndarray, box: _Box, *, w_vm: float,
+            rho: float, iterations: int, passes: int) -> Correction:
+    """The Newton passes of :func:`optimise` for the rows ``todo``, from the proposal's
+    power flow ``first`` (its operating point ``st``)."""
+    net = model.net
+    sens = sensitivities(net)
+    ren = model.index["renewable"]
+    q_scale, p_scale = box.q_scale, box.p_scale
+    p_out, on = box.p_out, box.on
+    p_req, q_new, ok, qs = first.p_mw, first.q_mvar.copy(), first.inside, first.setpoints
+    z_ref_q = q_new / q_scale if box.q_ref is None else box.q_ref
+    changed = np.zeros(p_out.shape[0], dtype=bool)
+    n_pf = first.n_power_flows
     for _ in range(passes):
         if not todo.size:
             break
@@ -120,13 +180,13 @@ def optimise(model: "HourModel", obs: Observation, p_mw: np.ndarray, q_mvar: np.
         z_lin = np.concatenate([q_new[todo] / q_scale, p_req[todo][:, ren] / p_scale], axis=1)
         prob = Problem(
             z_lin=z_lin,
-            z_ref=np.concatenate([z_ref_q[todo], p_hi[todo]], axis=1),
-            lo=np.concatenate([q_lo[todo], p_lo[todo]], axis=1),
-            hi=np.concatenate([q_hi[todo], p_hi[todo]], axis=1),
-            w_anchor=w_a[todo], w_curtail=w_c[todo], w_vm=w_vm, rho=rho)
+            z_ref=np.concatenate([z_ref_q[todo], box.p_hi[todo]], axis=1),
+            lo=np.concatenate([box.q_lo[todo], box.p_lo[todo]], axis=1),
+            hi=np.concatenate([box.q_hi[todo], box.p_hi[todo]], axis=1),
+            w_anchor=box.w_a[todo], w_curtail=box.w_c[todo], w_vm=w_vm, rho=rho)
         st_t = State(vm_pu=st.vm_pu[todo], p_mw=st.p_mw[todo], q_mvar=st.q_mvar[todo],
                      sign=st.sign[todo], converged=st.converged[todo])
-        z = _solve(sens, st_t, prob, limits, maps, iterations=iterations, z0=z_lin)
+        z = _solve(sens, st_t, prob, limits, box.maps, iterations=iterations, z0=z_lin)
         q_t = np.where(on[todo], z[:, :net.n_gen] * q_scale, 0.0)
         p_t = p_req[todo]
         p_t[:, ren] = np.minimum(z[:, net.n_gen:] * p_scale, p_out[todo][:, ren])
@@ -179,7 +239,8 @@ def _merge_state(st: State, part: State, rows: np.ndarray) -> State:
 def correct(model: "HourModel", obs: Observation, p_mw: np.ndarray, q_mvar: np.ndarray,
             commit: np.ndarray | None = None, *, limits: Limits | None = None,
             curtail: bool = True, iterations: int = 8, passes: int = 2, rho: float = 100.0,
-            w_curtail: float = 1.0) -> Correction:
+            w_curtail: float = 1.0, units: tuple[np.ndarray, np.ndarray] | None = None
+            ) -> Correction:
     """Pull a proposed action ``(p_mw, q_mvar)`` (B, n_gen) back inside the limits, with margins.
 
     1. q is held inside each unit's window (:func:`twin.reactive.q_window`) shrunk by
@@ -200,6 +261,7 @@ def correct(model: "HourModel", obs: Observation, p_mw: np.ndarray, q_mvar: np.n
     Costs one batched power flow for an action inside the limits, one more per pass for
     the rows that are not. ``limits``: :class:`Limits` (default margins 0.005 p.u.,
     3 % of the rating, 5 % of the q window). The sensitivities need a radial feeder.
+    ``units``: ``model.unit_output(obs, p_mw, commit)`` where the caller has it already.
     """
     limits = limits or Limits()
     limits.check("correct")
@@ -208,5 +270,5 @@ def correct(model: "HourModel", obs: Observation, p_mw: np.ndarray, q_mvar: np.n
                              ("w_curtail", w_curtail, 0.0, None)])
     return optimise(model, obs, p_mw, q_mvar, commit, limits, w_vm=0.0, w_anchor=1.0,
                     q_ref_mvar=None, curtail=curtail, w_curtail=w_curtail, rho=rho,
-                    iterations=iterations, passes=passes, only_outside=True)
+                    iterations=iterations, passes=passes, only_outside=True, units=units)
 
