@@ -138,12 +138,16 @@ class DDPGController(Controller):
         self._x_clip = norm.clip
         self._offsets_all = np.concatenate(self.offsets)
         self._grain_sizes = [int(o.size) for o in self.offsets]
-        self._dst = _window_slots(self.policy.keep, self._grain_sizes)
+        self._sources = [torch.from_numpy(_window_sources(self.policy.keep, t))
+                         for t in self._grain_sizes]
         self._work: _HourBuffers | None = None
         self.last_action: np.ndarray | None = None
         """(B, 2 n_gen) tanh action of the last hour as the policy gave it (before
         :func:`snap_bounds`), for diagnostics."""
         self._hist: np.ndarray | None = None
+        """(B, span, K) the last ``span`` hours' kept entries, normalised (a view of
+        :attr:`_hist_rows`, see :meth:`_new_history`)."""
+        self._hist_rows: torch.Tensor | None = None
         self._filled = 0
         self._load: tuple[np.ndarray, np.ndarray] | None = None
 
@@ -166,20 +170,28 @@ class DDPGController(Controller):
     def _windows(self, work: _HourBuffers) -> list[torch.Tensor]:
         """[X_t (B, K), recent, daily, weekly (B, N, T, F') channels-last], normalised, in
         ``work``'s arrays: the history holds normalised hours, so each grain costs one gather
-        from it and one scatter onto its (N, T, F') window, whose other entries stay zero."""
+        of its T hours and the history's zero row, and one fixed gather of those onto its
+        (N, T, F') window (:func:`_window_sources`; the entries no feature fills read 0)."""
         now = self._filled - 1
-        assert self._hist is not None                                        # act fills it first
-        hist = torch.from_numpy(self._hist)                                  # (B, span, K)
+        assert self._hist_rows is not None                                   # act fills it first
+        zero = np.array([self.span])                                         # the zero row
         pos = np.maximum(now - self._offsets_all, 0) % self.span            # oldest X pads the start
         start = 0
         for i, size in enumerate(self._grain_sizes):
-            packed = work.packed[i]                                          # (B, T, K)
-            torch.index_select(hist, 1, torch.from_numpy(pos[start:start + size]), out=packed)
-            work.windows[i].view(work.batch, -1).index_copy_(1, self._dst[i],
-                                                             packed.view(work.batch, -1))
+            rows = torch.from_numpy(np.concatenate([pos[start:start + size], zero]))
+            torch.index_select(self._hist_rows, 1, rows, out=work.packed[i])  # (B, T + 1, K)
+            torch.index_select(work.packed[i].view(work.batch, -1), 1, self._sources[i],
+                               out=work.windows[i].view(work.batch, -1))
             start += size
-        work.state[:, :self.flat_keep.size] = work.packed[0][:, -1]         # X_t: the latest hour
+        work.state[:, :self.flat_keep.size] = work.row       # X_t: the latest hour (offset 0)
         return [work.state, *work.windows]
+
+    def _new_history(self, b: int) -> None:
+        """A zeroed history for ``b`` scenarios: :attr:`_hist` (B, span, K) is a view of the
+        first ``span`` rows of :attr:`_hist_rows` (B, span + 1, K), whose last row stays 0."""
+        rows = np.zeros((b, self.span + 1, self.flat_keep.size), dtype=np.float32)
+        self._hist = rows[:, :self.span]
+        self._hist_rows = torch.from_numpy(rows)
 
     def act(self, obs: Observation) -> Action:
         load = (obs.p_load_mw, obs.q_load_mvar) if self._load is None else self._load
@@ -188,7 +200,7 @@ class DDPGController(Controller):
                           branch_q_mvar=obs.branch_q_mvar)
         b = x.shape[0]
         if self._hist is None:
-            self._hist = np.zeros((b, self.span, self.flat_keep.size), dtype=np.float32)
+            self._new_history(b)
         work = self._buffers(b)
         # the kept entries, rounded to float32 as the history stores them, then normalised
         raw = torch.from_numpy(x.reshape(b, -1)[:, self.flat_keep].astype(np.float32))
@@ -273,7 +285,11 @@ class DDPGController(Controller):
     def set_state(self, state: Mapping) -> None:
         super().set_state(state)
         self._filled = int(state["filled"])
-        self._hist = None if state["hist"] is None else np.array(state["hist"], dtype=np.float32)
+        self._hist = self._hist_rows = None
+        if state["hist"] is not None:
+            hist = np.asarray(state["hist"], dtype=np.float32)
+            self._new_history(hist.shape[0])
+            self._hist[...] = hist
         self._load = None if state["load"] is None else (np.array(state["load"][0], float),
                                                           np.array(state["load"][1], float))
 
@@ -288,27 +304,31 @@ def _standardise_into(out: torch.Tensor, x: torch.Tensor, mean: torch.Tensor, sc
     return torch.nan_to_num_(out, nan=0.0, posinf=clip, neginf=-clip).clamp_(-clip, clip)
 
 
-def _window_slots(keep: np.ndarray, grain_sizes: list[int]) -> list[torch.Tensor]:
-    """For each grain of T steps, where the packed (T, K) hours go in its flattened (N, T, F')
-    window: hour t's kept entry (n, f) at n T F' + t F' + f."""
+def _window_sources(keep: np.ndarray, t: int) -> np.ndarray:
+    """Where each entry (n, t', f) of a grain's flattened (N, T, F') window comes from in its
+    flattened (T + 1, K) hours, the last of them zero: a kept feature from hour t' at its
+    place among the kept entries (the order of ``flat_keep``), any other from the zero hour."""
+    keep = np.asarray(keep, dtype=bool)
     n, f = keep.shape
-    node, feature = np.nonzero(keep)                  # row-major, the order of flat_keep
-    return [torch.as_tensor((node[None, :] * t * f + np.arange(t)[:, None] * f
-                             + feature[None, :]).ravel())
-            for t in grain_sizes]
+    k = int(keep.sum())
+    place = np.zeros((n, f), dtype=np.int64)
+    place[keep] = np.arange(k)                        # row-major, the order of flat_keep
+    kept = np.broadcast_to(keep[:, None, :], (n, t, f))
+    return np.where(kept, np.arange(t)[None, :, None] * k + place[:, None, :], t * k).ravel()
 
 
 class _HourBuffers:
     """The arrays one hour of :class:`DDPGController` works in, for a batch of ``batch``,
-    allocated once: the normalised new hour (``row``), each grain's packed hours (``packed``,
-    (B, T, K)) and channels-last window (``windows``, (B, N, T, F'), zero where no entry is
-    kept), Z_t's kept entries (``hour``) and the actor's state [X_t, Z_t] (``state``)."""
+    allocated once: the normalised new hour (``row``), each grain's hours and a zero one
+    (``packed``, (B, T + 1, K)), its channels-last window
+    (``windows``, (B, N, T, F'), zero where no entry is kept), Z_t's kept entries (``hour``)
+    and the actor's state [X_t, Z_t] (``state``)."""
 
     def __init__(self, batch: int, n: int, f: int, grain_sizes: list[int], k: int, k_h: int
                  ) -> None:
         self.batch = batch
         self.row = torch.empty((batch, k))
-        self.packed = [torch.empty((batch, t, k)) for t in grain_sizes]
+        self.packed = [torch.empty((batch, t + 1, k)) for t in grain_sizes]
         self.windows = [torch.zeros((batch, n, t, f)) for t in grain_sizes]
         self.hour = torch.empty((batch, k_h))
         self.state = torch.empty((batch, k + k_h))
