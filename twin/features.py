@@ -114,40 +114,61 @@ def hour_features(net: Network, obs: "Observation", n_quantiles: int = HOUR_QUAN
     gens = net.gens
     b = np.shape(obs.p_load_mw)[0]
     n_q = int(n_quantiles)
-    at_bus = _unit_bus_matrix(net)                                     # (n_gen, N)
     z = np.zeros((b, net.n_bus, hour_feature_size(n_q)))
     z[:, :, 0] = np.asarray(obs.p_load_mw, float) / base
     z[:, :, 1] = np.asarray(obs.q_load_mvar, float) / base
     if gens.name:
         p_hi = np.asarray(obs.p_hi_mw, float)
-        for j, a in enumerate((obs.p_avail_mw, obs.p_lo_mw, p_hi)):
-            z[:, :, 2 + j] = (np.asarray(a, float) / base) @ at_bus
-        quant = np.asarray(obs.p_quantiles_mw, float) / base           # (B, n_gen, Q)
+        quant = np.asarray(obs.p_quantiles_mw, float)                  # (B, n_gen, Q)
         pick = np.round(np.linspace(0, quant.shape[-1] - 1, n_q)).astype(int)
-        quant = quant[:, :, pick]
-        z[:, :, 5:5 + n_q] = np.einsum("bgq,gn->bnq", quant, at_bus)
         q_lo, q_hi = gens.q_limits_mvar(p_hi)
-        z[:, :, 5 + n_q] = (q_lo / base) @ at_bus
-        z[:, :, 6 + n_q] = (q_hi / base) @ at_bus
-        if obs.gen_q_mvar is not None:
+        # the units' columns 2 .. 8 + n_q, (B, n_gen, 7 + n_q), then summed per bus
+        per_unit = np.empty((b, net.n_gen, 7 + n_q))
+        for j, a in enumerate((obs.p_avail_mw, obs.p_lo_mw, p_hi)):
+            per_unit[:, :, j] = np.asarray(a, float) / base
+        per_unit[:, :, 3:3 + n_q] = quant[:, :, pick] / base
+        per_unit[:, :, 3 + n_q] = q_lo / base
+        per_unit[:, :, 4 + n_q] = q_hi / base
+        seen_q = obs.gen_q_mvar is not None
+        if seen_q:
             q = np.asarray(obs.gen_q_mvar, float)
-            z[:, :, 7 + n_q] = (q / base) @ at_bus
+            per_unit[:, :, 5 + n_q] = q / base
             width = np.maximum(q_hi - q_lo, 1e-9)
-            place = np.clip(2.0 * (q - q_lo) / width - 1.0, -3.0, 3.0)
-            count = np.maximum(at_bus.sum(axis=0), 1.0)
-            z[:, :, 8 + n_q] = (place @ at_bus) / count
+            per_unit[:, :, 6 + n_q] = np.clip(2.0 * (q - q_lo) / width - 1.0, -3.0, 3.0)
+        cols = slice(2, 9 + n_q) if seen_q else slice(2, 7 + n_q)
+        _sum_at_buses(net, per_unit[:, :, :cols.stop - 2], z[:, :, cols])
+        if seen_q:
+            z[:, :, 8 + n_q] /= _units_at_bus(net)[1]                   # the bus's mean place
     hour = np.asarray(obs.hour_of_year, float) % 24.0
     z[:, :, 9 + n_q] = np.sin(2 * np.pi * hour / 24.0)[:, None]
     z[:, :, 10 + n_q] = np.cos(2 * np.pi * hour / 24.0)[:, None]
     return z
 
 
-def _unit_bus_matrix(net: Network) -> np.ndarray:
-    """(n_gen, N) 1 where unit g sits at bus n: sums per bus as one matrix product."""
-    cached = net.__dict__.get("_unit_bus_matrix")
+def _sum_at_buses(net: Network, per_unit: np.ndarray, out: np.ndarray) -> None:
+    """Add each unit's values (B, n_gen, C) to its bus's in ``out`` (B, N, C, zero).
+
+    The units are added in rounds, a bus's first unit in the first: a bus with one or two
+    units gets exactly what the product with the 0/1 unit-bus matrix gives (the other
+    units' terms are zeros, and two terms sum alike in either order), without the
+    product's n_gen x N multiplications."""
+    for units, buses in _units_at_bus(net)[0]:
+        out[:, buses] += per_unit[:, units]
+
+
+def _units_at_bus(net: Network) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray]:
+    """``(rounds, count)``: the units by round of :func:`_sum_at_buses` (round r: each bus's
+    r-th unit and that bus, no bus twice), and each bus's number of units, at least 1."""
+    cached = net.__dict__.get("_units_at_bus")         # networks are frozen; derived once
     if cached is None:
-        cached = np.zeros((net.n_gen, net.n_bus))
-        cached[np.arange(net.n_gen), np.asarray(net.gens.bus, int)] = 1.0
-        cached.setflags(write=False)
-        net.__dict__["_unit_bus_matrix"] = cached
+        bus = np.asarray(net.gens.bus, dtype=np.int64)
+        # a unit's round: how many units before it sit at its bus
+        rank = np.array([int(np.sum(bus[:g] == bus[g])) for g in range(bus.size)], dtype=np.int64)
+        rounds = [(np.flatnonzero(rank == r), bus[rank == r]) for r in range(int(rank.max(initial=-1)) + 1)]
+        count = np.maximum(np.bincount(bus, minlength=net.n_bus), 1).astype(float)
+        for units, buses in rounds:
+            units.setflags(write=False)
+            buses.setflags(write=False)
+        count.setflags(write=False)
+        cached = net.__dict__["_units_at_bus"] = (rounds, count)
     return cached
