@@ -327,8 +327,8 @@ class HourModel:
         ``cost=False``), and the thermal units' output and commitment."""
         th = self.index["thermal"]
         if not th.size:
-            c_th = np.zeros((p.shape[0], 0))
-            return dispatch(p, None, None, available, th) + (c_th, c_th, c_th > 0)
+            none = np.zeros((p.shape[0], 0))
+            return dispatch(p, None, None, available, th) + (none, none, none > 0)
         on = np.asarray(obs.thermal_on, bool)[s]
         keep = on if commit is None else np.broadcast_to(np.asarray(commit, bool), on.shape)
         request = thermal_request(p[:, th], keep, self.net.gens.p_max_mw[th])

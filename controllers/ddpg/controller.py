@@ -186,12 +186,14 @@ class DDPGController(Controller):
         work.state[:, :self.flat_keep.size] = work.row       # X_t: the latest hour (offset 0)
         return [work.state, *work.windows]
 
-    def _new_history(self, b: int) -> None:
-        """A zeroed history for ``b`` scenarios: :attr:`_hist` (B, span, K) is a view of the
-        first ``span`` rows of :attr:`_hist_rows` (B, span + 1, K), whose last row stays 0."""
+    def _new_history(self, b: int) -> np.ndarray:
+        """A zeroed history for ``b`` scenarios, set as :attr:`_hist` (B, span, K) and returned:
+        a view of the first ``span`` rows of :attr:`_hist_rows` (B, span + 1, K), whose last
+        row stays 0."""
         rows = np.zeros((b, self.span + 1, self.flat_keep.size), dtype=np.float32)
-        self._hist = rows[:, :self.span]
         self._hist_rows = torch.from_numpy(rows)
+        self._hist = rows[:, :self.span]
+        return self._hist
 
     def act(self, obs: Observation) -> Action:
         load = (obs.p_load_mw, obs.q_load_mvar) if self._load is None else self._load
@@ -199,13 +201,12 @@ class DDPGController(Controller):
                           q_load_mvar=load[1], branch_p_mw=obs.branch_p_mw,
                           branch_q_mvar=obs.branch_q_mvar)
         b = x.shape[0]
-        if self._hist is None:
-            self._new_history(b)
+        hist = self._new_history(b) if self._hist is None else self._hist
         work = self._buffers(b)
         # the kept entries, rounded to float32 as the history stores them, then normalised
         raw = torch.from_numpy(x.reshape(b, -1)[:, self.flat_keep].astype(np.float32))
         _standardise_into(work.row, raw, self._x_mean, self._x_scale, self._x_clip)
-        self._hist[:, self._filled % self.span] = work.row.numpy()
+        hist[:, self._filled % self.span] = work.row.numpy()
         self._filled += 1
         self._load = (np.array(obs.p_load_mw, float), np.array(obs.q_load_mvar, float))
         windows = self._windows(work)
@@ -287,9 +288,8 @@ class DDPGController(Controller):
         self._filled = int(state["filled"])
         self._hist = self._hist_rows = None
         if state["hist"] is not None:
-            hist = np.asarray(state["hist"], dtype=np.float32)
-            self._new_history(hist.shape[0])
-            self._hist[...] = hist
+            saved = np.asarray(state["hist"], dtype=np.float32)
+            self._new_history(saved.shape[0])[...] = saved
         self._load = None if state["load"] is None else (np.array(state["load"][0], float),
                                                           np.array(state["load"][1], float))
 
