@@ -153,13 +153,8 @@ def _curves(out: Path, groups, title: str) -> Path:
                 rewards = _column(out / "runs" / r["run"] / "train_log.csv", "reward")
                 curves.append(moving_average(rewards, 100))
             series[g] = curves
-        _plot_bands(ax, series)
-        ax.set_xlabel("episode")
-        ax.set_ylabel("episode reward, mean of the last min(100, n)")
-        ax.set_title(f"{title}: {name}" if title else name)
-        ax.grid(alpha=0.3)
-        if members:
-            ax.legend(fontsize=8, loc="lower right")
+        _panel(ax, series, "episode", "episode reward, mean of the last min(100, n)",
+               f"{title}: {name}" if title else name)
     fig.tight_layout()
     return _save(fig, out / "curves.png")
 
@@ -170,15 +165,22 @@ def _eval_plot(out: Path, groups, title: str, eval_hours: int) -> Path:
     for ax, (name, members) in zip(axes[0], panels):
         series = {g: [_eval_mean(out / "runs" / r["run"] / "eval_hourly.csv")[:eval_hours]
                       for r in groups[g]] for g in members}
-        _plot_bands(ax, series)
-        ax.set_xlabel("evaluation hour")
-        ax.set_ylabel("reward of the hour (Eq. reward_func)")
-        ax.set_title(f"{title}: {name}, evaluation" if title else name)
-        ax.grid(alpha=0.3)
-        if members:
-            ax.legend(fontsize=8, loc="lower right")
+        _panel(ax, series, "evaluation hour", "reward of the hour (Eq. reward_func)",
+               f"{title}: {name}, evaluation" if title else name)
     fig.tight_layout()
     return _save(fig, out / "eval_reward.png")
+
+
+def _panel(ax, series: dict, xlabel: str, ylabel: str, title: str) -> None:
+    """One panel: each group's mean and band (:func:`_plot_bands`), labelled, with a legend
+    where there are groups."""
+    _plot_bands(ax, series)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    if series:
+        ax.legend(fontsize=8, loc="lower right")
 
 
 def _fmt(mean: float, half: float, digits: int) -> str:
