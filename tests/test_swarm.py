@@ -279,3 +279,49 @@ def test_the_screened_flags_are_those_of_the_result_bit_for_bit(case, enforce):
     for name in ("converged", "vm_violation", "gen_q_violation", "branch_overload"):
         flag = np.asarray(getattr(got, name))
         assert 0 < flag.sum() < flag.size, name
+
+
+def test_flags_at_their_limits_are_those_of_the_result_bit_for_bit(monkeypatch):
+    """Branch ratings and reactive limits put on a candidate's own flows and outputs, where
+    the screen's compiled pass cannot tell the side by its rounding: it says so, and the flags
+    are still the result's (numpy's arithmetic)."""
+    import dataclasses
+
+    from twin.grid import load_case, solve_batch
+    from twin.grid import screen as grid_screen
+    base = load_case("ieee69")
+    rng = np.random.default_rng(3)
+    n_p = 8
+    loads = base.p_load_mw * rng.uniform(0.5, 1.5, (1, base.n_bus))
+    start = np.ones((1, base.n_bus), complex)
+    gen_p = base.gens.p_max_mw * rng.uniform(0, 1, (n_p, base.n_gen))
+    gen_v = rng.uniform(0.99, 1.01, (n_p, base.n_gen))
+    on = np.ones((n_p, base.n_gen), bool)
+    kw = dict(p_load_mw=loads, q_load_mvar=base.q_load_mvar[None], v_init=start, max_iter=8)
+    first = solve_batch(base, gen_p_mw=gen_p, gen_vm_pu=gen_v, gen_in_service=on,
+                        **{k: np.repeat(a, n_p, axis=0) if k != "max_iter" else a
+                           for k, a in kw.items()})
+    # every rating and upper reactive limit a hair below candidate 0's flow and output: over
+    # by 1e-12 of them, inside the compiled pass's band
+    s0 = np.maximum(first.s_from_mva, first.s_to_mva)[0]
+    q0 = first.gen_q_mvar[0]
+    gens = dataclasses.replace(base.gens, q_max_mvar=q0 - 1e-6 - 1e-12 * np.abs(q0),
+                               q_min_mvar=np.minimum(base.gens.q_min_mvar, q0 - 1.0),
+                               s_max_mva=np.full(base.n_gen, np.inf))
+    net = dataclasses.replace(base, rate_mva=s0 * (1 - 1e-12) / (1 + 1e-9), gens=gens)
+    undecided = []
+    compiled = grid_screen._flag_rows
+
+    def spy(*args):
+        undecided.append(compiled(*args))
+        return undecided[-1]
+    monkeypatch.setattr(grid_screen, "_flag_rows", spy)
+    flow = grid_screen.PreparedBatch(net, **kw)
+    got = flow.screen(np.zeros(n_p, np.intp), gen_p, gen_v, on)
+    want = solve_batch(net, gen_p_mw=gen_p, gen_vm_pu=gen_v, gen_in_service=on,
+                       **{k: np.repeat(a, n_p, axis=0) if k != "max_iter" else a
+                          for k, a in kw.items()})
+    assert undecided and undecided[0] > 0
+    for name in ("vm_violation", "gen_q_violation", "branch_overload"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+    assert got.branch_overload[0].all() and got.gen_q_violation[0].all()

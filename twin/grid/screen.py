@@ -14,14 +14,19 @@ records.
 An optimizer grades a candidate by a few flags and the load buses' voltages, not by every
 quantity a result derives (every branch's flows, every bus's injection).
 :meth:`PreparedBatch.screen` returns those alone, as a :class:`Screened`: the same arithmetic
-as :class:`~twin.grid.PowerFlowResult` on the columns they need (the units' buses of the
-injections, computed from the same rows of the admittance matrix), so the same bits.
+as :class:`~twin.grid.PowerFlowResult` for the voltages, and the same flags. The flags come
+from one compiled pass over the candidates (:func:`_flag_rows`: a branch's flows, a unit's
+injection from its bus's row of the admittance matrix, never a whole result's), which decides
+a flag only where its quantity lies clearly on one side of its limit. A population with a
+quantity too near a limit to tell by that pass's rounding is flagged by the result's own numpy
+arithmetic instead (:meth:`PreparedBatch._flags`), so each flag is the result's, bit for bit.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from twin.grid import _radial, powerflow
@@ -29,6 +34,11 @@ from twin.grid.network import Network
 from twin.grid.results import PowerFlowResult
 
 __all__ = ["PreparedBatch", "Screened"]
+
+UNDECIDED_REL = 1e-9
+"""The band about a limit, relative to the sizes of the terms its quantity is summed from,
+inside which :func:`_flag_rows` leaves the flag to numpy. Both roundings are within some
+1e-15 of those sizes of the exact value, so outside the band they fall on the same side."""
 
 
 @dataclass(frozen=True)
@@ -48,6 +58,76 @@ class Screened:
     """(P, n_branch) bool."""
     gen_p_mw: np.ndarray
     """(P, n_gen) active output (0 out of service)."""
+
+
+@numba.njit(cache=True, nogil=True)
+def _flag_rows(v, vm, vm_low, vm_high, slack, f_bus, t_bus, yff, yft, ytf, ytt, y_branch,
+               rate, rate_band, base_mva, y_ptr, y_col, y_val, gen_bus, q_load, q_fixed, q_min,
+               q_set, pv_1, q_low, q_high, on, vm_bad, overload, q_bad):  # pragma: no cover
+    """The screen's flags of every candidate row of ``v`` in one pass, into ``vm_bad``,
+    ``overload`` and ``q_bad``; returns how many flags it could not decide (left False).
+
+    - ``vm_bad``: ``vm`` (numpy's ``|v|``) outside ``[vm_low, vm_high]``, the slack False:
+      comparisons of the given numbers, exact.
+    - ``overload``: either end's apparent power of a branch (``PowerFlowResult._s_branch``)
+      above ``rate``.
+    - ``q_bad``: the reactive output of a unit in service (``PowerFlowResult._gen_q``: its
+      bus's injection from ``y_val``, the unit's row of the admittance matrix, and the terms
+      the solved state does not change) below ``q_low - 1e-6`` or above ``q_high + 1e-6``.
+
+    The last two are computed here in another order than numpy's; a flag whose quantity lies
+    within :data:`UNDECIDED_REL` of the sizes it is summed from (``y_branch``, the sum of a
+    branch's four admittances' sizes times the base power; ``rate_band``; the terms of q) is
+    counted as undecided.
+    """
+    n_p, n_bus = v.shape
+    n_gen = gen_bus.size
+    undecided = 0
+    for k in range(n_p):
+        for i in range(n_bus):
+            vm_bad[k, i] = vm[k, i] < vm_low[i] or vm[k, i] > vm_high[i]
+        vm_bad[k, slack] = False
+        for e in range(f_bus.size):
+            f, t = f_bus[e], t_bus[e]
+            vf, vt = v[k, f], v[k, t]
+            # |S| = base |V| |I| at each end: compared squared, in per unit of base
+            i_f = yff[e] * vf + yft[e] * vt
+            i_t = ytf[e] * vf + ytt[e] * vt
+            vf2, vt2 = vm[k, f] * vm[k, f], vm[k, t] * vm[k, t]
+            s2 = max(vf2 * (i_f.real * i_f.real + i_f.imag * i_f.imag),
+                     vt2 * (i_t.real * i_t.real + i_t.imag * i_t.imag))
+            band = y_branch[e] * (vf2 + vt2) + rate_band[e]
+            over = rate[e] + band
+            if s2 > over * over:
+                overload[k, e] = True
+            else:
+                overload[k, e] = False
+                under = rate[e] - band
+                if under <= 0.0 or s2 >= under * under:
+                    undecided += 1
+        for g in range(n_gen):
+            q_bad[k, g] = False
+            if not on[k, g]:
+                continue
+            current = 0j
+            size = 0.0
+            for j in range(y_ptr[g], y_ptr[g + 1]):
+                y, vj = y_val[j], v[k, y_col[j]]
+                current += y * vj
+                size += (abs(y.real) + abs(y.imag)) * (abs(vj.real) + abs(vj.imag))
+            vb = v[k, gen_bus[g]]
+            q_inj = (vb * np.conj(current)).imag * base_mva
+            q = q_set[k, g] + pv_1[k, g] * ((q_inj + q_load[k, g]) - q_fixed[k, g]
+                                            - q_min[k, g])
+            lo, hi = q_low[k, g] - 1e-6, q_high[k, g] + 1e-6
+            band = UNDECIDED_REL * (base_mva * (abs(vb.real) + abs(vb.imag)) * size
+                                    + abs(q_load[k, g]) + abs(q_fixed[k, g])
+                                    + abs(q_min[k, g]) + abs(q_set[k, g]) + abs(lo) + abs(hi))
+            if q < lo - band or q > hi + band:
+                q_bad[k, g] = True
+            elif not lo + band < q < hi - band:
+                undecided += 1
+    return undecided
 
 
 class PreparedBatch:
@@ -102,6 +182,20 @@ class PreparedBatch:
         self._q_kept: dict[bytes, tuple[np.ndarray, ...]] = {}
         span = gens.q_max_mvar - gens.q_min_mvar
         self._q_min = gens.q_min_mvar if bool(np.all(np.isfinite(span))) else 0.0
+        # the compiled pass's arrays (_flag_rows), contiguous as it takes them
+        admittance = tuple(np.ascontiguousarray(y, complex) for y in net.branch_admittance)
+        self._branches = (np.ascontiguousarray(net.f_bus, np.int64),
+                          np.ascontiguousarray(net.t_bus, np.int64), *admittance,
+                          UNDECIDED_REL * sum(np.abs(y) for y in admittance))
+        # ratings and their band in per unit of the base power, as _flag_rows compares them
+        self._rate_pu = self._rate / net.base_mva
+        self._rate_band = np.where(np.isfinite(self._rate_pu), UNDECIDED_REL * self._rate_pu,
+                                   0.0)
+        y_gen = self._ybus_gen.tocsr()
+        self._y_rows = (np.ascontiguousarray(y_gen.indptr, np.int64),
+                        np.ascontiguousarray(y_gen.indices, np.int64),
+                        np.ascontiguousarray(y_gen.data, complex))
+        self._gen_bus_i = np.ascontiguousarray(self._gen_bus, np.int64)
 
     def _fixed(self, rows: np.ndarray) -> tuple[np.ndarray, ...]:
         """The fixed arrays' rows ``rows``, gathered once for each arrangement of rows."""
@@ -174,8 +268,26 @@ class PreparedBatch:
         rows_in, (v, status, _, _, gq, vctl, _) = self._solved(rows, gen_p_mw, gen_vm_pu,
                                                                gen_in_service)
         vm = np.abs(v)
-        vm_bad = (vm < self._vm_low) | (vm > self._vm_high)
-        vm_bad[:, net.slack] = False
+        gen_p = gen_p_mw * gen_in_service
+        on = np.ascontiguousarray(gen_in_service, bool)
+        q_terms = self._q_terms(rows, rows_in[1], gq, vctl, on)
+        q_low, q_high = net.gens.q_limits_mvar(gen_p)
+        vm_bad = np.empty(vm.shape, bool)
+        overload = np.empty((vm.shape[0], net.f_bus.size), bool)
+        q_bad = np.empty(gen_p.shape, bool)
+        undecided = _flag_rows(v, vm, self._vm_low, self._vm_high, net.slack, *self._branches,
+                               self._rate_pu, self._rate_band, net.base_mva, *self._y_rows,
+                               self._gen_bus_i, *q_terms, np.ascontiguousarray(q_low),
+                               np.ascontiguousarray(q_high), on, vm_bad, overload, q_bad)
+        if undecided:
+            # a quantity too near its limit for the compiled pass's rounding: numpy's own
+            overload, q_bad = self._flags(v, q_terms, q_low, q_high, on)
+        return Screened(status == _radial.CONVERGED, vm, vm_bad, q_bad, overload, gen_p)
+
+    def _flags(self, v, q_terms, q_low, q_high, on) -> tuple[np.ndarray, np.ndarray]:
+        """The branch and reactive flags as :class:`~twin.grid.PowerFlowResult` computes them:
+        numpy's arithmetic, in its order."""
+        net = self.net
         # branch flows (PowerFlowResult._s_branch), both ends' apparent power against the rating
         yff, yft, ytf, ytt = net.branch_admittance
         vf = v[:, net.f_bus]
@@ -184,14 +296,10 @@ class PreparedBatch:
         st = vt * np.conj(ytf * vf + ytt * vt) * net.base_mva
         overload = np.maximum(np.abs(sf), np.abs(st)) > self._rate
         # the units' reactive output (PowerFlowResult._gen_q, one unit a bus) and its limits
-        gen_p = gen_p_mw * gen_in_service
-        b = self._gen_bus
-        v_b = v[:, b]
+        v_b = v[:, self._gen_bus]
         q_inj = (v_b * np.conj((self._ybus_gen @ v.T).T) * net.base_mva).imag
-        q_load, q_fixed, q_min, q_set, pv_1 = self._q_terms(rows, rows_in[1], gq, vctl,
-                                                            gen_in_service)
+        q_load, q_fixed, q_min, q_set, pv_1 = q_terms
         rest = (q_inj + q_load) - q_fixed - q_min
         q = q_set + pv_1 * rest
-        lo, hi = net.gens.q_limits_mvar(gen_p)
-        q_bad = ((q < lo - 1e-6) | (q > hi + 1e-6)) & gen_in_service
-        return Screened(status == _radial.CONVERGED, vm, vm_bad, q_bad, overload, gen_p)
+        q_bad = ((q < q_low - 1e-6) | (q > q_high + 1e-6)) & on
+        return overload, q_bad
