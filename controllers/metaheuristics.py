@@ -100,6 +100,7 @@ import math
 from collections.abc import Callable, Generator, Sequence
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 __all__ = ["OptimizeResult", "Search", "harris_hawks", "grey_wolf", "hho_search", "gwo_search",
@@ -378,6 +379,30 @@ def gwo_search(lower, upper, *, n_pop: int = 30, n_iter: int = 50, rng: np.rando
     return _gwo(lo, hi, int(n_pop), int(n_iter), rng, init)
 
 
+@numba.njit(cache=True, nogil=True)
+def _gwo_move(r, a, leaders, x, lo, hi, out):  # pragma: no cover (compiled)
+    """The pack's move, Eqs. (3.3)-(3.7), clipped into the box, into ``out`` (returned): for
+    every wolf i, dimension j and leader k, ``A = 2 a r1 - a``, ``D = |C X_k - X|`` with
+    ``C = 2 r2``, ``X_k' = X_k - A D``, and ``X(t+1) = (X_alpha' + X_beta' + X_delta') / 3``,
+    with ``r1 = r[0, k, i, j]``, ``r2 = r[1, k, i, j]``.
+
+    numpy's whole-array expressions of them, element by element in their order of operations
+    (the same bits), in one pass: the (3, P, D) temporaries of a dozen array operations cost
+    more than the arithmetic."""
+    two_a = 2.0 * a
+    for i in range(x.shape[0]):
+        for j in range(x.shape[1]):
+            x_ij = x[i, j]
+            total = 0.0
+            for k in range(3):
+                big_a = r[0, k, i, j] * two_a - a                    # Eq. (3.3)
+                dist = abs(r[1, k, i, j] * 2.0 * leaders[k, j] - x_ij)   # Eqs. (3.4), (3.5)
+                moved = leaders[k, j] - dist * big_a                 # Eq. (3.6)
+                total = moved if k == 0 else total + moved
+            out[i, j] = min(max(total / 3.0, lo[j]), hi[j])          # Eq. (3.7), clipped
+    return out
+
+
 def _gwo(lo: np.ndarray, hi: np.ndarray, n_pop: int, n_iter: int, rng: np.random.Generator,
          init) -> Search:
     dim = lo.size
@@ -393,20 +418,7 @@ def _gwo(lo: np.ndarray, hi: np.ndarray, n_pop: int, n_iter: int, rng: np.random
     for t in range(n_iter):
         a = 2.0 * (1.0 - t / n_iter)                           # linearly from 2 towards 0
         r = rng.random((2, 3, n_pop, dim))                    # r1, r2 per leader, wolf, dim
-        big_a = r[0]
-        big_a *= 2.0 * a
-        big_a -= a                                             # Eq. (3.3): A = 2 a r1 - a
-        d = r[1]
-        d *= 2.0                                               # Eq. (3.4): C = 2 r2
-        d *= leaders[:, None, :]
-        d -= x
-        np.abs(d, out=d)                                       # Eq. (3.5): D = |C X_k - X|
-        d *= big_a
-        xk = np.subtract(leaders[:, None, :], d, out=d)        # Eq. (3.6): X_k - A D
-        x = xk[0] + xk[1]
-        x += xk[2]
-        x /= 3.0                                               # Eq. (3.7)
-        _clip(x, lo, hi)
+        x = _gwo_move(r, a, leaders, x, lo, hi, np.empty((n_pop, dim)))
         fit = yield x
         n_evals += n_pop
         # leaders: the best three of the old leaders and the new pack (old ones win ties)

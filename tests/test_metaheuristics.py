@@ -254,3 +254,24 @@ def test_bad_arguments(name):
         _run(name, sphere, lo, hi, n_pop=0)
     with pytest.raises(ValueError):
         _run(name, sphere, lo, hi, n_iter=-1)
+
+
+def test_the_pack_move_is_numpys_arithmetic_bit_for_bit():
+    """GWO's compiled move gives what numpy's whole-array expressions of Eqs. (3.3)-(3.7)
+    give, bit for bit, on boxes with fixed dimensions and on points of many magnitudes."""
+    from twin.controllers.metaheuristics import _gwo_move
+    rng = np.random.default_rng(17)
+    for n_pop, dim in ((30, 34), (5, 1), (7, 12)):
+        scale = 10.0 ** rng.integers(-300, 300, dim)
+        lo, hi = -scale, scale * rng.uniform(0.5, 2.0, dim)
+        lo[::3] = hi[::3] = rng.uniform(-1, 1, lo[::3].size)           # fixed dimensions
+        x = np.clip(rng.uniform(-2, 2, (n_pop, dim)) * scale, lo, hi)
+        leaders = np.clip(rng.uniform(-2, 2, (3, dim)) * scale, lo, hi)
+        for a in (2.0, 1.3, 2.0 * (1 - 49 / 50), 0.0):
+            r = rng.random((2, 3, n_pop, dim))
+            big_a = 2.0 * a * r[0] - a
+            d = np.abs(2.0 * r[1] * leaders[:, None, :] - x) * big_a
+            xk = leaders[:, None, :] - d
+            want = np.clip((xk[0] + xk[1] + xk[2]) / 3.0, lo, hi)
+            got = _gwo_move(r, a, leaders, x, lo, hi, np.empty((n_pop, dim)))
+            assert got.tobytes() == want.tobytes()
