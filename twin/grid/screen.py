@@ -61,7 +61,7 @@ class Screened:
 
 
 @numba.njit(cache=True, nogil=True)
-def _flag_rows(v, vm, vm_low, vm_high, slack, f_bus, t_bus, yff, yft, ytf, ytt, y_branch,
+def _flag_rows(v, vm, vm_low, vm_high, slack, f_bus, t_bus, yff, yft, ytf, ytt, y_band,
                rate, rate_band, base_mva, y_ptr, y_col, y_val, gen_bus, q_load, q_fixed, q_min,
                q_set, pv_1, q_low, q_high, on, vm_bad, overload, q_bad):  # pragma: no cover
     """The screen's flags of every candidate row of ``v`` in one pass, into ``vm_bad``,
@@ -69,16 +69,17 @@ def _flag_rows(v, vm, vm_low, vm_high, slack, f_bus, t_bus, yff, yft, ytf, ytt, 
 
     - ``vm_bad``: ``vm`` (numpy's ``|v|``) outside ``[vm_low, vm_high]``, the slack False:
       comparisons of the given numbers, exact.
-    - ``overload``: either end's apparent power of a branch (``PowerFlowResult._s_branch``)
-      above ``rate``.
+    - ``overload``: either end's apparent power of a branch (``PowerFlowResult._s_branch``),
+      in per unit of ``base_mva``, above ``rate`` (per unit too).
     - ``q_bad``: the reactive output of a unit in service (``PowerFlowResult._gen_q``: its
       bus's injection from ``y_val``, the unit's row of the admittance matrix, and the terms
       the solved state does not change) below ``q_low - 1e-6`` or above ``q_high + 1e-6``.
 
-    The last two are computed here in another order than numpy's; a flag whose quantity lies
-    within :data:`UNDECIDED_REL` of the sizes it is summed from (``y_branch``, the sum of a
-    branch's four admittances' sizes times the base power; ``rate_band``; the terms of q) is
-    counted as undecided.
+    The last two are computed here in another order than numpy's (|S| as |V| |I|, compared
+    squared); a flag whose quantity lies within a band of its limit is counted as undecided:
+    for a branch ``y_band`` (:data:`UNDECIDED_REL` times the sum of its four admittances'
+    sizes) times both ends' |V|^2, plus ``rate_band``; for a unit :data:`UNDECIDED_REL` times
+    the sizes of the terms its q is summed from.
     """
     n_p, n_bus = v.shape
     n_gen = gen_bus.size
@@ -96,7 +97,7 @@ def _flag_rows(v, vm, vm_low, vm_high, slack, f_bus, t_bus, yff, yft, ytf, ytt, 
             vf2, vt2 = vm[k, f] * vm[k, f], vm[k, t] * vm[k, t]
             s2 = max(vf2 * (i_f.real * i_f.real + i_f.imag * i_f.imag),
                      vt2 * (i_t.real * i_t.real + i_t.imag * i_t.imag))
-            band = y_branch[e] * (vf2 + vt2) + rate_band[e]
+            band = y_band[e] * (vf2 + vt2) + rate_band[e]
             over = rate[e] + band
             if s2 > over * over:
                 overload[k, e] = True
@@ -183,18 +184,18 @@ class PreparedBatch:
         span = gens.q_max_mvar - gens.q_min_mvar
         self._q_min = gens.q_min_mvar if bool(np.all(np.isfinite(span))) else 0.0
         # the compiled pass's arrays (_flag_rows), contiguous as it takes them
-        admittance = tuple(np.ascontiguousarray(y, complex) for y in net.branch_admittance)
-        self._branches = (np.ascontiguousarray(net.f_bus, np.int64),
-                          np.ascontiguousarray(net.t_bus, np.int64), *admittance,
-                          UNDECIDED_REL * sum(np.abs(y) for y in admittance))
+        self._f_bus = np.ascontiguousarray(net.f_bus, np.int64)
+        self._t_bus = np.ascontiguousarray(net.t_bus, np.int64)
+        self._y_branch = tuple(np.ascontiguousarray(y, complex) for y in net.branch_admittance)
+        self._y_branch_band = UNDECIDED_REL * sum(np.abs(y) for y in self._y_branch)
         # ratings and their band in per unit of the base power, as _flag_rows compares them
         self._rate_pu = self._rate / net.base_mva
         self._rate_band = np.where(np.isfinite(self._rate_pu), UNDECIDED_REL * self._rate_pu,
                                    0.0)
         y_gen = self._ybus_gen.tocsr()
-        self._y_rows = (np.ascontiguousarray(y_gen.indptr, np.int64),
-                        np.ascontiguousarray(y_gen.indices, np.int64),
-                        np.ascontiguousarray(y_gen.data, complex))
+        self._y_gen_ptr = np.ascontiguousarray(y_gen.indptr, np.int64)
+        self._y_gen_col = np.ascontiguousarray(y_gen.indices, np.int64)
+        self._y_gen_val = np.ascontiguousarray(y_gen.data, complex)
         self._gen_bus_i = np.ascontiguousarray(self._gen_bus, np.int64)
 
     def _fixed(self, rows: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -275,9 +276,13 @@ class PreparedBatch:
         vm_bad = np.empty(vm.shape, bool)
         overload = np.empty((vm.shape[0], net.f_bus.size), bool)
         q_bad = np.empty(gen_p.shape, bool)
-        undecided = _flag_rows(v, vm, self._vm_low, self._vm_high, net.slack, *self._branches,
-                               self._rate_pu, self._rate_band, net.base_mva, *self._y_rows,
-                               self._gen_bus_i, *q_terms, np.ascontiguousarray(q_low),
+        yff, yft, ytf, ytt = self._y_branch
+        q_load, q_fixed, q_min, q_set, pv_1 = q_terms
+        undecided = _flag_rows(v, vm, self._vm_low, self._vm_high, net.slack, self._f_bus,
+                               self._t_bus, yff, yft, ytf, ytt, self._y_branch_band,
+                               self._rate_pu, self._rate_band, net.base_mva, self._y_gen_ptr,
+                               self._y_gen_col, self._y_gen_val, self._gen_bus_i, q_load,
+                               q_fixed, q_min, q_set, pv_1, np.ascontiguousarray(q_low),
                                np.ascontiguousarray(q_high), on, vm_bad, overload, q_bad)
         if undecided:
             # a quantity too near its limit for the compiled pass's rounding: numpy's own
