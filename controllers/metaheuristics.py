@@ -1,4 +1,5 @@
-"""Harris hawks optimisation and the grey wolf optimizer, batched, in numpy.
+"""Harris hawks optimisation and the grey wolf optimizer, batched, in numpy (GWO's move in one
+compiled pass, :func:`_gwo_move`, numpy's arithmetic in its order).
 
 Both minimise a ``fitness`` over a box ``lower <= x <= upper``. ``fitness``
 takes a whole population, an array (P, D), and returns (P,) values: in twin one
