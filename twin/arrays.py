@@ -143,3 +143,147 @@ def mismatch_rows(p, w, c_reserve, c_penalty, reserve, penalty):  # pragma: no c
             under[k] = -gap if -gap > 0.0 or gap != gap else 0.0
         reserve[i] = c_reserve * (pairwise_sum(over, 0, q) / q)
         penalty[i] = c_penalty * (pairwise_sum(under, 0, q) / q)
+
+
+# -- the hour's metrics, row by row ----------------------------------------------------------------
+# What :class:`twin.components.reward.HourlyMetrics` grades, in two passes over the rows with
+# numpy's exp between them (numpy's exp is kept: its bits may differ from the C library's,
+# which a compiled exp would call). They live here for the reason mismatch_rows does.
+# Rows of the float table the passes fill, by name (:data:`TERM_ROWS` gives the names):
+_J_VOL, _J_RER, _J_GEN, _R_VOL, _R_RER, _R_GEN, _PENALTY, _REWARD, _OBJECTIVE = range(9)
+_P_LOAD, _P_AVAIL, _P_REN, _P_CURT, _P_TH, _C_TH, _C_REN, _VM_MIN, _VM_MAX = range(9, 18)
+TERM_ROWS = ("j_vol", "j_rer", "j_gen", "r_vol", "r_rer", "r_gen", "penalty", "reward",
+             "objective", "p_load_mw", "p_renewable_avail_mw", "p_renewable_mw",
+             "p_curtailed_mw", "p_thermal_mw", "thermal_cost", "renewable_cost", "vm_min_pu",
+             "vm_max_pu")
+COUNT_ROWS = ("n_violated", "j_rer_units", "n_vm_violations", "n_gen_q_violations",
+              "n_branch_overloads")
+FLAG_ROWS = ("load_voltage", "gen_q", "branch_rating", "power_balance")
+
+
+@numba.njit(cache=True)
+def _mismatch_one(p, w, c_reserve, c_penalty, over, under):  # pragma: no cover (compiled)
+    """One row of :func:`mismatch_rows`: the reserve and penalty cost of ``p`` against the
+    quantile points ``w`` (Q,), with the scratch ``over``, ``under`` (at least Q long)."""
+    q = w.shape[0]
+    for k in range(q):
+        gap = p - w[k]
+        over[k] = gap if gap > 0.0 or gap != gap else 0.0          # np.maximum(gap, 0.0)
+        under[k] = -gap if -gap > 0.0 or gap != gap else 0.0
+    return (c_reserve * (pairwise_sum(over, 0, q) / q),
+            c_penalty * (pairwise_sum(under, 0, q) / q))
+
+
+@numba.njit(cache=True)
+def _count(flags, i, ok):  # pragma: no cover (compiled)
+    """The True entries of row ``i`` of ``flags`` where ``ok``, 0 otherwise."""
+    n = 0
+    if ok:
+        for k in range(flags.shape[1]):
+            n += flags[i, k]
+    return n
+
+
+@numba.njit(cache=True)
+def metric_rows(ok, p_ren, a_ren, q_w, q_s, c_th, vm_load, vm_bad, q_bad, br_bad, p_load,
+                p_th, c_reserve, c_penalty):  # pragma: no cover (compiled)
+    """The first pass: every term of the hour that needs no exp, and the exp's arguments.
+
+    Rows b of: ``ok`` (B,) converged; the renewables' dispatched ``p_ren`` and available
+    ``a_ren`` (B, N_R), wind's first, with their quantile points ``q_w`` (B, N_W, Q) and
+    ``q_s`` (B, N_R - N_W, Q'); the thermal costs ``c_th`` (B, N_T); the load buses'
+    voltages ``vm_load`` and flags ``vm_bad`` (B, N_L); the units' and branches' flags
+    ``q_bad``, ``br_bad``; ``p_load`` (B, n_bus) and the thermal outputs ``p_th`` for their
+    totals. Returns the float rows of :data:`TERM_ROWS` (those needing exp still empty),
+    the counts of :data:`COUNT_ROWS` and flags of :data:`FLAG_ROWS` (each (rows, B)), the
+    reserve and penalty costs (B, N_R), and the exp arguments (B, N_L + 2 N_R + N_T):
+    ``-dev2``, ``ratio``, ``-c_th``, ``-(reserve + penalty)`` of each row.
+
+    Each number is the one numpy gives for :func:`twin.metrics.hourly_metrics` and
+    :meth:`twin.components.reward.HourlyMetrics.grade`: the same operations in the same
+    order, every sum a contiguous row's :func:`pairwise_sum`."""
+    b, nr = p_ren.shape
+    nw, nl, nt = q_w.shape[1], vm_load.shape[1], c_th.shape[1]
+    width = nl + 2 * nr + nt
+    floats = np.empty((18, b))
+    counts = np.zeros((5, b), np.int64)
+    flags = np.zeros((4, b), np.bool_)
+    reserve = np.empty((b, nr))
+    penalty = np.empty((b, nr))
+    args = np.empty((b, width))
+    scratch = np.empty((4, max(nl, nr, 1)))
+    over = np.empty(max(q_w.shape[2], q_s.shape[2], 1))
+    under = np.empty(over.size)
+    for i in range(b):
+        dev2, ratio, c_ren, curt = scratch[0], scratch[1], scratch[2], scratch[3]
+        vm_lo = vm_hi = vm_load[i, 0] if nl else np.nan
+        for n in range(nl):
+            v = vm_load[i, n]
+            d = 1.0 - v
+            dev2[n] = d * d
+            args[i, n] = -dev2[n]
+            # np.minimum.reduce, np.maximum.reduce: a NaN, once met, is the result
+            if vm_lo == vm_lo and (v < vm_lo or v != v):
+                vm_lo = v
+            if vm_hi == vm_hi and (v > vm_hi or v != v):
+                vm_hi = v
+        units = 0
+        for j in range(nr):
+            p, a = p_ren[i, j], a_ren[i, j]
+            w = q_w[i, j] if j < nw else q_s[i, j - nw]
+            r, c = _mismatch_one(p, w, c_reserve, c_penalty, over, under)
+            reserve[i, j], penalty[i, j] = r, c
+            c_ren[j] = r + c
+            act = p if p < a or p != p else a                       # np.minimum(p, a)
+            ratio[j] = act / a if a > 0.0 else 1.0
+            units += a > 0.0
+            gap = a - p
+            curt[j] = gap if gap > 0.0 or gap != gap else 0.0     # np.maximum(gap, 0.0)
+            args[i, nl + j] = ratio[j]
+            args[i, nl + nr + nt + j] = -c_ren[j]
+        for k in range(nt):
+            args[i, nl + nr + k] = -c_th[i, k]
+        floats[_J_VOL, i] = np.sqrt(pairwise_sum(dev2, 0, nl))
+        floats[_J_RER, i] = pairwise_sum(ratio, 0, nr)
+        floats[_C_TH, i] = pairwise_sum(c_th[i], 0, nt)
+        floats[_C_REN, i] = pairwise_sum(c_ren, 0, nr)
+        floats[_J_GEN, i] = floats[_C_TH, i] + floats[_C_REN, i]
+        floats[_P_LOAD, i] = pairwise_sum(p_load[i], 0, p_load.shape[1])
+        floats[_P_AVAIL, i] = pairwise_sum(a_ren[i], 0, nr)
+        floats[_P_REN, i] = pairwise_sum(p_ren[i], 0, nr)
+        floats[_P_CURT, i] = pairwise_sum(curt, 0, nr)
+        floats[_P_TH, i] = pairwise_sum(p_th[i], 0, p_th.shape[1])
+        floats[_VM_MIN, i] = vm_lo
+        floats[_VM_MAX, i] = vm_hi
+        good = ok[i]
+        flags[0, i] = good and _count(vm_bad, i, True) > 0
+        flags[1, i] = good and _count(q_bad, i, True) > 0
+        flags[2, i] = good and _count(br_bad, i, True) > 0
+        flags[3, i] = not good
+        counts[0, i] = flags[0, i] + flags[1, i] + flags[2, i] + flags[3, i]
+        counts[1, i] = units
+        counts[2, i] = _count(vm_bad, i, good)
+        counts[3, i] = _count(q_bad, i, good)
+        counts[4, i] = _count(br_bad, i, good)
+    return floats, counts, flags, reserve, penalty, args
+
+
+@numba.njit(cache=True)
+def metric_exp_terms(floats, counts, ok, e, nl, nr, nt, w_vol, w_rer, w_gen,
+                     penalty):  # pragma: no cover (compiled)
+    """The second pass, into ``floats``: the reward terms of each row from ``e``, the exp of
+    :func:`metric_rows`' arguments, the penalty of its violated classes (``penalty`` each),
+    the reward (an unconverged row's without its voltage term) and the objective, Eqs.
+    (reward_func) and (optimization_obj) as :func:`twin.metrics.hourly_metrics` states them."""
+    for i in range(e.shape[0]):
+        r_vol = w_vol * np.sqrt(pairwise_sum(e[i], 0, nl))
+        r_rer = w_rer * pairwise_sum(e[i], nl, nr)
+        r_gen = w_gen * (pairwise_sum(e[i], nl + nr, nt) + pairwise_sum(e[i], nl + nr + nt, nr))
+        pen = penalty * counts[0, i]
+        reward = r_vol + r_rer + r_gen + pen
+        floats[_R_VOL, i], floats[_R_RER, i], floats[_R_GEN, i] = r_vol, r_rer, r_gen
+        floats[_PENALTY, i] = pen
+        floats[_REWARD, i] = reward if ok[i] else reward - r_vol
+        floats[_OBJECTIVE, i] = (w_vol / max(nl, 1) * floats[_J_VOL, i]
+                                 - w_rer / max(nr, 1) * floats[_J_RER, i]
+                                 + w_gen / max(nt + nr, 1) * floats[_J_GEN, i])

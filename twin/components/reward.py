@@ -1,9 +1,10 @@
 """The hour's metrics as a component: reward, objective terms, violations, energy.
 
 It reads the solved grid, the renewables' availability and forecast
-distributions, and the thermal units' output, and computes with
-:func:`twin.metrics.hourly_metrics` (paper Eq. reward_func and its penalty
-paragraph). The four penalised constraint classes are ``load_voltage``
+distributions, and the thermal units' output, and computes what
+:func:`twin.metrics.hourly_metrics` states (paper Eq. reward_func and its penalty
+paragraph) in two compiled passes over the rows (:func:`twin.arrays.metric_rows`), which
+give its numbers bit for bit. The four penalised constraint classes are ``load_voltage``
 (Eq. cons_load_voltage), ``gen_q`` (Eqs. cons_gen_reactive_power_*),
 ``branch_rating`` (Eq. cons_branch_flow) and ``power_balance`` (a power flow
 that did not converge, Eqs. cons_active/reactive_power_balance).
@@ -20,8 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from twin import metrics
-from twin.arrays import columns, row_sum
+from twin.arrays import (COUNT_ROWS, FLAG_ROWS, TERM_ROWS, columns, metric_exp_terms,
+                         metric_rows)
 from twin.components.base import Component, Port
 from twin.grid import Network
 
@@ -66,8 +67,10 @@ class HourlyMetrics(Component):
                       "load_bus": columns(self.load_bus)}
         self.weights = dict(w_vol=w_vol, w_rer=w_rer, w_gen=w_gen, penalty=penalty)
         self.c_mismatch = (c_reserve, c_penalty)
-        # load (or, once per machine, compile) the costs' kernel at build, not in the first hour
-        metrics.mismatch_costs(np.zeros((1, 1)), np.zeros((1, 1, 1)))
+        # load (or, once per machine, compile) the passes' kernels at build, not in the first hour
+        one = np.zeros((1, 1))
+        self.terms(np.ones(1, bool), one, one, np.zeros((1, 1, 1)), one, one > 0, one > 0,
+                   one > 0, one)
 
     @property
     def n_load(self) -> int:
@@ -93,27 +96,55 @@ class HourlyMetrics(Component):
         ``quant`` (B, N_R, Q), or a tuple of its parts along the units (wind's, then PV's:
         the costs of each part's rows are those of the whole). What :meth:`grade` and the
         metaheuristics' screen (``controllers/screen.py``) share."""
-        if isinstance(quant, tuple):            # the rows of each part: the same numbers
-            parts = []
-            at = 0
-            for q in quant:
-                parts.append(metrics.mismatch_costs(p_ren[:, at:at + q.shape[1]], q,
-                                                    *self.c_mismatch))
-                at += q.shape[1]
-            reserve = np.concatenate([r for r, _ in parts], axis=1)
-            pen = np.concatenate([c for _, c in parts], axis=1)
-        else:
-            reserve, pen = metrics.mismatch_costs(p_ren, quant, *self.c_mismatch)
-        any_row = np.logical_or.reduce
-        violations = {"load_voltage": ok & any_row(vm_bad, axis=1),
-                      "gen_q": ok & any_row(q_bad, axis=1),
-                      "branch_rating": ok & any_row(br_bad, axis=1), "power_balance": ~ok}
-        m = metrics.hourly_metrics(vm_load_pu=vm_load, p_act_ren_mw=np.minimum(p_ren, a_ren),
-                                   p_avail_ren_mw=a_ren, thermal_cost=c_th,
-                                   ren_cost=reserve + pen, violations=violations,
-                                   **self.weights)
-        m["reward"] = np.where(ok, m["reward"], m["reward"] - m["r_vol"])
-        return m, violations, reserve, pen
+        b = np.shape(ok)[0]
+        table, counts, flags, reserve, pen = self._rows(
+            ok, p_ren, a_ren, quant, c_th, vm_bad, q_bad, br_bad, vm_load,
+            np.zeros((b, 0)), np.zeros((b, 0)))
+        m = {k: table[_TERM[k]] for k in ("j_vol", "j_rer")}
+        m["j_rer_units"] = counts[_COUNT["j_rer_units"]]
+        m.update({k: table[_TERM[k]] for k in ("j_gen", "r_vol", "r_rer", "r_gen")})
+        m["n_violated"] = counts[_COUNT["n_violated"]]
+        m.update({k: table[_TERM[k]] for k in ("penalty", "reward", "objective")})
+        return m, dict(zip(FLAG_ROWS, flags)), reserve, pen
+
+    def _rows(self, ok, p_ren, a_ren, quant, c_th, vm_bad, q_bad, br_bad, vm_load, p_load,
+              p_th):
+        """The tables of :func:`twin.arrays.metric_rows` completed by
+        :func:`twin.arrays.metric_exp_terms`: (floats, counts, flags, reserve, penalty).
+        Shapes are checked here: the compiled passes trust them."""
+        f, flag = _floats, _flags
+        ok = flag(ok)
+        p_ren, a_ren, c_th, vm_load = f(p_ren), f(a_ren), f(c_th), f(vm_load)
+        vm_bad, q_bad, br_bad = flag(vm_bad), flag(q_bad), flag(br_bad)
+        b, n_r = p_ren.shape
+        parts = quant if isinstance(quant, tuple) else (quant,)
+        if len(parts) == 1:
+            parts = (parts[0], np.zeros((b, 0, 1)))
+        if len(parts) != 2:
+            raise ValueError(f"quant: one array or a tuple of two (wind's, PV's), got "
+                             f"{len(parts)} parts")
+        q_w, q_s = f(parts[0]), f(parts[1])
+        n_w = q_w.shape[1] if q_w.ndim == 3 else -1
+        expect = {"ok": (ok.shape, (b,)), "a_ren": (a_ren.shape, (b, n_r)),
+                  "quant": (q_w.shape[:2] + q_s.shape[:2], (b, n_w, b, n_r - n_w)),
+                  "c_th": (c_th.shape[:1], (b,)), "vm_bad": (vm_bad.shape, vm_load.shape),
+                  "vm_load": (vm_load.shape[:1], (b,)), "q_bad": (q_bad.shape[:1], (b,)),
+                  "br_bad": (br_bad.shape[:1], (b,)), "p_load": (np.shape(p_load)[:1], (b,)),
+                  "p_th": (np.shape(p_th)[:1], (b,))}
+        wrong = [f"{k} {got} (expected {want})" for k, (got, want) in expect.items()
+                 if got != want]
+        if (q_w.ndim != 3 or q_s.ndim != 3 or c_th.ndim != 2 or vm_load.ndim != 2
+                or q_bad.ndim != 2 or br_bad.ndim != 2 or not q_w.shape[2] or not q_s.shape[2]):
+            wrong.append("quant parts must be (B, n, Q >= 1); c_th, vm_load, q_bad, br_bad 2-D")
+        if wrong:
+            raise ValueError("metrics: shapes do not fit: " + "; ".join(wrong))
+        table, counts, flags, reserve, pen, args = metric_rows(
+            ok, p_ren, a_ren, q_w, q_s, c_th, vm_load, vm_bad, q_bad, br_bad, f(p_load),
+            f(p_th), *self.c_mismatch)
+        w = self.weights
+        metric_exp_terms(table, counts, ok, np.exp(args), vm_load.shape[1], n_r,
+                         c_th.shape[1], w["w_vol"], w["w_rer"], w["w_gen"], w["penalty"])
+        return table, counts, flags, reserve, pen
 
     def grade(self, inp) -> dict[str, np.ndarray]:
         """The outputs for inputs ``inp`` (a mapping of this component's input ports).
@@ -121,41 +152,40 @@ class HourlyMetrics(Component):
         The step's whole computation, also called by :class:`twin.hour.HourModel`
         to score candidate setpoints with exactly the reward the run records.
         """
-        ok = np.asarray(inp["converged"], dtype=bool)
         cols = self._cols
         gen_p = inp["gen_p_mw"]
-        p_ren = gen_p[:, cols["renewable"]]
-        a_ren = inp["p_avail_mw"][:, cols["renewable"]]
-        c_th = inp["thermal_cost_per_h"]
-        quant = (inp["wind_p_quantiles_mw"], inp["solar_p_quantiles_mw"])   # renewable's order
-        vm_bad = np.asarray(inp["vm_violation"], bool)[:, cols["load_bus"]]
-        q_bad = np.asarray(inp["gen_q_violation"], bool)
-        br_bad = np.asarray(inp["branch_overload"], bool)
-        vm_load = inp["vm_pu"][:, cols["load_bus"]]
-        m, violations, reserve, pen = self.terms(ok, p_ren, a_ren, quant, c_th, vm_bad, q_bad,
-                                                 br_bad, vm_load)
-        m["r_vol"] = np.where(ok, m["r_vol"], 0.0)
-        bad_ok = ok[:, None]
-        count = np.add.reduce                   # what .sum runs: int64 counts of bools
-        return {
-            "reward": m["reward"], "r_vol": m["r_vol"], "r_rer": m["r_rer"], "r_gen": m["r_gen"],
-            "penalty": m["penalty"], "n_violated": m["n_violated"],
-            "j_vol": np.where(ok, m["j_vol"], np.nan),
-            "j_rer": m["j_rer"], "j_gen": m["j_gen"], "objective": m["objective"],
-            **violations,
-            "n_vm_violations": count(vm_bad & bad_ok, axis=1),
-            "n_gen_q_violations": count(q_bad & bad_ok, axis=1),
-            "n_branch_overloads": count(br_bad & bad_ok, axis=1),
-            "p_load_mw": row_sum(inp["p_load_mw"]),
-            "p_renewable_avail_mw": row_sum(a_ren),
-            "p_renewable_mw": row_sum(p_ren),
-            "p_curtailed_mw": row_sum(np.maximum(a_ren - p_ren, 0.0)),
-            "p_thermal_mw": row_sum(gen_p[:, cols["thermal"]]),
-            "p_slack_mw": np.asarray(inp["slack_p_mw"], float),
-            "p_loss_mw": np.asarray(inp["p_loss_mw"], float),
-            "balance_error_mw": np.asarray(inp["balance_error_mw"], float),
-            "thermal_cost": row_sum(c_th),
-            "renewable_cost": row_sum(reserve + pen),
-            "vm_min_pu": np.where(ok, np.minimum.reduce(vm_load, axis=1), np.nan),
-            "vm_max_pu": np.where(ok, np.maximum.reduce(vm_load, axis=1), np.nan),
-        }
+        lb = cols["load_bus"]
+        table, counts, flags, _, _ = self._rows(
+            inp["converged"], gen_p[:, cols["renewable"]],
+            inp["p_avail_mw"][:, cols["renewable"]],
+            (inp["wind_p_quantiles_mw"], inp["solar_p_quantiles_mw"]),  # renewable's order
+            inp["thermal_cost_per_h"], inp["vm_violation"][:, lb], inp["gen_q_violation"],
+            inp["branch_overload"], inp["vm_pu"][:, lb], inp["p_load_mw"],
+            gen_p[:, cols["thermal"]])
+        out = dict(zip(TERM_ROWS, table))
+        out.update(zip(COUNT_ROWS, counts))
+        out.update(zip(FLAG_ROWS, flags))
+        failed = flags[_FLAG["power_balance"]]
+        if failed.any():               # no operating point: no voltage term, no voltages
+            out["r_vol"] = np.where(failed, 0.0, out["r_vol"])
+            for k in ("j_vol", "vm_min_pu", "vm_max_pu"):
+                out[k] = np.where(failed, np.nan, out[k])
+        out["p_slack_mw"] = np.asarray(inp["slack_p_mw"], float)
+        out["p_loss_mw"] = np.asarray(inp["p_loss_mw"], float)
+        out["balance_error_mw"] = np.asarray(inp["balance_error_mw"], float)
+        return {k: out[k] for k in OUTPUTS}
+
+
+_TERM = {k: i for i, k in enumerate(TERM_ROWS)}
+_COUNT = {k: i for i, k in enumerate(COUNT_ROWS)}
+_FLAG = {k: i for i, k in enumerate(FLAG_ROWS)}
+
+
+def _floats(x) -> np.ndarray:
+    """``x`` as a C-contiguous float array (itself where it is one): what the passes take."""
+    return np.ascontiguousarray(x, dtype=np.float64)
+
+
+def _flags(x) -> np.ndarray:
+    """``x`` as a C-contiguous bool array."""
+    return np.ascontiguousarray(x, dtype=np.bool_)
