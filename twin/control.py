@@ -28,12 +28,14 @@ from typing import Any, ClassVar, Mapping, Sequence
 
 import numpy as np
 
+import numba
+
 from twin.arrays import columns, shaped
 from twin.components.base import Component, Port, device_of
 from twin.errors import TwinError
 from twin.grid import Network
 from twin.hour import HourModel
-from twin.plant import bound_setpoints, join_start, thermal_request
+from twin.plant import bound_setpoints, join_start
 from twin.registry import resolve
 
 
@@ -231,7 +233,9 @@ class ControllerStage(Component):
         kind = np.array(net.gens.kind)
         self.idx = {k: np.flatnonzero(kind == k) for k in ("thermal", "wind", "pv")}
         self._cols = {k: columns(v) for k, v in self.idx.items()}
-        self._p_max_th = net.gens.p_max_mw[self.idx["thermal"]]
+        self._p_max_th = np.ascontiguousarray(net.gens.p_max_mw[self.idx["thermal"]], float)
+        self._index = tuple(np.ascontiguousarray(self.idx[k], np.int64)
+                            for k in ("thermal", "wind", "pv"))
         self.last_observation: Observation | None = None
 
     @staticmethod
@@ -270,25 +274,21 @@ class ControllerStage(Component):
 
     def observe(self, t_h: float) -> Observation:
         """The observation of the hour starting at ``t_h`` from the current inputs."""
-        inp, net, idx, cols = self._in, self.net, self.idx, self._cols
-        b, g = self.n_scenarios, net.n_gen
+        inp, idx = self._in, self.idx
+        b, g = self.n_scenarios, self.net.n_gen
         avail_gen = shaped(inp["gen_available"], (b, g), bool)
-        p_avail = np.zeros((b, g))
-        lo, hi = np.zeros((b, g)), np.zeros((b, g))
         q_w, q_s = inp["wind_p_quantiles_mw"], inp["solar_p_quantiles_mw"]
-        n_q = q_w.shape[-1] if idx["wind"].size else q_s.shape[-1]
-        quant = np.zeros((b, g, n_q))
-        if idx["thermal"].size:
-            th = cols["thermal"]
-            p_avail[:, th] = np.where(avail_gen[:, th], self._p_max_th, 0.0)
-            lo[:, th] = inp["thermal_p_lo_mw"]
-            hi[:, th] = inp["thermal_p_hi_mw"]
-            quant[:, th] = p_avail[:, th, None]
-        for kind, key in (("wind", "wind"), ("pv", "solar")):
-            if idx[kind].size:
-                k = cols[kind]
-                p_avail[:, k] = hi[:, k] = inp[f"{key}_p_avail_mw"]
-                quant[:, k] = inp[f"{key}_p_quantiles_mw"]
+        n_q = (q_w if idx["wind"].size else q_s).shape[-1]
+        n_t, n_w, n_s = (idx[k].size for k in ("thermal", "wind", "pv"))
+        given = (("thermal_p_lo_mw", (b, n_t)), ("thermal_p_hi_mw", (b, n_t)),
+                 ("wind_p_avail_mw", (b, n_w)), ("wind_p_quantiles_mw", (b, n_w, n_q)),
+                 ("solar_p_avail_mw", (b, n_s)), ("solar_p_quantiles_mw", (b, n_s, n_q)))
+        # a kind without units: its inputs are not read
+        arrays = [_contiguous(shaped(inp[key], shape), float) if shape[1] else np.zeros(shape)
+                  for key, shape in given]
+        p_avail, lo, hi, quant = _observed_bounds(_contiguous(avail_gen, bool), self._p_max_th,
+                                                  self._index, *arrays)
+        devices = self.devices
         return Observation(
             t_h=t_h, hour_of_year=self.hour_of_year(t_h), p_load_mw=inp["p_load_mw"],
             q_load_mvar=inp["q_load_mvar"], p_avail_mw=p_avail, p_lo_mw=lo, p_hi_mw=hi,
@@ -299,12 +299,12 @@ class ControllerStage(Component):
             gen_available=avail_gen,
             v_start_pu=join_start(inp["v_start_re_pu"], inp["v_start_im_pu"]),
             gen_q_mvar=inp.get("gen_q_mvar"),
-            devices=MappingProxyType({n: MappingProxyType({p: inp[f"{n}.{p}"] for p in d.observe
-                                                           if f"{n}.{p}" in inp})
-                                      for n, d in self.devices.items()}),
-            device_inputs=MappingProxyType({n: MappingProxyType({p: inp[f"{n}.{p}"] for p in ports
-                                                                 if f"{n}.{p}" in inp})
-                                            for n, ports in self.device_inputs.items()}))
+            devices=_NO_DEVICES if not devices else MappingProxyType({
+                n: MappingProxyType({p: inp[f"{n}.{p}"] for p in d.observe if f"{n}.{p}" in inp})
+                for n, d in devices.items()}),
+            device_inputs=_NO_DEVICES if not self.device_inputs else MappingProxyType({
+                n: MappingProxyType({p: inp[f"{n}.{p}"] for p in ports if f"{n}.{p}" in inp})
+                for n, ports in self.device_inputs.items()}))
 
     def _step(self, t_h: float, dt_h: float) -> None:
         obs = self.observe(t_h)
@@ -314,26 +314,23 @@ class ControllerStage(Component):
             self.messages.extend(self.controller.messages)
             self.controller.messages = []
         b, g = obs.p_avail_mw.shape
-        p = np.asarray(act.p_mw, dtype=float)
-        v = np.asarray(act.vm_pu, dtype=float)
+        p = _contiguous(act.p_mw, float)
+        v = _contiguous(act.vm_pu, float)
         if p.shape != (b, g) or v.shape != (b, g):
             raise ValueError(f"controller {type(self.controller).__name__} returned p {p.shape}"
                              f" and v {v.shape}; expected ({b}, {g}) each")
-        if not (np.isfinite(p).all() and np.isfinite(v).all()):
+        p_c, v_c = bound_setpoints(self.net, obs.p_lo_mw, obs.p_hi_mw, p, v)
+        commit = np.array(shaped(obs.thermal_on if act.commit is None else act.commit,
+                                 (b, self.idx["thermal"].size), bool))
+        clipped, finite, request = _held(p, v, p_c, v_c, commit, self.idx["thermal"],
+                                         self._p_max_th)
+        if not finite:
             raise ValueError(f"controller {type(self.controller).__name__} returned a "
                              "non-finite setpoint")
-        p_c, v_c = bound_setpoints(self.net, obs.p_lo_mw, obs.p_hi_mw, p, v)
-        tol = 1e-9
-        clipped = ((np.abs(p_c - p) > tol * (1 + np.abs(p))).sum(axis=1)
-                   + (np.abs(v_c - v) > tol).sum(axis=1))
-        n_th = self.idx["thermal"].size
-        commit = (np.asarray(obs.thermal_on, bool) if act.commit is None
-                  else np.asarray(act.commit, bool))
         self._out = {"gen_p_mw": p_c, "gen_vm_pu": v_c, "p_avail_mw": obs.p_avail_mw,
-                     "p_request_mw": thermal_request(p[:, self._cols["thermal"]], commit,
-                                                     self._p_max_th),
-                     "commit_request": shaped(commit, (b, n_th)).copy(),
-                     "n_clipped": clipped.astype(np.int64), **self._device_setpoints(act, b)}
+                     "p_request_mw": request, "commit_request": commit, "n_clipped": clipped}
+        if self.devices or act.devices:
+            self._out.update(self._device_setpoints(act, b))
 
     def _device_setpoints(self, act: Action, b: int) -> dict[str, np.ndarray]:
         """The action's device entries as the stage's outputs: (B,) each, NaN where not set."""
@@ -356,3 +353,74 @@ class ControllerStage(Component):
 
     def _set_state(self, state: Mapping) -> None:
         self.controller.set_state(state["controller"])
+
+
+_NO_DEVICES: Mapping[str, Mapping[str, np.ndarray]] = MappingProxyType({})
+
+
+def _contiguous(x, dtype) -> np.ndarray:
+    """``x`` as a C-contiguous array of ``dtype`` (itself where it is one): what the stage's
+    compiled helpers take, one signature for every controller."""
+    return np.ascontiguousarray(x, dtype=dtype)
+
+
+@numba.njit(cache=True)
+def _observed_bounds(avail_gen, p_max_th, index, th_lo, th_hi, w_avail, q_w, s_avail,
+                     q_s):  # pragma: no cover (compiled)
+    """Every unit's available power, bounds and quantile points (B, n_gen[, Q]) from its
+    kind's inputs, the columns ``index`` (thermal, wind, PV): a thermal unit shows p_max
+    when available (else 0) in every quantile and its ramp window; a renewable unit its
+    weather's available power as upper bound, 0 as lower. Copies and selections only."""
+    th, wind, pv = index
+    b, g = avail_gen.shape
+    n_q = q_w.shape[2]
+    p_avail = np.zeros((b, g))
+    lo = np.zeros((b, g))
+    hi = np.zeros((b, g))
+    quant = np.zeros((b, g, n_q))
+    for i in range(b):
+        for k in range(th.size):
+            j = th[k]
+            a = p_max_th[k] if avail_gen[i, j] else 0.0
+            p_avail[i, j] = a
+            lo[i, j] = th_lo[i, k]
+            hi[i, j] = th_hi[i, k]
+            quant[i, j, :] = a
+        for k in range(wind.size):
+            j = wind[k]
+            p_avail[i, j] = hi[i, j] = w_avail[i, k]
+            quant[i, j, :] = q_w[i, k, :]
+        for k in range(pv.size):
+            j = pv[k]
+            p_avail[i, j] = hi[i, j] = s_avail[i, k]
+            quant[i, j, :] = q_s[i, k, :]
+    return p_avail, lo, hi, quant
+
+
+@numba.njit(cache=True)
+def _held(p, v, p_c, v_c, commit, th, p_max_th):  # pragma: no cover (compiled)
+    """What the stage makes of the controller's setpoints ``p``, ``v`` (B, n_gen) and their
+    bounded values ``p_c``, ``v_c``: each row's count of entries held (beyond 1e-9,
+    relative for p), whether every setpoint is finite, and the thermal requests (B, N_T),
+    :func:`twin.plant.thermal_request`'s numbers (np.clip's rule: a NaN stays, a bound wins
+    a tie)."""
+    tol = 1e-9
+    b, g = p.shape
+    clipped = np.zeros(b, np.int64)
+    request = np.empty((b, th.size))
+    finite = True
+    for i in range(b):
+        n = 0
+        for j in range(g):
+            x, y = p[i, j], v[i, j]
+            finite = finite and np.isfinite(x) and np.isfinite(y)
+            n += abs(p_c[i, j] - x) > tol * (1.0 + abs(x))
+            n += abs(v_c[i, j] - y) > tol
+        clipped[i] = n
+        for k in range(th.size):
+            x = p[i, th[k]] if commit[i, k] else 0.0
+            if x == x:
+                x = x if x > 0.0 else 0.0
+                x = x if x < p_max_th[k] else p_max_th[k]
+            request[i, k] = x
+    return clipped, finite, request

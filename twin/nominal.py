@@ -19,9 +19,10 @@ itself: the learning environment's warm-up hours (:mod:`twin.env`).
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
-from twin.arrays import columns, row_sum
+from twin.arrays import columns, pairwise_sum, row_sum
 from twin.control import Action, Controller, Observation
 
 
@@ -39,17 +40,55 @@ def commitment(obs: Observation, thermal: np.ndarray | slice, residual_mw: np.nd
     within it); all thermal units share the paper's cost curve, so the largest
     go first. The thermal units enforce minimum up and down times themselves.
     """
-    p_max = np.asarray(obs.p_avail_mw)[:, thermal]        # p_max when up, 0 when failed
-    rank = (-p_max).argsort(axis=1, kind="stable")
-    rows = np.arange(rank.shape[0])[:, None]               # (what take_along_axis builds)
-    cap = p_max[rows, rank]
-    covered_before = np.cumsum(cap, axis=1) - cap
-    up = np.asarray(obs.gen_available)[:, thermal][rows, rank]
-    want_ranked = up & (covered_before < np.asarray(residual_mw)[:, None]
-                        * (1.0 + reserve_margin))
-    commit = np.empty_like(want_ranked)
-    commit[rows, rank] = want_ranked
+    p_max = np.ascontiguousarray(np.asarray(obs.p_avail_mw)[:, thermal], dtype=float)
+    up = np.ascontiguousarray(np.asarray(obs.gen_available)[:, thermal], dtype=bool)
+    residual = np.ascontiguousarray(np.broadcast_to(residual_mw, p_max.shape[:1]), dtype=float)
+    return _commit_rows(p_max, up, residual, 1.0 + reserve_margin)
+
+
+@numba.njit(cache=True)
+def _commit_rows(p_max, up, residual_mw, factor):  # pragma: no cover (compiled)
+    """:func:`commitment` row by row: the units in the stable order of descending ``p_max``
+    (numpy's stable argsort of -p_max), each committed if up and the ratings before it
+    (numpy's cumsum, less its own) fall short of ``residual_mw * factor``."""
+    b, n = p_max.shape
+    commit = np.zeros((b, n), np.bool_)
+    rank = np.empty(n, np.int64)
+    for i in range(b):
+        for k in range(n):                      # insertion sort: stable, n is a handful
+            key = -p_max[i, k]
+            j = k
+            while j > 0 and key < -p_max[i, rank[j - 1]]:
+                rank[j] = rank[j - 1]
+                j -= 1
+            rank[j] = k
+        covered = 0.0
+        for k in range(n):
+            u = rank[k]
+            covered += p_max[i, u]
+            commit[i, u] = up[i, u] and covered - p_max[i, u] < residual_mw[i] * factor
     return commit
+
+
+@numba.njit(cache=True)
+def _dispatch_rows(p, th, on, p_max_th, residual_mw, p_lo_mw, p_hi_mw):  # pragma: no cover
+    """Into the thermal columns ``th`` of ``p`` (B, n_gen): the residual (at least 0) shared
+    in proportion to the ratings of the units ``on``, each inside its window ``p_lo_mw`` ..
+    ``p_hi_mw`` (B, N_T); the numbers of numpy's where / divide / maximum / minimum, the
+    ratings' total a :func:`twin.arrays.pairwise_sum`."""
+    n = th.size
+    share = np.empty(n)
+    for i in range(p.shape[0]):
+        for k in range(n):
+            share[k] = p_max_th[k] if on[i, k] else 0.0
+        total = pairwise_sum(share, 0, n)
+        r = residual_mw[i]
+        r = r if r > 0.0 or r != r else 0.0                 # np.maximum(r, 0.0)
+        for k in range(n):
+            target = share[k] / total * r if total > 0.0 else 0.0
+            lo, hi = p_lo_mw[i, k], p_hi_mw[i, k]
+            x = target if target > lo or target != target else lo
+            p[i, th[k]] = x if x < hi or x != x else hi
 
 
 class NominalController(Controller):
@@ -69,9 +108,10 @@ class NominalController(Controller):
         self.storage = bool(storage)
         gens = net.gens
         th = self.thermal
-        self.p_max_th = gens.p_max_mw[th]
+        self.p_max_th = np.ascontiguousarray(gens.p_max_mw[th], dtype=float)
         self.renewable = np.flatnonzero(self.kind != "thermal")
         self._th_cols, self._ren_cols = columns(th), columns(self.renewable)
+        self._th_index = np.ascontiguousarray(th, dtype=np.int64)
 
     def act(self, obs: Observation) -> Action:
         p = np.array(obs.p_hi_mw, dtype=float)            # renewables: all they have
@@ -87,13 +127,10 @@ class NominalController(Controller):
         if self.storage:
             floor = row_sum(np.where(on, obs.p_lo_mw[:, th], 0.0))
             devices, residual = storage_first(obs, residual, floor)
-        share = np.where(on, self.p_max_th, 0.0)
-        total = row_sum(share)[:, None]
-        some = total > 0                        # else no unit is on: nothing to share
-        part = np.divide(share, total, out=np.zeros_like(share), where=some)
-        target = np.where(some, part * np.maximum(residual, 0.0)[:, None], 0.0)
-        # np.clip's numbers, without its wrapper's cost
-        p[:, th] = np.minimum(np.maximum(target, obs.p_lo_mw[:, th]), obs.p_hi_mw[:, th])
+        _dispatch_rows(p, self._th_index, np.ascontiguousarray(on), self.p_max_th,
+                       np.ascontiguousarray(residual, dtype=float),
+                       np.ascontiguousarray(obs.p_lo_mw[:, th], dtype=float),
+                       np.ascontiguousarray(obs.p_hi_mw[:, th], dtype=float))
         return Action(p_mw=p, vm_pu=vm, commit=commit, devices=devices)
 
 
