@@ -15,11 +15,11 @@ from __future__ import annotations
 
 from typing import Mapping
 
+import numba
 import numpy as np
 
 from twin.arrays import shaped
 from twin.components.base import Component, Port
-from twin.metrics import thermal_cost
 
 AT_MIN_TOL_MW = 1e-9
 """A unit within this of p_min counts as being at its lower limit (may shut down)."""
@@ -193,28 +193,55 @@ class ThermalUnits(Component):
         self._publish()
 
     # -- helpers --------------------------------------------------------------------------
-    def _window(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Reachable output of an on unit one hour after ``p``, Eq. (cons_ramp_rate_thermal)."""
-        return (np.maximum(self.p_min_mw, p - self.ramp_mw_per_h),
-                np.minimum(self.p_max_mw, p + self.ramp_mw_per_h))
-
-    def _may_shut_down(self, p, on, hours) -> np.ndarray:
-        return on & (np.abs(p - self.p_min_mw) <= AT_MIN_TOL_MW) & (hours >= self.min_up_h)
-
     def _publish(self) -> None:
         p, on, h = self._p, self._on, self._hours_in_state
-        lo, hi = self._window_now = self._window(p)
-        cost = thermal_cost(p, self.cost_a, self.cost_b, self.cost_c, on=on)
-        self._out = {
-            "p_mw": p,
-            "on": on,
-            "hours_in_state": h,
-            "cost_per_h": cost,
-            "p_lo_mw": np.where(on, lo, 0.0),
-            "p_hi_mw": np.where(on, hi, 0.0),
-            "can_shut_down": self._may_shut_down(p, on, h),
-            "can_start_up": ~on & (h >= self.min_down_h),
-        }
+        lo, hi, cost, p_lo, p_hi, can_shut_down, can_start_up = _published(
+            *(np.ascontiguousarray(x) for x in (p, on, h)), self._limits, self._cost)
+        self._window_now = lo, hi
+        self._out = {"p_mw": p, "on": on, "hours_in_state": h, "cost_per_h": cost,
+                     "p_lo_mw": p_lo, "p_hi_mw": p_hi, "can_shut_down": can_shut_down,
+                     "can_start_up": can_start_up}
+
+    @property
+    def _limits(self) -> tuple[np.ndarray, ...]:
+        """The units' limits as the publishing pass takes them: p_min, p_max, ramp (float),
+        min up and down hours (int64)."""
+        return (self.p_min_mw, self.p_max_mw, self.ramp_mw_per_h, self.min_up_h,
+                self.min_down_h)
+
+    @property
+    def _cost(self) -> tuple[np.ndarray, ...]:
+        return self.cost_a, self.cost_b, self.cost_c
+
+
+@numba.njit(cache=True)
+def _published(p, on, hours, limits, cost_abc):  # pragma: no cover (compiled)
+    """What a state (B, n) publishes, in one pass: the ramp window of an on unit next hour
+    (Eq. cons_ramp_rate_thermal: p -+ ramp inside [p_min, p_max]), its cost
+    (:func:`twin.metrics.thermal_cost`, 0 when off), the window as published ([0, 0] when
+    off) and the flags ``can_shut_down`` (on, within :data:`AT_MIN_TOL_MW` of p_min, min up
+    time served) and ``can_start_up`` (off, min down time served). The numbers
+    of the numpy expressions those state, element by element."""
+    p_min, p_max, ramp, min_up, min_down = limits
+    a, b, c = cost_abc
+    rows, n = p.shape
+    lo, hi, cost = np.empty((rows, n)), np.empty((rows, n)), np.empty((rows, n))
+    p_lo, p_hi = np.empty((rows, n)), np.empty((rows, n))
+    shut, start = np.empty((rows, n), np.bool_), np.empty((rows, n), np.bool_)
+    for i in range(rows):
+        for j in range(n):
+            x, up, h = p[i, j], on[i, j], hours[i, j]
+            down = x - ramp[j]
+            low = p_min[j] if p_min[j] > down or down != down else down   # np.maximum
+            rise = x + ramp[j]
+            high = p_max[j] if p_max[j] < rise or rise != rise else rise  # np.minimum
+            lo[i, j], hi[i, j] = low, high
+            cost[i, j] = (a[j] * x + b[j]) * x + c[j] if up else 0.0
+            p_lo[i, j] = low if up else 0.0
+            p_hi[i, j] = high if up else 0.0
+            shut[i, j] = up and abs(x - p_min[j]) <= AT_MIN_TOL_MW and h >= min_up[j]
+            start[i, j] = not up and h >= min_down[j]
+    return lo, hi, cost, p_lo, p_hi, shut, start
 
 
 def check_schedule(p_mw, on, *, p_min_mw, p_max_mw, ramp_mw_per_h, min_up_h=4,
