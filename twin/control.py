@@ -237,6 +237,14 @@ class ControllerStage(Component):
         self._index = tuple(np.ascontiguousarray(self.idx[k], np.int64)
                             for k in ("thermal", "wind", "pv"))
         self.last_observation: Observation | None = None
+        # load (or, once per machine, compile) the stage's kernels at build, not in hour 0
+        g, n_t = net.n_gen, self.idx["thermal"].size
+        one = np.zeros((1, g))
+        n_w, n_s = self.idx["wind"].size, self.idx["pv"].size
+        _observed_bounds(np.ones((1, g), bool), self._p_max_th, self._index,
+                         np.zeros((1, n_t)), np.zeros((1, n_t)), np.zeros((1, n_w)),
+                         np.zeros((1, n_w, 1)), np.zeros((1, n_s)), np.zeros((1, n_s, 1)))
+        _held(one, one, one, one, np.ones((1, n_t), bool), self._index[0], self._p_max_th)
 
     @staticmethod
     def device_ports(devices: Mapping[str, type[Component]],

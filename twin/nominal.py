@@ -112,6 +112,11 @@ class NominalController(Controller):
         self.renewable = np.flatnonzero(self.kind != "thermal")
         self._th_cols, self._ren_cols = columns(th), columns(self.renewable)
         self._th_index = np.ascontiguousarray(th, dtype=np.int64)
+        # load (or, once per machine, compile) the kernels at build, not in hour 0
+        n_t = th.size
+        _commit_rows(np.zeros((1, n_t)), np.ones((1, n_t), bool), np.zeros(1), 1.0)
+        _dispatch_rows(np.zeros((1, net.n_gen)), self._th_index, np.ones((1, n_t), bool),
+                       self.p_max_th, np.zeros(1), np.zeros((1, n_t)), np.zeros((1, n_t)))
 
     def act(self, obs: Observation) -> Action:
         p = np.array(obs.p_hi_mw, dtype=float)            # renewables: all they have
