@@ -194,8 +194,9 @@ class SolarPV(Component):
             ys[j] = y
         es = np.ascontiguousarray(draws[:, 1])
         irradiance, power = self._irradiance_power(hours, ys, es)
+        self._fill_days(hours)                # the block's hours publish without a check
         return Ahead(t0_h, {"eps": draws, "y": ys, "e": es, "irradiance": irradiance,
-                            "power": power})
+                            "power": power, "hours": hours})
 
     def _irradiance_power(self, hours: np.ndarray, y: np.ndarray, e: np.ndarray
                           ) -> tuple[np.ndarray, np.ndarray]:
@@ -223,13 +224,15 @@ class SolarPV(Component):
 
     # -- outputs ----------------------------------------------------------------------------
     def _publish(self, t_h: float) -> None:
-        hours = self.hour_of_year(t_h)
-        if t_h > self._ahead.t0_h:
-            irradiance = self._ahead.row("irradiance", t_h)
-            power = self._ahead.row("power", t_h)
+        if t_h > self._ahead.t0_h:            # an hour of the block: its days are filled
+            ahead = self._ahead
+            irradiance, power = ahead.row("irradiance", t_h), ahead.row("power", t_h)
+            quantiles = self._p_q[ahead.row("hours", t_h)]
         else:                                 # the hour drawn at setup or saved in a state
+            hours = self.hour_of_year(t_h)
             irradiance, power = self._irradiance_power(hours, self._y, self._e)
-        quantiles = self._power_quantiles(hours)
+            self._fill_days(hours)
+            quantiles = self._p_q[hours]
         up = availability(self._in, irradiance.shape)
         if not up.all():
             power = np.where(up, power, 0.0)
@@ -237,10 +240,10 @@ class SolarPV(Component):
         self._out = {"irradiance_w_m2": irradiance, "p_avail_mw": power,
                      "p_quantiles_mw": quantiles}
 
-    def _power_quantiles(self, hours: np.ndarray) -> np.ndarray:
-        """(B, n, Q) the units' power at the Q clearness quantile points in the hours
-        ``hours`` (B,), filled a day of the year at a time (elementwise: the same bits as an
-        hour alone)."""
+    def _fill_days(self, hours: np.ndarray) -> None:
+        """Fill the quantile table (``_p_q``, (8760, n, Q)) for the days of ``hours`` (any
+        shape) not filled yet: the units' power at the Q clearness quantile points of each
+        hour, a day of the year at a time (elementwise: the same bits as an hour alone)."""
         days = hours // 24
         ready = self._p_q_day_ready[days]
         for d in ([] if ready.all() else np.unique(days[~ready])):
@@ -249,4 +252,3 @@ class SolarPV(Component):
             self._p_q[h] = self.p_rated_mw[:, None] * np.minimum(
                 g_q / self.stc_irradiance_w_m2[:, None], 1.0)
             self._p_q_day_ready[d] = True
-        return self._p_q[hours]

@@ -317,7 +317,8 @@ class WindFarm(Component):
         t = t0_h + 1 + np.arange(eps.shape[0])
         hours = (self.start_h[None, :] + t.astype(np.int64)[:, None]) % HOURS_PER_YEAR
         speed, power = self._speed_power(hours, z)
-        return Ahead(t0_h, {"eps": eps, "z": z, "speed": speed, "power": power})
+        self._fill_days(hours)                # the block's hours publish without a check
+        return Ahead(t0_h, {"eps": eps, "z": z, "speed": speed, "power": power, "hours": hours})
 
     def _speed_power(self, hours: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Speed and power-curve output for states ``z`` at hours of year ``hours`` (z's lead axes)."""
@@ -328,22 +329,26 @@ class WindFarm(Component):
 
     # -- outputs ----------------------------------------------------------------------------
     def _publish(self, t_h: float) -> None:
-        hours = self.hour_of_year(t_h)
-        if t_h > self._ahead.t0_h:
-            speed, power = self._ahead.row("speed", t_h), self._ahead.row("power", t_h)
+        if t_h > self._ahead.t0_h:            # an hour of the block: its days are filled
+            ahead = self._ahead
+            speed, power = ahead.row("speed", t_h), ahead.row("power", t_h)
+            quantiles = self._p_q[ahead.row("hours", t_h)]
         else:                                 # the hour drawn at setup or saved in a state
+            hours = self.hour_of_year(t_h)
             speed, power = self._speed_power(hours, self._z)
-        quantiles = self._power_quantiles(hours)
+            self._fill_days(hours)
+            quantiles = self._p_q[hours]
         up = availability(self._in, speed.shape)
         if not up.all():
             power = np.where(up, power, 0.0)
             quantiles = np.where(up[..., None], quantiles, 0.0)
         self._out = {"wind_speed_m_s": speed, "p_avail_mw": power, "p_quantiles_mw": quantiles}
 
-    def _power_quantiles(self, hours: np.ndarray) -> np.ndarray:
-        """(B, n, Q) the units' power at the Q quantile points of the hours ``hours`` (B,):
-        the power curve of the Weibull quantiles of the hour's copula shift, filled a day of
-        the year at a time (the same elementwise arithmetic as an hour alone, so the same bits)."""
+    def _fill_days(self, hours: np.ndarray) -> None:
+        """Fill the quantile table (``_p_q``, (8760, n, Q)) for the days of ``hours`` (any
+        shape) not filled yet: the units' power at the Q quantile points of each hour, the
+        power curve of the Weibull quantiles of the hour's copula shift, a day of the year at
+        a time (the same elementwise arithmetic as an hour alone, so the same bits)."""
         days = hours // 24
         ready = self._p_q_day_ready[days]
         for d in ([] if ready.all() else np.unique(days[~ready])):
@@ -353,4 +358,3 @@ class WindFarm(Component):
             self._p_q[h] = wind_power_mw(speed_q, *(a[:, None] for a in (
                 self.p_rated_mw, self.cut_in_m_s, self.rated_m_s, self.cut_out_m_s)))
             self._p_q_day_ready[d] = True
-        return self._p_q[hours]
