@@ -124,23 +124,24 @@ class HourlyMetrics(Component):
             raise ValueError(f"quant: one array or a tuple of two (wind's, PV's), got "
                              f"{len(parts)} parts")
         q_w, q_s = f(parts[0]), f(parts[1])
+        p_load, p_th = f(p_load), f(p_th)
         n_w = q_w.shape[1] if q_w.ndim == 3 else -1
-        expect = {"ok": (ok.shape, (b,)), "a_ren": (a_ren.shape, (b, n_r)),
-                  "quant": (q_w.shape[:2] + q_s.shape[:2], (b, n_w, b, n_r - n_w)),
-                  "c_th": (c_th.shape[:1], (b,)), "vm_bad": (vm_bad.shape, vm_load.shape),
-                  "vm_load": (vm_load.shape[:1], (b,)), "q_bad": (q_bad.shape[:1], (b,)),
-                  "br_bad": (br_bad.shape[:1], (b,)), "p_load": (np.shape(p_load)[:1], (b,)),
-                  "p_th": (np.shape(p_th)[:1], (b,))}
-        wrong = [f"{k} {got} (expected {want})" for k, (got, want) in expect.items()
-                 if got != want]
-        if (q_w.ndim != 3 or q_s.ndim != 3 or c_th.ndim != 2 or vm_load.ndim != 2
-                or q_bad.ndim != 2 or br_bad.ndim != 2 or not q_w.shape[2] or not q_s.shape[2]):
-            wrong.append("quant parts must be (B, n, Q >= 1); c_th, vm_load, q_bad, br_bad 2-D")
-        if wrong:
-            raise ValueError("metrics: shapes do not fit: " + "; ".join(wrong))
+        if not (ok.shape == (b,) and a_ren.shape == (b, n_r) and q_w.ndim == q_s.ndim == 3
+                and q_w.shape[:2] == (b, n_w) and q_s.shape[:2] == (b, n_r - n_w)
+                and q_w.shape[2] and q_s.shape[2] and c_th.ndim == vm_load.ndim == 2
+                and q_bad.ndim == br_bad.ndim == 2 and vm_bad.shape == vm_load.shape
+                and c_th.shape[0] == vm_load.shape[0] == q_bad.shape[0] == br_bad.shape[0]
+                == p_load.shape[0] == p_th.shape[0] == b):
+            raise ValueError("metrics: shapes do not fit: " + ", ".join(
+                f"{k} {np.shape(x)}" for k, x in (
+                    ("ok", ok), ("p_ren", p_ren), ("a_ren", a_ren), ("quant", q_w),
+                    ("quant (PV)", q_s), ("c_th", c_th), ("vm_bad", vm_bad),
+                    ("q_bad", q_bad), ("br_bad", br_bad), ("vm_load", vm_load),
+                    ("p_load", p_load), ("p_th", p_th)))
+                + " (rows B first; quant (B, n, Q >= 1), wind's then PV's)")
         table, counts, flags, reserve, pen, args = metric_rows(
-            ok, p_ren, a_ren, q_w, q_s, c_th, vm_load, vm_bad, q_bad, br_bad, f(p_load),
-            f(p_th), *self.c_mismatch)
+            ok, p_ren, a_ren, q_w, q_s, c_th, vm_load, vm_bad, q_bad, br_bad, p_load, p_th,
+            *self.c_mismatch)
         w = self.weights
         metric_exp_terms(table, counts, ok, np.exp(args), vm_load.shape[1], n_r,
                          c_th.shape[1], w["w_vol"], w["w_rer"], w["w_gen"], w["penalty"])

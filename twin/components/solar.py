@@ -25,7 +25,6 @@ from __future__ import annotations
 from typing import ClassVar, Mapping
 
 import numpy as np
-from scipy.optimize import brentq
 from scipy.special import ndtr, ndtri
 
 from twin.components.base import HOURS_PER_YEAR, Component, Port
@@ -62,6 +61,7 @@ def clipped_lognormal_mean(mu: float, sigma: float, cap: float) -> float:
 
 def mu_for_mean_clearness(mean: float, sigma: float, cap: float) -> float:
     """The log-clearness location giving a clipped mean clearness ``mean`` (needs mean < cap)."""
+    from scipy.optimize import brentq  # where a calibration needs it: a 0.1-0.3 s import
     lo, hi = np.log(mean) - sigma**2 / 2 - 10.0, np.log(cap) + 10.0 * sigma
     return float(brentq(lambda mu: clipped_lognormal_mean(mu, sigma, cap) - mean, lo, hi,
                         xtol=1e-12))

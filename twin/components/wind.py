@@ -36,7 +36,6 @@ from typing import ClassVar, Mapping
 
 import numpy as np
 from numpy.polynomial.hermite_e import hermegauss
-from scipy.optimize import brentq
 from scipy.special import log_ndtr, ndtri
 
 from twin.arrays import shaped
@@ -175,6 +174,7 @@ def copula_shift(k, diurnal_amplitude, diurnal_peak_hour, seasonal_amplitude,
 
 def calibrate_phi(target: float, k: float, shift: np.ndarray) -> float:
     """AR(1) coefficient of z giving the year's speeds the lag-1 autocorrelation ``target``."""
+    from scipy.optimize import brentq  # where a calibration needs it: a 0.1-0.3 s import
     var_s = float(np.mean(shift**2))
     cov_s = float(np.mean(shift * np.roll(shift, -1)))
     lo, hi = -1 + 1e-9, 1 - 1e-9
