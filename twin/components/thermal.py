@@ -195,8 +195,9 @@ class ThermalUnits(Component):
     # -- helpers --------------------------------------------------------------------------
     def _publish(self) -> None:
         p, on, h = self._p, self._on, self._hours_in_state
+        c = np.ascontiguousarray
         lo, hi, cost, p_lo, p_hi, can_shut_down, can_start_up = _published(
-            *(np.ascontiguousarray(x) for x in (p, on, h)), self._limits, self._cost)
+            c(p), c(on), c(h), self._limits, self._cost)
         self._window_now = lo, hi
         self._out = {"p_mw": p, "on": on, "hours_in_state": h, "cost_per_h": cost,
                      "p_lo_mw": p_lo, "p_hi_mw": p_hi, "can_shut_down": can_shut_down,
