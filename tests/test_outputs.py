@@ -9,6 +9,7 @@ import os
 import stat
 import subprocess
 import sys
+import types
 from datetime import date
 from pathlib import Path
 
@@ -179,6 +180,16 @@ def test_csv_tables_have_the_timestamp(short33, tmp_path):
     first = pd.Timestamp("2020-01-01") + pd.Timedelta(hours=4000)   # a leap year: 14 June
     assert m.timestamp.tolist() == list(pd.date_range(first, periods=3, freq="h"))
     assert m.converged.dtype == bool and m.n_iter.dtype == np.int64
+
+
+def test_events_with_commas_read_back_whole(tmp_path):
+    # a controller's message names several constraint classes, comma-separated
+    log = [(3.0, "gwo: violated: branch_rating, gen_q"), (4.5, 'fault "T1", out'), (5.0, "")]
+    twin = types.SimpleNamespace(scheduler=types.SimpleNamespace(event_log=log))
+    twin_run._write_events(tmp_path / "events.csv", twin)
+    events = pd.read_csv(tmp_path / "events.csv")
+    assert events.t_h.tolist() == [3.0, 4.5]
+    assert events.event.tolist() == ["gwo: violated: branch_rating, gen_q", 'fault "T1", out']
 
 
 def test_summary_energy_keys_and_versions(run_folder):

@@ -33,6 +33,7 @@ computed), 130 interrupted.
 from __future__ import annotations
 
 import argparse
+import csv
 import hashlib
 import json
 import os
@@ -345,8 +346,15 @@ def _write_json(path: Path, data: dict) -> None:
 
 
 def _write_events(path: Path, twin: Twin) -> None:
-    rows = ["t_h,event"] + [f"{t:g},{label}" for t, label in twin.scheduler.event_log if label]
-    _replace_file(path, lambda p: p.write_text("\n".join(rows) + "\n", encoding="utf-8"))
+    # an event's label may hold commas ("violated: branch_rating, gen_q"): quoted as CSV needs
+    rows = [(f"{t:g}", label) for t, label in twin.scheduler.event_log if label]
+
+    def write(p: Path) -> None:
+        with p.open("w", encoding="utf-8", newline="") as f:
+            writer = csv.writer(f, lineterminator="\n")
+            writer.writerow(("t_h", "event"))
+            writer.writerows(rows)
+    _replace_file(path, write)
 
 
 def _versions() -> dict:
