@@ -21,6 +21,7 @@ import torch
 from torch import nn
 
 from twin.controllers.ddpg.astgcn import MGASTGCN
+from twin.controllers.ddpg.frozen import FrozenPolicy
 from twin.controllers.ddpg.networks import Policy
 from twin.controllers.ddpg.policyfile import (CheckpointError, load_checkpoint, resolve_policy,
                                          shipped_policies)
@@ -30,11 +31,18 @@ from twin.features import hour_features, node_features
 from twin.nominal import commitment, residual_load
 from twin.sensitivity import Limits
 
-__all__ = ["DDPGController", "snap_bounds", "SNAP"]
+__all__ = ["DDPGController", "snap_bounds", "SNAP", "ENGINES"]
 
 SNAP = 0.2
 """Default of the ``ddpg`` parameter ``snap``: renewable units' p entries within this of -1
 or 1 are set to it (measured, README "The learning controller")."""
+
+ENGINES = ("frozen", "torch")
+"""Values of the ``ddpg`` parameter ``engine``: ``"frozen"`` (default) acts for one scenario
+with :class:`~twin.controllers.ddpg.frozen.FrozenPolicy`, the policy's weights in compiled
+kernels (about 2x faster, actions within ~1e-6 of torch's: docs/ddpg.md, "Cost"); ``"torch"``
+keeps the traced torch forward, the arithmetic training sees. Batches of more than one
+scenario always take the torch path."""
 
 
 def snap_bounds(a: np.ndarray, units: np.ndarray, snap: float) -> np.ndarray:
@@ -68,7 +76,8 @@ class DDPGController(Controller):
     weekly windows (before enough hours exist, the missing ones are the oldest
     X available: a run starting cold has no history); runs encoder and actor
     on all B scenarios at once (traced, on one torch thread unless ``threads`` says
-    otherwise: ``threads``, ``trace``); and maps the tanh action onto the hour's bounds with
+    otherwise: ``threads``, ``trace``; for one scenario the frozen engine of ``engine``,
+    :data:`ENGINES`); and maps the tanh action onto the hour's bounds with
     :class:`twin.env.ExternalController` (the environment's mapping itself).
     At the first hour there is no last observation: its own load stands in.
 
@@ -87,8 +96,12 @@ class DDPGController(Controller):
     def __init__(self, net, *, checkpoint: str | os.PathLike | None = None,
                  reserve_margin: float = 0.1, threads: int | str | None = 1,
                  trace: bool = True, action_mode: str | None = None,
-                 correction: bool | None = None, snap: float = SNAP) -> None:
+                 correction: bool | None = None, snap: float = SNAP,
+                 engine: str = "frozen") -> None:
         super().__init__(net)
+        if engine not in ENGINES:
+            raise ValueError(f"ddpg: engine must be one of {ENGINES}, got {engine!r}")
+        self.engine = engine
         if not (isinstance(snap, (int, float)) and 0.0 <= snap < 1.0):
             raise ValueError(f"ddpg: snap must be a number in [0, 1), got {snap!r}")
         self.snap = float(snap)
@@ -138,8 +151,9 @@ class DDPGController(Controller):
         self._x_clip = norm.clip
         self._offsets_all = np.concatenate(self.offsets)
         self._grain_sizes = [int(o.size) for o in self.offsets]
-        self._sources = [torch.from_numpy(_window_sources(self.policy.keep, t))
-                         for t in self._grain_sizes]
+        self._frozen = FrozenPolicy.of(self.policy) if engine == "frozen" else None
+        self._sources = {layout: [torch.from_numpy(_window_sources(self.policy.keep, t, layout))
+                                  for t in self._grain_sizes] for layout in _LAYOUTS}
         self._work: _HourBuffers | None = None
         self.last_action: np.ndarray | None = None
         """(B, 2 n_gen) tanh action of the last hour as the policy gave it (before
@@ -164,14 +178,17 @@ class DDPGController(Controller):
         if self._work is None or self._work.batch != b:
             n, f = self.policy.keep.shape
             k_h = 0 if self.policy.hour is None else self.policy.hour.size
-            self._work = _HourBuffers(b, n, f, self._grain_sizes, self.flat_keep.size, k_h)
+            layout = "time" if self._frozen is not None and b == 1 else "bus"
+            self._work = _HourBuffers(b, n, f, self._grain_sizes, self.flat_keep.size, k_h,
+                                      layout)
         return self._work
 
     def _windows(self, work: _HourBuffers) -> list[torch.Tensor]:
-        """[X_t (B, K), recent, daily, weekly (B, N, T, F') channels-last], normalised, in
-        ``work``'s arrays: the history holds normalised hours, so each grain costs one gather
-        of its T hours and the history's zero row, and one fixed gather of those onto its
-        (N, T, F') window (:func:`_window_sources`; the entries no feature fills read 0)."""
+        """[X_t (B, K), recent, daily, weekly (B, N, T, F') channels-last, or (B, T, N, F')
+        time-major for the frozen engine], normalised, in ``work``'s arrays: the history holds
+        normalised hours, so each grain costs one gather of its T hours and the history's zero
+        row, and one fixed gather of those onto its window (:func:`_window_sources`; the
+        entries no feature fills read 0)."""
         now = self._filled - 1
         assert self._hist_rows is not None                                   # act fills it first
         zero = np.array([self.span])                                         # the zero row
@@ -180,7 +197,8 @@ class DDPGController(Controller):
         for i, size in enumerate(self._grain_sizes):
             rows = torch.from_numpy(np.concatenate([pos[start:start + size], zero]))
             torch.index_select(self._hist_rows, 1, rows, out=work.packed[i])  # (B, T + 1, K)
-            torch.index_select(work.packed[i].view(work.batch, -1), 1, self._sources[i],
+            torch.index_select(work.packed[i].view(work.batch, -1), 1,
+                               self._sources[work.layout][i],
                                out=work.windows[i].view(work.batch, -1))
             start += size
         work.state[:, :self.flat_keep.size] = work.row       # X_t: the latest hour (offset 0)
@@ -215,7 +233,12 @@ class DDPGController(Controller):
             z_t = hour_features(self.net, obs, hour.n_quantiles).reshape(b, -1)[:, hour.keep.numpy()]
             hour.packed_into(torch.from_numpy(z_t.astype(np.float32)), work.hour)
             work.state[:, self.flat_keep.size:] = work.hour
-        a = self._forward(windows).numpy().astype(np.float64)
+        if work.layout == "time":
+            assert self._frozen is not None
+            self._set_threads(b)                       # the engine's products run in torch
+            a = self._frozen(*windows).astype(np.float64)
+        else:
+            a = self._forward(windows).numpy().astype(np.float64)
         self.last_action = a
         self.mapping.pending = snap_bounds(a.copy(), self._renewable, self.snap)
         return self.mapping.from_normalised(obs, self.mapping.pending, self._commitment(obs))
@@ -304,32 +327,39 @@ def _standardise_into(out: torch.Tensor, x: torch.Tensor, mean: torch.Tensor, sc
     return torch.nan_to_num_(out, nan=0.0, posinf=clip, neginf=-clip).clamp_(-clip, clip)
 
 
-def _window_sources(keep: np.ndarray, t: int) -> np.ndarray:
-    """Where each entry (n, t', f) of a grain's flattened (N, T, F') window comes from in its
-    flattened (T + 1, K) hours, the last of them zero: a kept feature from hour t' at its
-    place among the kept entries (the order of ``flat_keep``), any other from the zero hour."""
+_LAYOUTS = ("bus", "time")
+"""Window layouts: (N, T, F') channels-last for the torch path, (T, N, F') for the engine."""
+
+
+def _window_sources(keep: np.ndarray, t: int, layout: str = "bus") -> np.ndarray:
+    """Where each entry (n, t', f) of a grain's flattened (N, T, F') window (``layout``
+    "bus"; (t', n, f) of (T, N, F') for "time") comes from in its flattened (T + 1, K) hours,
+    the last of them zero: a kept feature from hour t' at its place among the kept entries
+    (the order of ``flat_keep``), any other from the zero hour."""
     keep = np.asarray(keep, dtype=bool)
     n, f = keep.shape
     k = int(keep.sum())
     place = np.zeros((n, f), dtype=np.int64)
     place[keep] = np.arange(k)                        # row-major, the order of flat_keep
     kept = np.broadcast_to(keep[:, None, :], (n, t, f))
-    return np.where(kept, np.arange(t)[None, :, None] * k + place[:, None, :], t * k).ravel()
+    src = np.where(kept, np.arange(t)[None, :, None] * k + place[:, None, :], t * k)
+    return (src if layout == "bus" else src.transpose(1, 0, 2)).ravel()
 
 
 class _HourBuffers:
     """The arrays one hour of :class:`DDPGController` works in, for a batch of ``batch``,
     allocated once: the normalised new hour (``row``), each grain's hours and a zero one
-    (``packed``, (B, T + 1, K)), its channels-last window
-    (``windows``, (B, N, T, F'), zero where no entry is kept), Z_t's kept entries (``hour``)
-    and the actor's state [X_t, Z_t] (``state``)."""
+    (``packed``, (B, T + 1, K)), its window (``windows``, (B, N, T, F') channels-last or for
+    ``layout`` "time" (B, T, N, F'), zero where no entry is kept), Z_t's kept entries
+    (``hour``) and the actor's state [X_t, Z_t] (``state``)."""
 
-    def __init__(self, batch: int, n: int, f: int, grain_sizes: list[int], k: int, k_h: int
-                 ) -> None:
-        self.batch = batch
+    def __init__(self, batch: int, n: int, f: int, grain_sizes: list[int], k: int, k_h: int,
+                 layout: str = "bus") -> None:
+        self.batch, self.layout = batch, layout
         self.row = torch.empty((batch, k))
         self.packed = [torch.empty((batch, t + 1, k)) for t in grain_sizes]
-        self.windows = [torch.zeros((batch, n, t, f)) for t in grain_sizes]
+        self.windows = [torch.zeros((batch, n, t, f) if layout == "bus" else (batch, t, n, f))
+                        for t in grain_sizes]
         self.hour = torch.empty((batch, k_h))
         self.state = torch.empty((batch, k + k_h))
 

@@ -1,0 +1,166 @@
+"""The frozen policy's inference engine (controllers/ddpg/frozen.py) against the torch path.
+
+The engine is the same model in another summation order, so its actions are compared within
+a tolerance: TOL, about 10x the largest difference measured over 2000 hours of year_118
+(docs/ddpg.md, "Cost"). Where it does not apply, the controller falls back to torch, bit for
+bit.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("safetensors")
+
+from twin.build import build  # noqa: E402
+from twin.controllers.ddpg.astgcn import MGASTGCN, EncoderConfig  # noqa: E402
+from twin.controllers.ddpg.controller import DDPGController  # noqa: E402
+from twin.controllers.ddpg.frozen import FrozenPolicy  # noqa: E402
+from twin.controllers.ddpg.networks import Actor, Normaliser, Policy, chebyshev_of  # noqa: E402
+from twin.grid import load_case  # noqa: E402
+from twin.scenario import load_scenario  # noqa: E402
+
+SCENARIOS = Path(__file__).parents[1] / "scenarios"
+TOL = 2e-5
+"""Largest |action difference| allowed between the engine and the torch path (tanh units)."""
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _policy(net, seed: int, **overrides) -> Policy:
+    """A policy of random weights (every parameter drawn, biases and attention included)."""
+    torch.manual_seed(seed)
+    cfg = EncoderConfig(n_nodes=net.n_bus, n_features=12 if net.n_bus == 118 else 8,
+                        **{"cheb_filters": 4, "time_filters": 8, "node_dim": 4, "out_dim": 16,
+                           **overrides})
+    enc = MGASTGCN(cfg, chebyshev_of(net, cfg.k))
+    with torch.no_grad():
+        for p in enc.parameters():
+            p.copy_(torch.randn(p.shape) * 0.5)
+    n, f = cfg.n_nodes, cfg.n_features
+    keep = np.ones((n, f), bool)
+    actor = Actor(n * f + cfg.out_dim, (32, 32), 2 * net.n_gen)
+    with torch.no_grad():
+        for p in actor.parameters():                    # O(1) pre-activations, tanh unsaturated
+            p.copy_(torch.randn(p.shape) / np.sqrt(p.shape[-1]))
+    return Policy(enc, actor, Normaliser(np.zeros((n, f)), np.ones((n, f))), keep).eval()
+
+
+def _windows(policy: Policy, seed: int):
+    """x (1, K) and channels-last windows (1, N, T, F') from a seeded numpy Generator."""
+    rng = np.random.default_rng(seed)
+    cfg = policy.encoder.config
+    x = torch.from_numpy(rng.standard_normal((1, int(policy.flat_keep.numel()))).astype(np.float32))
+    wins = [torch.from_numpy(rng.standard_normal((1, cfg.n_nodes, t, cfg.n_features))
+                             .astype(np.float32)) for t in cfg.grains]
+    return x, wins
+
+
+def _time_major(wins):
+    return [w.transpose(1, 2).contiguous() for w in wins]
+
+
+def _torch_action(policy: Policy, x, wins) -> np.ndarray:
+    with torch.no_grad():
+        return policy.actor(x, policy.encoder.channels_last(*wins)).numpy()
+
+
+@pytest.mark.parametrize("case,overrides", [
+    ("ieee33", {}),
+    ("ieee33", {"n_blocks": 2}),                      # blocks of stride 1 after a strided one
+    ("ieee33", {"attention": False}),                 # the Conv-DRL ablation: E = I, S uniform
+    ("ieee33", {"time_strides": (2, 1, 3), "grains": (8, 6, 5)}),   # kernel-3 and padded patch
+    ("ieee118", {}),
+])
+def test_engine_is_the_torch_forward_within_rounding(case, overrides):
+    net = load_case(case)
+    policy = _policy(net, seed=3, **overrides)
+    engine = FrozenPolicy.of(policy)
+    assert engine is not None
+    for seed in range(3):
+        x, wins = _windows(policy, seed)
+        want = _torch_action(policy, x, wins)
+        got = engine(x, *_time_major(wins))
+        assert got.shape == want.shape and got.dtype == np.float32
+        np.testing.assert_allclose(got, want, rtol=0, atol=TOL)
+        assert np.abs(want).max() > 0.1 and np.median(np.abs(want)) < 0.99   # not 0, not +-1
+
+
+def test_engine_declines_what_it_does_not_cover():
+    net = load_case("ieee33")
+    assert FrozenPolicy.of(_policy(net, seed=0, attention_scope="all")) is None
+    policy = _policy(net, seed=0)
+    policy.actor.net = torch.nn.Sequential(*policy.actor.net[:-1], torch.nn.Tanh())
+    assert FrozenPolicy.of(policy) is None
+
+
+def test_engine_reads_the_weights_once():
+    """The engine keeps the weights it was built with (the traced path freezes them too)."""
+    net = load_case("ieee33")
+    policy = _policy(net, seed=1)
+    engine = FrozenPolicy.of(policy)
+    assert engine is not None
+    x, wins = _windows(policy, 0)
+    before = engine(x, *_time_major(wins))
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.mul_(2.0)
+    np.testing.assert_array_equal(engine(x, *_time_major(wins)), before)
+
+
+def _run(hours: int, seeds, **params):
+    scenario = load_scenario(SCENARIOS / "year_118.yaml", hours=hours)
+    tw = build(scenario, seeds=seeds, controller="ddpg", controller_params=params)
+    tw.setup()
+    seen: list[np.ndarray] = []
+    tw.run(hours, [lambda t, out: seen.append(np.array(tw.controller.last_action))])
+    return tw.controller, np.stack(seen)
+
+
+def test_shipped_policy_on_year_118_hours_within_rounding():
+    """The controller's own windows (time-major for the engine) give the torch path's action
+    within TOL, hour by hour, on the shipped ieee118 policy, and the engine is what acted."""
+    hours = 24
+    tw = build(load_scenario(SCENARIOS / "year_118.yaml", hours=hours), controller="ddpg")
+    tw.setup()
+    ctrl = tw.controller
+    frozen, worst, calls = ctrl._frozen, [0.0], [0]
+    assert frozen is not None
+
+    def both(x, recent, daily, weekly):
+        got = frozen(x, recent, daily, weekly)
+        want = ctrl._forward([x, *(w.transpose(1, 2).contiguous() for w in (recent, daily, weekly))])
+        worst[0] = max(worst[0], float(np.abs(got - want.numpy()).max()))
+        calls[0] += 1
+        return got
+
+    ctrl._frozen = both                                             # type: ignore[assignment]
+    tw.run(hours)
+    assert calls[0] == hours and ctrl._work.layout == "time"
+    assert worst[0] <= TOL
+
+
+def test_torch_engine_and_batches_keep_the_torch_path_bit_for_bit():
+    """``engine: torch`` never builds the engine; a batch of two takes the torch path even
+    with the engine on, and decides exactly as ``engine: torch``."""
+    ctrl_t, a_t = _run(3, [118, 119], engine="torch")
+    ctrl_f, a_f = _run(3, [118, 119])
+    assert ctrl_t._frozen is None and ctrl_f._frozen is not None
+    assert ctrl_f._work is not None and ctrl_f._work.layout == "bus"
+    np.testing.assert_array_equal(a_f, a_t)
+
+
+def test_bad_engine_is_refused_naming_the_choices():
+    net = load_case("ieee118")
+    with pytest.raises(ValueError, match=r"engine must be one of \('frozen', 'torch'\), got 'numba'"):
+        DDPGController(net, engine="numba")
