@@ -97,28 +97,33 @@ class _Block:
         self.g = torch.empty((n, t * self.c))
         self.tc = torch.empty((n, self.steps.size * co))
         self.h = torch.empty((self.steps.size, n, co))
+        # numpy views of the work arrays and flat views for the products, made once
+        self.np = {name: getattr(self, name).numpy() for name in
+                   ("xa", "y_steps", "y", "rhs", "g", "tc", "res", "h")}
+        self.rhs_flat, self.xa_rows = self.rhs.view(-1), self.xa.view(t, n * f)
+        self.y_rows, self.picked_rows = self.y_steps.view(t * n, -1), self.picked.view(-1, f)
 
     def __call__(self, x: torch.Tensor, nbr: np.ndarray, n_valid: np.ndarray) -> torch.Tensor:
         """STBlock.forward on one scenario, time-major: (T, N, F) -> (T', N, C_t)."""
         t, n, f = x.shape
-        xn = x.numpy()
-        xa = x
+        w = self.np
+        xn, rows = x.numpy(), x.view(t * n, f)
+        xa, xa_np = x, xn
         if self.has_t:                                                     # X~ = X E
-            torch.mv(x.view(t * n, f), self.u_f, out=self.rhs.view(-1))
-            e_t = torch.from_numpy(_temporal(xn, self.rhs.numpy(), self.u_n, self.u_fn,
-                                             self.b_e, self.v_e))
-            torch.mm(e_t, x.view(t, n * f), out=self.xa.view(t, n * f))
-            xa = self.xa
-        torch.mm(xa.view(t * n, f), self.theta, out=self.y_steps.view(t * n, -1))   # theta_k X~
+            torch.mv(rows, self.u_f, out=self.rhs_flat)
+            e_t = _temporal(xn, w["rhs"], self.u_n, self.u_fn, self.b_e, self.v_e)
+            torch.mm(torch.from_numpy(e_t), x.view(t, n * f), out=self.xa_rows)
+            xa, xa_np = self.xa, w["xa"]
+            rows = xa.view(t * n, f)
+        torch.mm(rows, self.theta, out=self.y_rows)                        # theta_k X~
         if self.has_s:
-            torch.mv(xa.view(t * n, f), self.w_f, out=self.rhs.view(-1))
-        _graph(xa.numpy(), self.rhs.numpy(), self.y_steps.numpy(), nbr, n_valid, self.w_t,
-               self.w_ft, self.v_s, self.b_s, self.has_s, self.coef, self.y.numpy(),
-               self.g.numpy())
+            torch.mv(rows, self.w_f, out=self.rhs_flat)
+        _graph(xa_np, w["rhs"], w["y_steps"], nbr, n_valid, self.w_t, self.w_ft, self.v_s,
+               self.b_s, self.has_s, self.coef, w["y"], w["g"])
         torch.addmm(self.tbias, self.g, self.tmat, out=self.tc)
         torch.index_select(x, 0, self.steps_t, out=self.picked)            # the residual's steps
-        torch.addmm(self.br, self.picked.view(-1, f), self.wr, out=self.res)
-        _finish(self.tc.numpy(), self.res.numpy(), self.ln_w, self.ln_b, self.eps, self.h.numpy())
+        torch.addmm(self.br, self.picked_rows, self.wr, out=self.res)
+        _finish(w["tc"], w["res"], self.ln_w, self.ln_b, self.eps, w["h"])
         return self.h
 
 
