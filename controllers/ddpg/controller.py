@@ -155,6 +155,7 @@ class DDPGController(Controller):
         self._sources = {layout: [torch.from_numpy(_window_sources(self.policy.keep, t, layout))
                                   for t in self._grain_sizes] for layout in _LAYOUTS}
         self._work: _HourBuffers | None = None
+        self._hour_keep = None if self.policy.hour is None else self.policy.hour.keep.numpy().copy()
         self.last_action: np.ndarray | None = None
         """(B, 2 n_gen) tanh action of the last hour as the policy gave it (before
         :func:`snap_bounds`), for diagnostics."""
@@ -230,9 +231,9 @@ class DDPGController(Controller):
         windows = self._windows(work)
         hour = self.policy.hour
         if hour is not None:
-            z_t = hour_features(self.net, obs, hour.n_quantiles).reshape(b, -1)[:, hour.keep.numpy()]
+            z_t = hour_features(self.net, obs, hour.n_quantiles).reshape(b, -1)[:, self._hour_keep]
+            # standardised straight into the state's Z_t part (work.hour views it)
             hour.packed_into(torch.from_numpy(z_t.astype(np.float32)), work.hour)
-            work.state[:, self.flat_keep.size:] = work.hour
         if work.layout == "time":
             assert self._frozen is not None
             self._set_threads(b)                       # the engine's products run in torch
@@ -350,8 +351,8 @@ class _HourBuffers:
     """The arrays one hour of :class:`DDPGController` works in, for a batch of ``batch``,
     allocated once: the normalised new hour (``row``), each grain's hours and a zero one
     (``packed``, (B, T + 1, K)), its window (``windows``, (B, N, T, F') channels-last or for
-    ``layout`` "time" (B, T, N, F'), zero where no entry is kept), Z_t's kept entries
-    (``hour``) and the actor's state [X_t, Z_t] (``state``)."""
+    ``layout`` "time" (B, T, N, F'), zero where no entry is kept), the actor's state
+    [X_t, Z_t] (``state``) and its Z_t part (``hour``, a view of ``state``)."""
 
     def __init__(self, batch: int, n: int, f: int, grain_sizes: list[int], k: int, k_h: int,
                  layout: str = "bus") -> None:
@@ -360,8 +361,8 @@ class _HourBuffers:
         self.packed = [torch.empty((batch, t + 1, k)) for t in grain_sizes]
         self.windows = [torch.zeros((batch, n, t, f) if layout == "bus" else (batch, t, n, f))
                         for t in grain_sizes]
-        self.hour = torch.empty((batch, k_h))
         self.state = torch.empty((batch, k + k_h))
+        self.hour = self.state[:, k:]
 
 
 class _Acting(nn.Module):
