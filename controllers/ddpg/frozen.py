@@ -17,9 +17,12 @@ the torch path (:meth:`FrozenPolicy.of` returns None for what it does not cover)
 
 from __future__ import annotations
 
+from typing import cast
+
 import numba
 import numpy as np
 import torch
+from torch import nn
 
 from twin.controllers.ddpg.astgcn import GRAIN_NAMES, MGASTGCN
 from twin.controllers.ddpg.networks import Policy
@@ -142,11 +145,12 @@ class FrozenPolicy:
         graph = enc.graph
         self.nbr = np.ascontiguousarray(graph.nbr.numpy().astype(np.int64))
         self.n_valid = graph.valid.numpy().sum(axis=1).astype(np.int64)
-        self.grains = [[_Block(b, graph) for b in enc.blocks[name]] for name in GRAIN_NAMES]
-        self.fold = [(_f32(enc.fold[name].weight.T), _f32(enc.fold[name].bias))
-                     for name in GRAIN_NAMES]
+        self.grains = [[_Block(b, graph) for b in cast(nn.ModuleList, enc.blocks[name])]
+                       for name in GRAIN_NAMES]
+        folds = [cast(nn.Linear, enc.fold[name]) for name in GRAIN_NAMES]
+        self.fold = [(_f32(f.weight.T), _f32(f.bias)) for f in folds]
         self.fc = (_f32(enc.fc.weight.T), _f32(enc.fc.bias))
-        linears = [m for m in policy.actor.net if isinstance(m, torch.nn.Linear)]
+        linears = [m for m in policy.actor.net if isinstance(m, nn.Linear)]
         self.actor = tuple((_f32(m.weight.T), _f32(m.bias)) for m in linears)
 
     @classmethod
@@ -158,7 +162,7 @@ class FrozenPolicy:
         if type(enc) is not MGASTGCN or enc.config.attention_scope != "ball":
             return None
         layers = list(policy.actor.net)
-        want = [torch.nn.Linear, torch.nn.ReLU] * (len(layers) // 2) + [torch.nn.Linear]
+        want = [nn.Linear, nn.ReLU] * (len(layers) // 2) + [nn.Linear]
         if [type(m) for m in layers] != want:
             return None
         return cls(policy)
