@@ -93,6 +93,7 @@ def test_engine_is_the_torch_forward_within_rounding(case, overrides):
         got = engine(x, *_time_major(wins))
         assert got.shape == want.shape and got.dtype == np.float32
         np.testing.assert_allclose(got, want, rtol=0, atol=TOL)
+        np.testing.assert_array_equal(engine(x, *_time_major(wins)), got)   # no state kept
         assert np.abs(want).max() > 0.1 and np.median(np.abs(want)) < 0.99   # not 0, not +-1
 
 
