@@ -1,15 +1,16 @@
-"""The frozen policy's own inference engine: encoder and actor for one scenario, in numba.
+"""The frozen policy's own inference engine: encoder and actor for one scenario.
 
 At B = 1 on ieee118 the traced torch forward spends most of its time dispatching ~150 small
 operations and multiplying the dense N x N graph operators, 98 % of whose entries are zero
 (docs/ddpg.md, "Cost"). :class:`FrozenPolicy` takes the weights out of a
-:class:`~twin.controllers.ddpg.networks.Policy` once, as float32 arrays, and runs the same
-model (Eqs. temporal_att to output_ASTGCN, the actor of Eq. action) in three compiled calls:
-one per grain's ST component(s), the graph convolution on each bus's ball only
-(:class:`~twin.controllers.ddpg.stblock.Graph`), then one for the fold, the output layer and
-the actor. The arithmetic is the model's but not torch's summation order, so the action is
-not bit for bit the torch path's: within a few 1e-7 (tests/test_ddpg_frozen.py pins it on
-stored windows; the closed-loop figures are in docs/ddpg.md, "Cost").
+:class:`~twin.controllers.ddpg.networks.Policy` once, as float32 copies, and runs the same
+model (Eqs. temporal_att to output_ASTGCN, the actor of Eq. action) time-major: per ST
+component the attention and the graph convolution on each bus's ball only
+(:class:`~twin.controllers.ddpg.stblock.Graph`) in numba kernels, X E, X~ theta and the
+temporal convolution as three products on torch's BLAS, then one kernel for the fold, the
+output layer and the actor. The arithmetic is the model's but not torch's summation order, so
+the action is not bit for bit the torch path's: within a few 1e-6 (tests/test_ddpg_frozen.py
+pins it; the closed-loop figures are in docs/ddpg.md, "Cost").
 
 It serves acting only: training, batches of more than one scenario and encoder variants keep
 the torch path (:meth:`FrozenPolicy.of` returns None for what it does not cover).
