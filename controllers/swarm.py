@@ -200,6 +200,22 @@ class _SwarmController(Controller):
                     self.messages.append(f"scenario {b}: every constraint met again")
                 self._bad[b] = bad
 
+    def prepare_kernels(self) -> None:
+        """The search's and the screen's kernels loaded (or, once per machine, compiled) on
+        arguments of the hours' types: a one-round search of a small box, and the screen of
+        the network's nominal hour scoring a small population."""
+        search = type(self).search(-np.ones(2), np.ones(2), n_pop=4, n_iter=1,
+                                   rng=np.random.default_rng(0), **self.params)
+        search_together(lambda rows, z: np.zeros(rows.size), [search])
+        if not self.screen:
+            return
+        obs = _nominal_hour(self.net)
+        base = self.nominal.act(obs)
+        screen = screen_for(self.model, obs, base.commit, max_iter=self.screen_max_iter)
+        if screen is not None:
+            rows = np.zeros(4, np.int64)
+            screen(rows, np.repeat(base.p_mw, 4, axis=0), np.repeat(base.vm_pu, 4, axis=0))
+
     def get_state(self) -> dict:
         state = super().get_state()
         state["best"] = [None if x is None else x.tolist() for x in self._best]
@@ -210,6 +226,28 @@ class _SwarmController(Controller):
         super().set_state(state)
         self._best = [None if x is None else np.asarray(x, float) for x in state["best"]]
         self._bad = [list(x) for x in state["bad"]]
+
+
+def _nominal_hour(net) -> Observation:
+    """One scenario's hour at the network's nominal point: its loads, every unit up and on at
+    its set point with its whole range reachable, flat voltages (the screen's warm-up)."""
+    gens = net.gens
+    kind = np.array(gens.kind)
+    th = np.flatnonzero(kind == "thermal")
+    g, n_th = net.n_gen, th.size
+    p_max = np.array(gens.p_max_mw, float)[None]
+    lo = np.zeros((1, g))
+    lo[:, th] = np.asarray(gens.p_min_mw, float)[th]
+    ones_th = np.ones((1, n_th), bool)
+    return Observation(
+        t_h=0.0, hour_of_year=np.zeros(1, np.int64), p_load_mw=np.array(net.p_load_mw, float)[None],
+        q_load_mvar=np.array(net.q_load_mvar, float)[None], p_avail_mw=p_max, p_lo_mw=lo,
+        p_hi_mw=p_max.copy(), p_quantiles_mw=p_max[..., None].copy(), thermal_on=ones_th,
+        thermal_p_mw=np.array(gens.p_set_mw, float)[th][None], can_shut_down=ones_th.copy(),
+        can_start_up=ones_th.copy(), vm_pu=np.ones((1, net.n_bus)),
+        va_rad=np.zeros((1, net.n_bus)), branch_p_mw=np.zeros((1, net.f_bus.size)),
+        branch_q_mvar=np.zeros((1, net.f_bus.size)), gen_available=np.ones((1, g), bool),
+        v_start_pu=np.ones((1, net.n_bus), complex), gen_q_mvar=np.zeros((1, g)))
 
 
 class HarrisHawksController(_SwarmController):

@@ -26,7 +26,7 @@ from twin.components.base import HOURS_PER_YEAR, Component
 from twin.control import Controller, ControllerStage, resolve_controller
 from twin.grid import Network, load_case
 from twin.grid.kernels import KernelPrep
-from twin.grid.kernels import prepare as prepare_kernels
+from twin.kernels import prepare as prepare_kernels
 from twin.hour import HourModel
 from twin.schema import Scenario, ScenarioError
 from twin.scheduler import InputEvent, Scheduler
@@ -52,8 +52,9 @@ class Twin:
     plant: Plant | None = None
     """What it was built from: the components by role and their connections."""
     kernels: KernelPrep | None = None
-    """How long making the power flow's compiled kernels ready took at build (compiled on a
-    machine's first run, loaded from numba's cache after; ~0 once done in the process)."""
+    """How long making the run's compiled kernels ready took at build (the power flow's, the
+    components' and the controller's: :func:`twin.kernels.prepare`; compiled on a machine's
+    first run, loaded from numba's cache after)."""
 
     @property
     def n_scenarios(self) -> int:
@@ -151,7 +152,8 @@ def build(scenario: Scenario, *, seeds: Sequence[int] | None = None,
     events = _fault_events(scenario, net, idx)
     sched = Scheduler(components, connections, events=events, external=external)
     options = getattr(comps.get("grid"), "options", None) or {}
-    kernels = prepare_kernels(net, batch=len(seeds), method=options.get("method", "auto"))
+    kernels = prepare_kernels(net, components, batch=len(seeds),
+                              method=options.get("method", "auto"))
     return Twin(scenario=scenario, net=net, scheduler=sched, controller=ctrl, seeds=seeds,
                 start_hours=start_hours, index=idx, plant=plant, kernels=kernels)
 

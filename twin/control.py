@@ -139,6 +139,11 @@ class Controller:
     def act(self, obs: Observation) -> Action:
         raise NotImplementedError
 
+    def prepare_kernels(self) -> None:
+        """Load (or, once per machine, compile) the numba kernels :meth:`act` calls, on
+        arguments of the hours' types; the build calls it (:func:`twin.kernels.prepare`), so
+        no hour's time holds a compile. Nothing by default."""
+
     def get_state(self) -> dict:
         return {"rngs": [r.bit_generator.state for r in getattr(self, "rngs", [])]}
 
@@ -237,14 +242,20 @@ class ControllerStage(Component):
         self._index = tuple(np.ascontiguousarray(self.idx[k], np.int64)
                             for k in ("thermal", "wind", "pv"))
         self.last_observation: Observation | None = None
-        # load (or, once per machine, compile) the stage's kernels at build, not in hour 0
-        g, n_t = net.n_gen, self.idx["thermal"].size
+
+    def prepare_kernels(self) -> None:
+        """Load (or, once per machine, compile) the stage's kernels and its controller's, on
+        arguments of the hours' types (:func:`twin.kernels.prepare`, at build)."""
+        g, n_t = self.net.n_gen, self.idx["thermal"].size
         one = np.zeros((1, g))
         n_w, n_s = self.idx["wind"].size, self.idx["pv"].size
         _observed_bounds(np.ones((1, g), bool), self._p_max_th, self._index,
                          np.zeros((1, n_t)), np.zeros((1, n_t)), np.zeros((1, n_w)),
                          np.zeros((1, n_w, 1)), np.zeros((1, n_s)), np.zeros((1, n_s, 1)))
         _held(one, one, one, one, np.ones((1, n_t), bool), self._index[0], self._p_max_th)
+        from twin.nominal import prepare_kernels as rule_kernels   # nominal imports this module
+        rule_kernels(self.net)                     # the commitment every built-in controller shares
+        self.controller.prepare_kernels()
 
     @staticmethod
     def device_ports(devices: Mapping[str, type[Component]],

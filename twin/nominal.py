@@ -40,10 +40,21 @@ def commitment(obs: Observation, thermal: np.ndarray | slice, residual_mw: np.nd
     within it); all thermal units share the paper's cost curve, so the largest
     go first. The thermal units enforce minimum up and down times themselves.
     """
-    p_max = np.ascontiguousarray(np.asarray(obs.p_avail_mw)[:, thermal], dtype=float)
-    up = np.ascontiguousarray(np.asarray(obs.gen_available)[:, thermal], dtype=bool)
-    residual = np.ascontiguousarray(np.broadcast_to(residual_mw, p_max.shape[:1]), dtype=float)
+    # writable, contiguous: numba compiles a read-only array apart (prepare_kernels readies one)
+    p_max = np.require(np.asarray(obs.p_avail_mw)[:, thermal], float, ("C", "W"))
+    up = np.require(np.asarray(obs.gen_available)[:, thermal], bool, ("C", "W"))
+    residual = np.require(np.broadcast_to(residual_mw, p_max.shape[:1]), float, ("C", "W"))
     return _commit_rows(p_max, up, residual, 1.0 + reserve_margin)
+
+
+def prepare_kernels(net) -> None:
+    """Load (or, once per machine, compile) :func:`commitment`'s and the nominal dispatch's
+    kernels for ``net``'s units, on the arguments' types of the hours."""
+    th = np.flatnonzero(np.array(net.gens.kind) == "thermal")
+    n_t = th.size
+    _commit_rows(np.zeros((1, n_t)), np.ones((1, n_t), bool), np.zeros(1), 1.0)
+    _dispatch_rows(np.zeros((1, net.n_gen)), th.astype(np.int64), np.ones((1, n_t), bool),
+                   np.zeros(n_t), np.zeros(1), np.zeros((1, n_t)), np.zeros((1, n_t)))
 
 
 @numba.njit(cache=True)
@@ -112,11 +123,6 @@ class NominalController(Controller):
         self.renewable = np.flatnonzero(self.kind != "thermal")
         self._th_cols, self._ren_cols = columns(th), columns(self.renewable)
         self._th_index = np.ascontiguousarray(th, dtype=np.int64)
-        # load (or, once per machine, compile) the kernels at build, not in hour 0
-        n_t = th.size
-        _commit_rows(np.zeros((1, n_t)), np.ones((1, n_t), bool), np.zeros(1), 1.0)
-        _dispatch_rows(np.zeros((1, net.n_gen)), self._th_index, np.ones((1, n_t), bool),
-                       self.p_max_th, np.zeros(1), np.zeros((1, n_t)), np.zeros((1, n_t)))
 
     def act(self, obs: Observation) -> Action:
         p = np.array(obs.p_hi_mw, dtype=float)            # renewables: all they have

@@ -174,6 +174,17 @@ class DDPGController(Controller):
         super().reset(seeds=seeds)
         self._hist, self._filled, self._load = None, 0, None
 
+    def prepare_kernels(self) -> None:
+        """The frozen engine's kernels loaded (or, once per machine, compiled) on an hour's
+        arrays of zeros: one scenario's work arrays, as :meth:`act` hands them over."""
+        if self._frozen is None:
+            return
+        n, f = self.policy.keep.shape
+        k_h = 0 if self.policy.hour is None else self.policy.hour.size
+        work = _HourBuffers(1, n, f, self._grain_sizes, self.flat_keep.size, k_h, "time")
+        self._set_threads(1)
+        self._frozen(work.state, *work.windows)
+
     def _buffers(self, b: int) -> _HourBuffers:
         """The hour's work arrays for a batch of ``b``, allocated on the first hour."""
         if self._work is None or self._work.batch != b:

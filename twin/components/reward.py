@@ -67,7 +67,10 @@ class HourlyMetrics(Component):
                       "load_bus": columns(self.load_bus)}
         self.weights = dict(w_vol=w_vol, w_rer=w_rer, w_gen=w_gen, penalty=penalty)
         self.c_mismatch = (c_reserve, c_penalty)
-        # load (or, once per machine, compile) the passes' kernels at build, not in the first hour
+
+    def prepare_kernels(self) -> None:
+        """Load (or, once per machine, compile) the passes' kernels on arguments of the hours'
+        types (:func:`twin.kernels.prepare`, at build)."""
         one = np.zeros((1, 1))
         self.terms(np.ones(1, bool), one, one, np.zeros((1, 1, 1)), one, one > 0, one > 0,
                    one > 0, one)

@@ -192,6 +192,13 @@ class ThermalUnits(Component):
         self._available = np.array(state["available"], dtype=bool)
         self._publish()
 
+    def prepare_kernels(self) -> None:
+        """Load (or, once per machine, compile) the publishing pass on arguments of the hours'
+        types (:func:`twin.kernels.prepare`, at build)."""
+        n = self.p_max_mw.size
+        _published(np.zeros((1, n)), np.zeros((1, n), bool), np.zeros((1, n), np.int64),
+                   self._limits, self._cost)
+
     # -- helpers --------------------------------------------------------------------------
     def _publish(self) -> None:
         p, on, h = self._p, self._on, self._hours_in_state

@@ -233,7 +233,8 @@ class PreparedBatch:
             pv = gen_in_service & vctl
             q_fixed = gq * (gen_in_service & ~pv)
             q_min = np.where(pv, self._q_min, 0.0)
-            got = (q_load[:, self._gen_bus], q_fixed, q_min, q_fixed + q_min,
+            # C order whatever the row count: numba compiles each layout apart
+            got = (np.ascontiguousarray(q_load[:, self._gen_bus]), q_fixed, q_min, q_fixed + q_min,
                    np.where(pv, 1.0, 0.0))
             if key is not None:
                 if len(self._q_kept) > 256:          # a bound: any pattern of units may come
