@@ -185,6 +185,10 @@ class LinDistFlowController(Controller):
         self._nominal.bind(model)
         self.cost, self.weights = self.programme.costs(self.model)
 
+    def prepare_kernels(self) -> None:
+        """The reward's mismatch costs (:meth:`_model_objective`) readied at build."""
+        metrics.mismatch_costs(np.zeros((1, 1)), np.zeros((1, 1, 2)))
+
     def reset(self, *, seeds: Sequence[int]) -> None:
         super().reset(seeds=seeds)
         b = len(seeds)
