@@ -22,7 +22,7 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 
-from twin.arrays import shaped
+from twin.arrays import columns, shaped
 from twin.grid import Network, PowerFlowResult, solve_batch
 
 __all__ = ["POWER_FLOW_DEFAULTS", "GRADED_GRID_PORTS", "GRID_RESULTS", "bound_setpoints",
@@ -76,8 +76,9 @@ def dispatch(gen_p_mw, thermal_p_mw, thermal_on, gen_available, thermal_index: n
     on = shaped(gen_available, gen_p.shape, bool).copy()
     th = np.asarray(thermal_index, dtype=np.int64)
     if th.size:
-        gen_p[:, th] = thermal_p_mw
-        on[:, th] &= np.asarray(thermal_on, dtype=bool)
+        cols = columns(th)                 # a slice where the units are a run: no gather
+        gen_p[:, cols] = thermal_p_mw
+        on[:, cols] &= np.asarray(thermal_on, dtype=bool)
     return gen_p, on
 
 
@@ -132,6 +133,13 @@ def join_start(re_pu, im_pu) -> np.ndarray:
 
 
 def grid_outputs(res: PowerFlowResult, names: Iterable[str] = GRID_RESULTS) -> dict:
-    """The grid's solved outputs ``names`` (ports of :data:`GRID_RESULTS`) of ``res``; only
-    those asked for are derived (a branch flow costs a pass over the branches)."""
-    return {n: getattr(res, GRID_RESULTS[n]) for n in names}
+    """The grid's solved outputs ``names`` (ports of :data:`GRID_RESULTS`) of ``res``, a
+    batched result; only those asked for are derived, in one pass
+    (:meth:`~twin.grid.PowerFlowResult.derive`: what two share is computed once)."""
+    ports = _ALL_PORTS if names is GRID_RESULTS else tuple(names)
+    got = res.derive(_ALL_ATTRS if names is GRID_RESULTS else [GRID_RESULTS[n] for n in ports])
+    return {n: got[GRID_RESULTS[n]] for n in ports}
+
+
+_ALL_PORTS = tuple(GRID_RESULTS)
+_ALL_ATTRS = tuple(GRID_RESULTS.values())

@@ -91,11 +91,18 @@ def prepare(net: Network, *, batch: int = 1, method: str = "auto", notice: bool 
         timer.daemon = True
         timer.start()
     try:
-        v0 = np.ones(net.n_bus, dtype=complex)
+        gens = net.gens
         for m, parallel in todo:
             rows = PARALLEL_ROWS if parallel else 1
-            solve_batch(net, batch_size=rows, v_init=np.broadcast_to(v0, (rows, net.n_bus)),
-                        method=m)
+
+            def hourly(a, dtype=float):
+                # the arrays an hour hands the solver are its own (writable): numba compiles
+                # a read-only array apart, so the nominal point comes as the hour's would
+                return np.array(np.broadcast_to(np.asarray(a, dtype), (rows, np.shape(a)[-1])))
+            solve_batch(net, p_load_mw=hourly(net.p_load_mw), q_load_mvar=hourly(net.q_load_mvar),
+                        gen_p_mw=hourly(gens.p_set_mw), gen_vm_pu=hourly(gens.vm_set_pu),
+                        gen_in_service=hourly(np.ones(net.n_gen, bool), bool),
+                        v_init=hourly(np.ones(net.n_bus, complex), complex), method=m)
             _READY.add((m, parallel))
     finally:
         if timer is not None:

@@ -212,6 +212,46 @@ class Network:
         return len(set(self.gens.bus.tolist())) < self.n_gen
 
     @cached_property
+    def _gen_bus_int64(self) -> np.ndarray:
+        """The units' buses as the kernels take them (contiguous int64)."""
+        return np.ascontiguousarray(self.gens.bus, np.int64)
+
+    @cached_property
+    def _solver_rows(self) -> dict[int, dict[str, np.ndarray]]:
+        """The power flow's defaults laid out by number of rows
+        (:func:`twin.grid.powerflow._network_rows` fills it)."""
+        return {}
+
+    @cached_property
+    def _injection_rows(self):
+        """(buses, rows): the slack bus and then each unit's bus, and those rows of
+        :attr:`ybus` (CSR, each row's entries in the full matrix's order), whose product
+        with the voltages gives each of those buses' current bit for bit as the full one."""
+        buses = np.concatenate([[self.slack], self.gens.bus]).astype(np.int64)
+        return buses, self.ybus[buses]
+
+    # -- the limits as the results compare against them (computed once, the same bits) ----
+    @cached_property
+    def _vm_limits_pu(self) -> tuple[np.ndarray, np.ndarray]:
+        """The voltage limits widened by 1e-9 p.u. (a voltage at its limit keeps to it)."""
+        return self.vm_min_pu - 1e-9, self.vm_max_pu + 1e-9
+
+    @cached_property
+    def _rate_limit_mva(self) -> np.ndarray:
+        """The branch ratings widened by 1e-9 of themselves."""
+        return self.rate_mva * (1 + 1e-9)
+
+    @cached_property
+    def _has_shunt_conductance(self) -> bool:
+        return bool(np.any(self.gs_mw != 0.0))
+
+    @cached_property
+    def _gen_q_span_finite(self) -> bool:
+        """Every unit's reactive range finite (its share of a shared bus is by range)."""
+        gens = self.gens
+        return bool(np.all(np.isfinite(gens.q_max_mvar - gens.q_min_mvar)))
+
+    @cached_property
     def _radial_arrays(self) -> tuple[np.ndarray, ...]:
         """Tree order, parents and the admittances along the tree for the radial kernel.
 

@@ -85,18 +85,18 @@ def solve_batch(net: Network, *, p_load_mw=None, q_load_mvar=None, gen_p_mw=None
     each row). ``batch_size`` sets B when no argument has a batch axis.
     """
     n, g = net.n_bus, net.n_gen
-    gens = net.gens
+    given = (p_load_mw, q_load_mvar, gen_p_mw, gen_vm_pu, gen_q_mvar, gen_in_service,
+             voltage_control, v_init)
     if _single:
         rows = 1
     else:
         rows = batch_size or 1
-        for a, width in ((p_load_mw, n), (q_load_mvar, n), (gen_p_mw, g), (gen_vm_pu, g),
-                         (gen_q_mvar, g), (gen_in_service, g), (voltage_control, g),
-                         (v_init, n)):
+        for a in given:
             if a is not None and np.ndim(a) == 2:
                 rows = max(rows, np.shape(a)[0])
         if slack_vm_pu is not None and np.ndim(slack_vm_pu) == 1:
             rows = max(rows, np.shape(slack_vm_pu)[0])
+    own = _network_rows(net, rows)
 
     def rows_of(a):
         """``a`` (width,) or (1 | rows, width) as (rows, width): a view, no copy (a plain
@@ -107,10 +107,9 @@ def solve_batch(net: Network, *, p_load_mw=None, q_load_mvar=None, gen_p_mw=None
             return a.reshape(1, -1)
         return np.broadcast_to(a, (rows, a.shape[-1]))
 
-    def arg(a, default, width, name, dtype=float):
+    def arg(a, name, width, dtype=float):
         if a is None:
-            d = np.asarray(default, dtype=dtype)
-            return rows_of(np.full(width, d) if d.ndim == 0 else d)
+            return own[name]                  # the network's own, laid out once
         a = np.asarray(a, dtype=dtype)
         if a.shape[-1:] != (width,) or a.ndim > 2 or (a.ndim == 2 and a.shape[0] not in (1, rows)):
             want = f"({width},)" if _single else f"({width},) or (B, {width})"
@@ -120,15 +119,15 @@ def solve_batch(net: Network, *, p_load_mw=None, q_load_mvar=None, gen_p_mw=None
             raise ValueError(f"{name}: not a finite number at row {bad[0]}, column {bad[1]}")
         return rows_of(a)
 
-    p_load = arg(p_load_mw, net.p_load_mw, n, "p_load_mw")
-    q_load = arg(q_load_mvar, net.q_load_mvar, n, "q_load_mvar")
-    gp = arg(gen_p_mw, gens.p_set_mw, g, "gen_p_mw")
-    gv = arg(gen_vm_pu, gens.vm_set_pu, g, "gen_vm_pu")
-    gq = arg(gen_q_mvar, gens.q_set_mvar, g, "gen_q_mvar")
-    active = arg(gen_in_service, True, g, "gen_in_service", bool)
-    vctl = arg(voltage_control, gens.voltage_control, g, "voltage_control", bool)
+    p_load = arg(p_load_mw, "p_load_mw", n)
+    q_load = arg(q_load_mvar, "q_load_mvar", n)
+    gp = arg(gen_p_mw, "gen_p_mw", g)
+    gv = arg(gen_vm_pu, "gen_vm_pu", g)
+    gq = arg(gen_q_mvar, "gen_q_mvar", g)
+    active = arg(gen_in_service, "gen_in_service", g, bool)
+    vctl = arg(voltage_control, "voltage_control", g, bool)
     if slack_vm_pu is None:
-        slack_vm = np.full(rows, net.slack_vm_pu)
+        slack_vm = own["slack_vm_pu"]
     else:
         slack_vm = np.broadcast_to(np.asarray(slack_vm_pu, dtype=float), (rows,))
         if not np.all((slack_vm > 0) & np.isfinite(slack_vm)):
@@ -136,10 +135,7 @@ def solve_batch(net: Network, *, p_load_mw=None, q_load_mvar=None, gen_p_mw=None
 
     if net._shared_gen_buses:
         _check_shared_setpoints(net, gv, active & vctl)
-    if v_init is None:
-        v0 = np.empty((0, n), dtype=complex)
-    else:
-        v0 = arg(v_init, 1.0, n, "v_init", complex)
+    v0 = own["flat"] if v_init is None else arg(v_init, "v_init", n, complex)
     method = _resolve_method(net, method)
     tol = float(tol_mva) / net.base_mva
     rows_in = (p_load, q_load, gp, gq, gv, active, vctl, slack_vm, v0)
@@ -152,6 +148,34 @@ def solve_batch(net: Network, *, p_load_mw=None, q_load_mvar=None, gen_p_mw=None
                            _mismatch=worst, _p_load=p_load, _q_load=q_load,
                            _gen_p=gp * active, _gen_q_set=gq, _gen_on=active,
                            _gen_pv=active & vctl, _gen_limited=limited, method=method)
+
+
+def _network_rows(net: Network, rows: int) -> dict[str, np.ndarray]:
+    """The network's own value of every argument :func:`solve_batch` may be given, laid out
+    for ``rows`` rows as it lays out a given one, made once per network and number of rows:
+    contiguous, so that the kernels take them without a copy, and read-only (a result hands
+    them out as its loads and setpoints)."""
+    cache = net._solver_rows
+    got = cache.get(rows)
+    if got is None:
+        gens = net.gens
+
+        def laid(a, dtype=float):
+            return np.ascontiguousarray(np.broadcast_to(np.asarray(a, dtype=dtype),
+                                                        (rows, np.shape(a)[-1])))
+        got = {"p_load_mw": laid(net.p_load_mw), "q_load_mvar": laid(net.q_load_mvar),
+               "gen_p_mw": laid(gens.p_set_mw), "gen_vm_pu": laid(gens.vm_set_pu),
+               "gen_q_mvar": laid(gens.q_set_mvar),
+               "gen_in_service": laid(np.ones(net.n_gen, dtype=bool), bool),
+               "voltage_control": laid(gens.voltage_control, bool),
+               "slack_vm_pu": np.full(rows, net.slack_vm_pu),
+               "flat": np.empty((0, net.n_bus), dtype=complex)}
+        for a in got.values():
+            a.setflags(write=False)
+        if len(cache) > 16:                    # a bound: any number of rows may come
+            cache.clear()
+        cache[rows] = got
+    return got
 
 
 def solve_laid_out(net: Network, method: str, rows_in: tuple, *, tol_pu: float, max_iter: int,
@@ -186,7 +210,7 @@ def _run(net: Network, method: str, rows_in: tuple, tol: float, max_iter: int):
     p_load, q_load, gp, gq, gv, active, vctl, slack_vm, v0 = (np.ascontiguousarray(a)
                                                              for a in rows_in)
     rows, n = p_load.shape
-    inputs = (net.slack, float(net.base_mva), np.ascontiguousarray(net.gens.bus, np.int64),
+    inputs = (net.slack, float(net.base_mva), net._gen_bus_int64,
               p_load, q_load, gp, gq, gv, active, vctl, slack_vm, v0)
     v = np.empty((rows, n), dtype=complex)
     status = np.empty(rows, dtype=np.int64)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Iterable
 
 import numpy as np
 
@@ -155,21 +156,12 @@ class PowerFlowResult:
     @property
     def vm_violation(self):
         """Load buses (all but the slack) outside their voltage limits, bool (B, n)."""
-        vm = np.abs(self._v)
-        bad = (vm < self.net.vm_min_pu - 1e-9) | (vm > self.net.vm_max_pu + 1e-9)
-        bad[:, self.net.slack] = False
-        return self._out(bad)
+        return self._out(_vm_violation(self.net, np.abs(self._v)))
 
     # -- branches ---------------------------------------------------------------
     @cached_property
     def _s_branch(self) -> tuple[np.ndarray, np.ndarray]:
-        net = self.net
-        yff, yft, ytf, ytt = net.branch_admittance
-        vf = self._v[:, net.f_bus]
-        vt = self._v[:, net.t_bus]
-        sf = vf * np.conj(yff * vf + yft * vt) * net.base_mva
-        st = vt * np.conj(ytf * vf + ytt * vt) * net.base_mva
-        return sf, st
+        return _branch_powers(self.net, self._v)
 
     @property
     def p_from_mw(self):
@@ -212,13 +204,11 @@ class PowerFlowResult:
     @property
     def loading_percent(self):
         """Larger end's apparent power over the rating, percent (0 where unrated)."""
-        s = np.maximum(np.abs(self._s_branch[0]), np.abs(self._s_branch[1]))
-        return self._out(100.0 * s / self.net.rate_mva)
+        return self._out(100.0 * _s_larger_end(*self._s_branch) / self.net.rate_mva)
 
     @property
     def branch_overload(self):
-        s = np.maximum(np.abs(self._s_branch[0]), np.abs(self._s_branch[1]))
-        return self._out(s > self.net.rate_mva * (1 + 1e-9))
+        return self._out(_s_larger_end(*self._s_branch) > self.net._rate_limit_mva)
 
     @property
     def branch_p_loss_mw(self):
@@ -250,10 +240,11 @@ class PowerFlowResult:
     @property
     def balance_error_mw(self):
         """slack + generation - load - losses - shunt consumption (Eq. cons_active_power_balance)."""
-        res = (np.atleast_1d(self.slack_p_mw) + row_sum(self._gen_p)
-               - row_sum(self._p_load) - np.atleast_1d(self.p_loss_mw)
-               - np.atleast_1d(self.p_shunt_mw))
-        return self._out(res) if self.batched else res[0]
+        k = self.net.slack
+        slack_p = self._s_inj[:, k].real + self._p_load[:, k]
+        sf, st = self._s_branch
+        return self._out(_balance_error(self, slack_p, row_sum((sf + st).real),
+                                        np.abs(self._v)))
 
     # -- generators -------------------------------------------------------------
     @cached_property
@@ -265,20 +256,16 @@ class PowerFlowResult:
         (MATPOWER's and pandapower's rule); equal shares where a range is not finite.
         """
         net = self.net
+        if not net._shared_gen_buses:
+            b = net.gens.bus
+            return _gen_q_alone(self, self._s_inj.imag[:, b], self._q_load[:, b])
         cg = net._gen_incidence
         gens = net.gens
         pv = self._gen_pv
         q_fixed = self._gen_q_set * (self._gen_on & ~pv)
         span = gens.q_max_mvar - gens.q_min_mvar
-        finite = bool(np.all(np.isfinite(span)))
+        finite = net._gen_q_span_finite
         q_min = np.where(pv, gens.q_min_mvar if finite else 0.0, 0.0)
-        if not net._shared_gen_buses:
-            # each unit alone at its bus: its share is 1 and the incidence products pick the
-            # unit's own bus, so the same arithmetic in the same order on the units' columns
-            # (the shipped systems; the same bits as the general rule below)
-            b = gens.bus
-            rest = (self._s_inj.imag[:, b] + self._q_load[:, b]) - q_fixed - q_min
-            return q_fixed + q_min + np.where(pv, 1.0, 0.0) * rest
         q_bus = self._s_inj.imag + self._q_load - q_fixed @ cg  # to be shared by PV units
         w = pv * (np.maximum(span, 1e-9) if finite else 1.0)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -299,10 +286,18 @@ class PowerFlowResult:
     @property
     def gen_q_violation(self):
         """Units whose reactive output is outside their limits (in service only)."""
-        lo, hi = self.net.gens.q_limits_mvar(self._gen_p)
-        q = self._gen_q
-        bad = ((q < lo - 1e-6) | (q > hi + 1e-6)) & self._gen_on
-        return self._out(bad)
+        return self._out(_gen_q_violation(self, self._gen_q))
+
+    # -- the grid's outputs in one pass ----------------------------------------------
+    def derive(self, names: Iterable[str]) -> dict[str, np.ndarray]:
+        """The attributes ``names`` (batched results), each as its property gives it, bit for
+        bit, computed in one pass: what two of them share (the voltage magnitudes, the
+        branch flows, the injections at the slack and the units' buses) is computed once, and
+        only what ``names`` need. An attribute outside the grid's ports (:data:`DERIVED`) is
+        read through its property."""
+        if not self.batched:
+            raise ValueError("derive() is for a batched result; a single one has its properties")
+        return _derive(self, tuple(names))
 
     # -- tables -----------------------------------------------------------------
     def bus_table(self):
@@ -369,3 +364,114 @@ class PowerFlowResult:
 
     def __len__(self) -> int:
         return self._v.shape[0]
+
+
+# -- the derived quantities, each written once: the properties and derive() both run these ----
+def _vm_violation(net: Network, vm: np.ndarray) -> np.ndarray:
+    low, high = net._vm_limits_pu
+    bad = (vm < low) | (vm > high)
+    bad[:, net.slack] = False
+    return bad
+
+
+def _branch_powers(net: Network, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Complex power into each branch at its from and its to end, MVA (B, n_branch) each."""
+    yff, yft, ytf, ytt = net.branch_admittance
+    vf = v[:, net.f_bus]
+    vt = v[:, net.t_bus]
+    sf = vf * np.conj(yff * vf + yft * vt) * net.base_mva
+    st = vt * np.conj(ytf * vf + ytt * vt) * net.base_mva
+    return sf, st
+
+
+def _s_larger_end(sf: np.ndarray, st: np.ndarray) -> np.ndarray:
+    return np.maximum(np.abs(sf), np.abs(st))
+
+
+def _balance_error(res: PowerFlowResult, slack_p: np.ndarray, p_loss: np.ndarray,
+                   vm: np.ndarray) -> np.ndarray:
+    err = slack_p + row_sum(res._gen_p) - row_sum(res._p_load) - p_loss
+    if res.net._has_shunt_conductance:
+        # without one the shunts' sum is +0.0 and subtracting it changes no bit: skipped
+        err = err - row_sum(vm ** 2 * res.net.gs_mw)
+    return err
+
+
+def _gen_q_alone(res: PowerFlowResult, q_inj: np.ndarray, q_load: np.ndarray) -> np.ndarray:
+    """Every unit's reactive output where each is alone at its bus, from the reactive
+    injection ``q_inj`` and load ``q_load`` at the units' buses (B, n_gen): the sharing rule
+    of :attr:`PowerFlowResult._gen_q` with shares of 1 (the incidence products pick the unit's
+    own bus), the same arithmetic in the same order on the units' columns, so the same bits."""
+    net = res.net
+    pv = res._gen_pv
+    q_fixed = res._gen_q_set * (res._gen_on & ~pv)
+    q_min = np.where(pv, net.gens.q_min_mvar if net._gen_q_span_finite else 0.0, 0.0)
+    rest = (q_inj + q_load) - q_fixed - q_min
+    return q_fixed + q_min + np.where(pv, 1.0, 0.0) * rest
+
+
+def _gen_q_violation(res: PowerFlowResult, q: np.ndarray) -> np.ndarray:
+    lo, hi = res.net.gens.q_limits_mvar(res._gen_p)
+    return ((q < lo - 1e-6) | (q > hi + 1e-6)) & res._gen_on
+
+
+DERIVED = frozenset({"vm_pu", "va_rad", "converged", "n_iter", "p_loss_mw", "q_loss_mvar",
+                     "slack_p_mw", "slack_q_mvar", "balance_error_mw", "gen_p_mw", "gen_q_mvar",
+                     "gen_q_violation", "vm_violation", "p_from_mw", "q_from_mvar",
+                     "loading_percent", "branch_overload"})
+"""The attributes :meth:`PowerFlowResult.derive` computes in its pass (the grid's ports)."""
+
+_NEEDS_VM = {"vm_pu", "vm_violation", "balance_error_mw"}
+_NEEDS_BRANCH = {"p_from_mw", "q_from_mvar", "loading_percent", "branch_overload",
+                 "p_loss_mw", "q_loss_mvar", "balance_error_mw"}
+_NEEDS_LOSS = {"p_loss_mw", "q_loss_mvar", "balance_error_mw"}
+_NEEDS_LARGER_END = {"loading_percent", "branch_overload"}
+_NEEDS_INJ = {"slack_p_mw", "slack_q_mvar", "balance_error_mw", "gen_q_mvar", "gen_q_violation"}
+
+
+def _derive(res: PowerFlowResult, names: tuple[str, ...]) -> dict[str, np.ndarray]:
+    net, v = res.net, res._v
+    want = set(names)
+    got: dict[str, np.ndarray] = {}
+    k = net.slack
+    if want & _NEEDS_VM:
+        got["vm_pu"] = vm = np.abs(v)
+    if want & _NEEDS_BRANCH:
+        sf, st = _branch_powers(net, v)
+        got["p_from_mw"], got["q_from_mvar"] = sf.real, sf.imag
+        if want & _NEEDS_LARGER_END:
+            s = _s_larger_end(sf, st)
+            got["loading_percent"] = 100.0 * s / net.rate_mva
+            got["branch_overload"] = s > net._rate_limit_mva
+        if want & _NEEDS_LOSS:
+            loss = sf + st
+            got["p_loss_mw"] = row_sum(loss.real)
+            got["q_loss_mvar"] = row_sum(loss.imag)
+    if want & _NEEDS_INJ:
+        if net._shared_gen_buses:
+            s_slack = res._s_inj[:, k]
+            q = res._gen_q
+        else:
+            # the injections at the slack and the units' buses alone: the admittance matrix's
+            # rows of those buses give each the sum of the full product's row, in its order
+            rows, y_rows = net._injection_rows
+            s_rows = v[:, rows] * np.conj((y_rows @ v.T).T) * net.base_mva
+            s_slack = s_rows[:, 0]
+            b = net.gens.bus
+            q = _gen_q_alone(res, s_rows[:, 1:].imag, res._q_load[:, b])
+        got["slack_p_mw"] = slack_p = s_slack.real + res._p_load[:, k]
+        got["slack_q_mvar"] = s_slack.imag + res._q_load[:, k]
+        got["gen_q_mvar"] = q
+        if "gen_q_violation" in want:
+            got["gen_q_violation"] = _gen_q_violation(res, q)
+        if "balance_error_mw" in want:
+            got["balance_error_mw"] = _balance_error(res, slack_p, got["p_loss_mw"], vm)
+    if "vm_violation" in want:
+        got["vm_violation"] = _vm_violation(net, vm)
+    if "va_rad" in want:
+        got["va_rad"] = np.angle(v)
+    if "converged" in want:
+        got["converged"] = res._status == _radial.CONVERGED
+    got["n_iter"] = res._iters
+    got["gen_p_mw"] = res._gen_p
+    return {n: got[n] if n in DERIVED else getattr(res, n) for n in names}

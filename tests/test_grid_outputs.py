@@ -1,0 +1,127 @@
+"""The grid's outputs in one pass (PowerFlowResult.derive, twin.plant.grid_outputs) give the
+bits of the quantities written out plainly, one by one, as the results derived them before."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from twin.grid import Generators, load_case, solve_batch
+from twin.grid.results import DERIVED
+from twin.plant import GRADED_GRID_PORTS, GRID_RESULTS, grid_outputs
+
+
+def plain(res) -> dict[str, np.ndarray]:
+    """Each quantity on its own, from the solved voltages, in the results' arithmetic."""
+    net, v = res.net, res._v
+    base = net.base_mva
+    s_inj = v * np.conj((net.ybus @ v.T).T) * base
+    yff, yft, ytf, ytt = net.branch_admittance
+    vf, vt = v[:, net.f_bus], v[:, net.t_bus]
+    sf = vf * np.conj(yff * vf + yft * vt) * base
+    st = vt * np.conj(ytf * vf + ytt * vt) * base
+    s_big = np.maximum(np.abs(sf), np.abs(st))
+    k = net.slack
+    slack_p = s_inj[:, k].real + res._p_load[:, k]
+    p_loss = np.add.reduce(np.ascontiguousarray((sf + st).real), axis=-1)
+    vm = np.abs(v)
+    bad_v = (vm < net.vm_min_pu - 1e-9) | (vm > net.vm_max_pu + 1e-9)
+    bad_v[:, k] = False
+    gens = net.gens
+    pv = res._gen_pv
+    q_fixed = res._gen_q_set * (res._gen_on & ~pv)
+    q_min = np.where(pv, gens.q_min_mvar, 0.0)
+    cg = net._gen_incidence
+    q_bus = s_inj.imag + res._q_load - q_fixed @ cg
+    w = pv * np.maximum(gens.q_max_mvar - gens.q_min_mvar, 1e-9)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        share = np.where(pv, w / ((w @ cg) @ cg.T), 0.0)
+    q = q_fixed + q_min + share * ((q_bus - q_min @ cg) @ cg.T)
+    if not net._shared_gen_buses:
+        b = gens.bus
+        rest = (s_inj.imag[:, b] + res._q_load[:, b]) - q_fixed - q_min
+        q = q_fixed + q_min + np.where(pv, 1.0, 0.0) * rest
+    circle = np.sqrt(np.maximum(gens.s_max_mva ** 2 - res._gen_p ** 2, 0.0))
+    lo, hi = np.maximum(gens.q_min_mvar, -circle), np.minimum(gens.q_max_mvar, circle)
+
+    def rsum(x):
+        return np.add.reduce(np.ascontiguousarray(x), axis=-1)
+    return {
+        "vm_pu": vm, "va_rad": np.angle(v), "converged": res._status == 0,
+        "n_iter": res._iters, "p_loss_mw": p_loss, "q_loss_mvar": rsum((sf + st).imag),
+        "slack_p_mw": slack_p, "slack_q_mvar": s_inj[:, k].imag + res._q_load[:, k],
+        "balance_error_mw": (slack_p + rsum(res._gen_p) - rsum(res._p_load) - p_loss
+                             - rsum(vm ** 2 * net.gs_mw)),
+        "gen_p_mw": res._gen_p, "gen_q_mvar": q,
+        "gen_q_violation": ((q < lo - 1e-6) | (q > hi + 1e-6)) & res._gen_on,
+        "vm_violation": bad_v, "p_from_mw": sf.real, "q_from_mvar": sf.imag,
+        "loading_percent": 100.0 * s_big / net.rate_mva,
+        "branch_overload": s_big > net.rate_mva * (1 + 1e-9),
+    }
+
+
+def same_bits(a, b) -> bool:
+    a, b = np.asarray(a), np.asarray(b)
+    return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+def shared_bus_net():
+    """ieee33 with a second unit on T1's bus (another reactive range) and a shunt conductance
+    at two buses: the general sharing rule and the shunts' term of the balance."""
+    base = load_case("ieee33")
+    g = base.gens
+    extra = {f.name: getattr(g, f.name) for f in dataclasses.fields(Generators)}
+    for key, val in extra.items():
+        extra[key] = tuple(val) + (val[0],) if isinstance(val, tuple) else np.append(val, val[0])
+    extra["name"] = g.name + ("T1b",)
+    extra["q_min_mvar"] = np.append(g.q_min_mvar, -0.1)
+    extra["q_max_mvar"] = np.append(g.q_max_mvar, 0.3)
+    extra["p_set_mw"] = np.append(g.p_set_mw, 0.0)
+    extra["p_min_mw"] = np.append(g.p_min_mw, 0.0)
+    gs = np.array(base.gs_mw)
+    gs[[5, 17]] = [0.01, 0.02]
+    return dataclasses.replace(base, gens=Generators(**extra), gs_mw=gs)
+
+
+def points(net, rng, b):
+    scale = rng.uniform(0.4, 1.4, size=(b, 1)) * rng.uniform(0.9, 1.1, size=(b, net.n_bus))
+    on = rng.uniform(size=(b, net.n_gen)) > 0.15
+    return solve_batch(net, p_load_mw=net.p_load_mw * scale, q_load_mvar=net.q_load_mvar * scale,
+                       gen_in_service=on)
+
+
+@pytest.mark.parametrize("case", ["ieee33", "ieee118", "shared"])
+@pytest.mark.parametrize("b", [1, 5])
+def test_one_pass_gives_each_quantity_bit_for_bit(case, b):
+    net = shared_bus_net() if case == "shared" else load_case(case)
+    assert net._shared_gen_buses == (case == "shared")
+    rng = np.random.default_rng(7)
+    res = points(net, rng, b)
+    want = plain(res)
+    got = res.derive(sorted(DERIVED))
+    for name in DERIVED:
+        assert same_bits(got[name], want[name]), name
+        assert same_bits(getattr(res, name), want[name]), name      # the properties too
+    # a subset: only those, in the order asked, the same bits
+    sub = ["gen_q_violation", "balance_error_mw", "mismatch_mva"]
+    part = res.derive(sub)
+    assert list(part) == sub
+    assert same_bits(part["gen_q_violation"], want["gen_q_violation"])
+    assert same_bits(part["balance_error_mw"], want["balance_error_mw"])
+    assert same_bits(part["mismatch_mva"], res.mismatch_mva)
+
+
+def test_grid_outputs_name_the_ports():
+    net = load_case("ieee69")
+    res = points(net, np.random.default_rng(3), 3)
+    want = plain(res)
+    out = grid_outputs(res)
+    assert list(out) == list(GRID_RESULTS)
+    for port, attr in GRID_RESULTS.items():
+        assert same_bits(out[port], want[attr]), port
+    graded = grid_outputs(res, GRADED_GRID_PORTS)
+    assert list(graded) == list(GRADED_GRID_PORTS)
+    with pytest.raises(ValueError, match="batched"):
+        res[0].derive(["vm_pu"])
+    assert math.isfinite(float(res[0].balance_error_mw))
