@@ -114,6 +114,13 @@ class Scheduler:
             # True: a summed input's second or later source, added to what came before
             self._feeds[con.dst].append((con, (con.dst, con.dst_port) in fed))
             fed.add((con.dst, con.dst_port))
+        self._plan = tuple(
+            (name, self.components[name],
+             tuple((con.dst_port, con.src, con.src_port, con.delayed, add)
+                   for con, add in self._feeds.get(name, ())))
+            for name in self.order)
+        """Each component in order with its feeds resolved once: (input, source, output,
+        delayed, added to the one before)."""
         self.now_h = 0.0
         self.times = StepTimes()
         self.event_log: list[tuple[float, str]] = []
@@ -152,6 +159,14 @@ class Scheduler:
             if key in fed and key not in summed:
                 problems.append(f"input {con.dst}.{con.dst_port} is fed twice")
             fed[key] = con
+        for name, ports in self.external.items():
+            if name not in self.components:
+                continue        # one for a component the plant lacks feeds nothing: left alone
+            known = self.components[name].input_names
+            for port in ports:
+                if port not in known:
+                    problems.append(f"external input {name}.{port}: {name!r} has no input "
+                                    f"{port!r} (inputs: {', '.join(sorted(known)) or 'none'})")
         for ev in self.events:
             target = self.components.get(ev.component)
             if target is None or ev.port not in target.input_names:
@@ -241,12 +256,13 @@ class Scheduler:
         self._phase = 0
         return False
 
-    def _inputs(self, name: str, previous: dict[str, dict]) -> dict:
+    def _inputs(self, name: str, previous: dict[str, dict], feeds: tuple) -> dict:
+        """Component ``name``'s inputs of the hour: its external ones and its ``feeds``."""
         values = dict(self._ext.get(name, {}))
-        for con, add in self._feeds.get(name, ()):
-            source = previous if con.delayed else self._outputs
-            value = source[con.src][con.src_port]
-            values[con.dst_port] = values[con.dst_port] + value if add else value
+        now = self._outputs
+        for port, src, src_port, delayed, add in feeds:
+            value = (previous if delayed else now)[src][src_port]
+            values[port] = values[port] + value if add else value
         return values
 
     def _hour_process(self, env: simpy.Environment, observers, phase: int = 0):
@@ -256,16 +272,18 @@ class Scheduler:
         while self._failure is None and self._paused_at is None:
             t_h = env.now
             if self._hour_start != t_h:
-                # the hour's first step: freeze last hour's outputs for delayed feeds
-                self._previous = {n: dict(o) for n, o in self._outputs.items()}
+                # the hour's first step: freeze last hour's outputs for delayed feeds (each
+                # component's dict is replaced by a new one when it steps, never changed:
+                # copying the mapping of them is enough)
+                self._previous = dict(self._outputs)
                 self._hour_start = t_h
                 self.hour_times = {}
-            for k in range(phase, len(self.order)):
-                name = self.order[k]
-                comp = self.components[name]
+            for k in range(phase, len(self._plan)):
+                name, comp, feeds = self._plan[k]
                 t = time.perf_counter()
                 try:
-                    comp.set_inputs(self._inputs(name, self._previous))
+                    # the names were checked when the scheduler was built (_check)
+                    comp.take_inputs(self._inputs(name, self._previous, feeds))
                     if name == self._pause_before and t_h == self._pause_hour:
                         # hold it here: stop the run before any other event of this time
                         # (an urgent stop event, as simpy's own run(until=...) schedules one)

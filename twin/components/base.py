@@ -154,6 +154,11 @@ class Component:
                                f"{', '.join(sorted(known)) or '(none)'}")
             self._in[key] = value
 
+    def take_inputs(self, values: Mapping[str, np.ndarray]) -> None:
+        """:meth:`set_inputs` for a caller that has checked the names once before (the
+        scheduler, when it was built): the same, without looking each name up every hour."""
+        self._in.update(values)
+
     def unset_inputs(self, names: Iterable[str]) -> None:
         """Forget the inputs ``names`` set before: the component follows its own default for
         them again, as if they had never been set (an exported FMU's input no longer given)."""
