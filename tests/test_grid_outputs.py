@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from twin.grid import Generators, load_case, solve_batch
+from twin.grid.powerflow import PreparedRows
 from twin.grid.results import DERIVED
-from twin.plant import GRADED_GRID_PORTS, GRID_RESULTS, grid_outputs
+from twin.plant import GRADED_GRID_PORTS, GRID_RESULTS, grid_outputs, solve_hour
 
 
 def plain(res) -> dict[str, np.ndarray]:
@@ -125,3 +126,43 @@ def test_grid_outputs_name_the_ports():
     with pytest.raises(ValueError, match="batched"):
         res[0].derive(["vm_pu"])
     assert math.isfinite(float(res[0].balance_error_mw))
+
+
+@pytest.mark.parametrize("case,method,enforce", [("ieee33", "radial", False),
+                                                 ("ieee118", "auto", True),
+                                                 ("ieee69", "newton", False)])
+def test_prepared_rows_solve_as_the_general_path_bit_for_bit(case, method, enforce):
+    net = load_case(case)
+    rng = np.random.default_rng(11)
+    b = 4
+    scale = rng.uniform(0.4, 1.4, size=(b, 1))
+    args = dict(p_load_mw=net.p_load_mw * scale, q_load_mvar=net.q_load_mvar * scale,
+                gen_p_mw=rng.uniform(net.gens.p_min_mw, net.gens.p_max_mw, (b, net.n_gen)),
+                gen_vm_pu=np.broadcast_to(net.gens.vm_set_pu, (b, net.n_gen)).copy(),
+                gen_in_service=rng.uniform(size=(b, net.n_gen)) > 0.1,
+                v_init=np.ones((b, net.n_bus), complex) * (1 - 0.01j))
+    options = dict(method=method, tol_mva=1e-8, max_iter=20, enforce_q_limits=enforce)
+    # the network's own reactive setpoints and control given: solve_batch's general path
+    want = solve_batch(net, **args, **options, gen_q_mvar=net.gens.q_set_mvar,
+                       voltage_control=net.gens.voltage_control)
+    flow = PreparedRows(net, b, **options)
+    for _ in range(2):                                   # and again: nothing carried over
+        got = flow.solve(**args)
+        for f in dataclasses.fields(want):
+            x, y = getattr(want, f.name), getattr(got, f.name)
+            if isinstance(x, np.ndarray):
+                assert same_bits(x, y), f.name
+            elif f.name != "net":
+                assert x == y, f.name
+    # solve_batch given only the hour's arguments, and the hour's function, take that path
+    assert same_bits(solve_batch(net, **args, **options).v, want.v)
+    hour = solve_hour(net, p_load_mw=args["p_load_mw"], q_load_mvar=args["q_load_mvar"],
+                      gen_p_mw=args["gen_p_mw"], gen_vm_pu=args["gen_vm_pu"],
+                      gen_in_service=args["gen_in_service"], v_start=args["v_init"],
+                      options=options)
+    assert same_bits(hour.v, want.v) and same_bits(hour.iterations, want.iterations)
+    bad = dict(args, gen_vm_pu=np.where(np.arange(net.n_gen) == 2, np.nan, args["gen_vm_pu"]))
+    with pytest.raises(ValueError, match=r"gen_vm_pu: not a finite number at row 0, column 2"):
+        flow.solve(**bad)
+    with pytest.raises(ValueError, match=r"p_load_mw: expected shape"):
+        flow.solve(**dict(args, p_load_mw=args["p_load_mw"][:, :3]))

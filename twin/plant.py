@@ -64,19 +64,20 @@ def thermal_request(p_mw: np.ndarray, commit: np.ndarray, p_max_mw: np.ndarray) 
     return np.clip(np.where(commit, np.asarray(p_mw, float), 0.0), 0.0, p_max_mw)
 
 
-def dispatch(gen_p_mw, thermal_p_mw, thermal_on, gen_available, thermal_index: np.ndarray
-             ) -> tuple[np.ndarray, np.ndarray]:
+def dispatch(gen_p_mw, thermal_p_mw, thermal_on, gen_available,
+             thermal_index: np.ndarray | slice) -> tuple[np.ndarray, np.ndarray]:
     """Every unit's active output and service flag (B, n_gen) as the power flow takes them.
 
     ``gen_p_mw`` are the bounded setpoints; the thermal units' columns are replaced by their
     actual output ``thermal_p_mw`` (B, N_T). A unit is in service if it is available (no
-    fault) and, for a thermal unit, committed (``thermal_on``).
+    fault) and, for a thermal unit, committed (``thermal_on``). ``thermal_index``: the
+    thermal units' positions, or :func:`twin.arrays.columns` of them (a caller that
+    dispatches every hour works that out once).
     """
     gen_p = np.array(gen_p_mw, dtype=float)
     on = shaped(gen_available, gen_p.shape, bool).copy()
-    th = np.asarray(thermal_index, dtype=np.int64)
-    if th.size:
-        cols = columns(th)                 # a slice where the units are a run: no gather
+    cols = thermal_index if isinstance(thermal_index, slice) else columns(thermal_index)
+    if gen_p[:, cols].shape[1]:          # (no thermal units: nothing to replace)
         gen_p[:, cols] = thermal_p_mw
         on[:, cols] &= np.asarray(thermal_on, dtype=bool)
     return gen_p, on

@@ -23,6 +23,7 @@ from typing import Mapping
 
 import numpy as np
 
+from twin.arrays import columns
 from twin.components.base import Component, Port
 from twin.grid import Network
 from twin.plant import (GRID_RESULTS, POWER_FLOW_DEFAULTS, dispatch, flat_start, grid_outputs,
@@ -76,6 +77,7 @@ class GridPowerFlow(Component):
         super().__init__(name)
         self.net = net
         self.thermal_index = np.asarray(thermal_index, dtype=np.int64)
+        self._thermal_cols = columns(self.thermal_index)
         self.options = dict(method=method, tol_mva=tol_mva, max_iter=max_iter,
                             enforce_q_limits=enforce_q_limits)
         self.warm_start = warm_start
@@ -111,7 +113,7 @@ class GridPowerFlow(Component):
     def _step(self, t_h: float, dt_h: float) -> None:
         inp = self._in
         gen_p, on = dispatch(inp["gen_p_mw"], inp.get("thermal_p_mw"), inp.get("thermal_on"),
-                             inp.get("gen_available", True), self.thermal_index)
+                             inp.get("gen_available", True), self._thermal_cols)
         # warm_start False: every hour from a flat start, the same the solver takes without one
         p_load, q_load = inp["p_load_mw"], inp["q_load_mvar"]
         if "bus_p_inj_mw" in inp:            # an injection is a negative load (a component's)

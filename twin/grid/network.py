@@ -223,6 +223,17 @@ class Network:
         return {}
 
     @cached_property
+    def _prepared_rows(self) -> dict:
+        """The hourly power flows prepared by rows and options
+        (:func:`twin.grid.powerflow._prepared`)."""
+        return {}
+
+    @cached_property
+    def _q_terms_kept(self) -> dict:
+        """The results' reactive terms by pattern of units (:func:`twin.grid.results._q_terms`)."""
+        return {}
+
+    @cached_property
     def _injection_rows(self):
         """(buses, rows): the slack bus and then each unit's bus, and those rows of
         :attr:`ybus` (CSR, each row's entries in the full matrix's order), whose product

@@ -83,7 +83,19 @@ def solve_batch(net: Network, *, p_load_mw=None, q_load_mvar=None, gen_p_mw=None
 
     Every row equals the single solve of the same inputs (the same kernel runs
     each row). ``batch_size`` sets B when no argument has a batch axis.
+
+    A call that gives the loads, the units' setpoints and service and the start, and leaves
+    the rest to the network (the grid's hour, the hour model's candidates), goes through the
+    network's :class:`PreparedRows` for its number of rows and options, made once.
     """
+    hourly = (p_load_mw, q_load_mvar, gen_p_mw, gen_vm_pu, gen_in_service, v_init)
+    if (gen_q_mvar is None and voltage_control is None and slack_vm_pu is None
+            and batch_size is None and not _single and all(a is not None for a in hourly)):
+        arrays = [np.asarray(a) for a in hourly]
+        rows = max(a.shape[0] if a.ndim == 2 else 1 for a in arrays)
+        return _prepared(net, rows, method, tol_mva, max_iter, enforce_q_limits).solve(
+            p_load_mw=arrays[0], q_load_mvar=arrays[1], gen_p_mw=arrays[2],
+            gen_vm_pu=arrays[3], gen_in_service=arrays[4], v_init=arrays[5])
     n, g = net.n_bus, net.n_gen
     given = (p_load_mw, q_load_mvar, gen_p_mw, gen_vm_pu, gen_q_mvar, gen_in_service,
              voltage_control, v_init)
@@ -98,26 +110,10 @@ def solve_batch(net: Network, *, p_load_mw=None, q_load_mvar=None, gen_p_mw=None
             rows = max(rows, np.shape(slack_vm_pu)[0])
     own = _network_rows(net, rows)
 
-    def rows_of(a):
-        """``a`` (width,) or (1 | rows, width) as (rows, width): a view, no copy (a plain
-        indexing view where it is enough: np.broadcast_to costs microseconds each call)."""
-        if a.ndim == 2 and a.shape[0] == rows:
-            return a
-        if rows == 1:
-            return a.reshape(1, -1)
-        return np.broadcast_to(a, (rows, a.shape[-1]))
-
     def arg(a, name, width, dtype=float):
         if a is None:
             return own[name]                  # the network's own, laid out once
-        a = np.asarray(a, dtype=dtype)
-        if a.shape[-1:] != (width,) or a.ndim > 2 or (a.ndim == 2 and a.shape[0] not in (1, rows)):
-            want = f"({width},)" if _single else f"({width},) or (B, {width})"
-            raise ValueError(f"{name}: expected shape {want}, got {a.shape}")
-        if dtype is not bool and not np.isfinite(a).all():
-            bad = np.argwhere(~np.isfinite(np.atleast_2d(a)))[0]
-            raise ValueError(f"{name}: not a finite number at row {bad[0]}, column {bad[1]}")
-        return rows_of(a)
+        return _laid_out(a, name, width, rows, dtype, _single)
 
     p_load = arg(p_load_mw, "p_load_mw", n)
     q_load = arg(q_load_mvar, "q_load_mvar", n)
@@ -148,6 +144,82 @@ def solve_batch(net: Network, *, p_load_mw=None, q_load_mvar=None, gen_p_mw=None
                            _mismatch=worst, _p_load=p_load, _q_load=q_load,
                            _gen_p=gp * active, _gen_q_set=gq, _gen_on=active,
                            _gen_pv=active & vctl, _gen_limited=limited, method=method)
+
+
+def _laid_out(a, name: str, width: int, rows: int, dtype=float, single: bool = False
+              ) -> np.ndarray:
+    """A given argument checked (shape, finite numbers) and laid out as (rows, width): a view,
+    no copy (a plain indexing view where it is enough: np.broadcast_to costs microseconds)."""
+    a = np.asarray(a, dtype=dtype)
+    laid = a.shape == (rows, width)          # mostly: then only its numbers are to check
+    if not laid and (a.shape[-1:] != (width,) or a.ndim > 2
+                     or (a.ndim == 2 and a.shape[0] not in (1, rows))):
+        want = f"({width},)" if single else f"({width},) or (B, {width})"
+        raise ValueError(f"{name}: expected shape {want}, got {a.shape}")
+    if dtype is not bool and not np.isfinite(a).all():
+        bad = np.argwhere(~np.isfinite(np.atleast_2d(a)))[0]
+        raise ValueError(f"{name}: not a finite number at row {bad[0]}, column {bad[1]}")
+    if laid:
+        return a
+    if rows == 1:
+        return a.reshape(1, -1)
+    return np.broadcast_to(a, (rows, a.shape[-1]))
+
+
+class PreparedRows:
+    """:func:`solve_batch` of ``rows`` operating points of ``net`` with fixed options, for a
+    caller that solves them hour after hour with new loads, unit setpoints and starts (the
+    grid's hour): the method is resolved, the tolerance converted and the network's own
+    reactive setpoints, voltage control and slack voltage laid out once; :meth:`solve`
+    checks and lays out only what it is given. Its result is ``solve_batch``'s for the same
+    arguments, bit for bit (the same arrays reach the same kernel)."""
+
+    def __init__(self, net: Network, rows: int, *, method: str = "auto", tol_mva: float = 1e-8,
+                 max_iter: int = 20, enforce_q_limits: bool = False) -> None:
+        self.net = net
+        self.rows = int(rows)
+        self.method = _resolve_method(net, method)
+        self.tol_pu = float(tol_mva) / net.base_mva
+        self.max_iter = int(max_iter)
+        self.enforce_q_limits = bool(enforce_q_limits)
+        self._own = _network_rows(net, self.rows)
+
+    def solve(self, *, p_load_mw, q_load_mvar, gen_p_mw, gen_vm_pu, gen_in_service,
+              v_init) -> PowerFlowResult:
+        """``solve_batch(net, p_load_mw=..., ..., v_init=..., <the options>)`` of (rows, ·)
+        arrays (or any shape ``solve_batch`` takes)."""
+        net, rows, own = self.net, self.rows, self._own
+        n, g = net.n_bus, net.n_gen
+        p_load = _laid_out(p_load_mw, "p_load_mw", n, rows)
+        q_load = _laid_out(q_load_mvar, "q_load_mvar", n, rows)
+        gp = _laid_out(gen_p_mw, "gen_p_mw", g, rows)
+        gv = _laid_out(gen_vm_pu, "gen_vm_pu", g, rows)
+        active = _laid_out(gen_in_service, "gen_in_service", g, rows, bool)
+        v0 = _laid_out(v_init, "v_init", n, rows, complex)
+        rows_in = (p_load, q_load, gp, own["gen_q_mvar"], gv, active, own["voltage_control"],
+                   own["slack_vm_pu"], v0)
+        v, status, iters, worst, gq, vctl, limited = solve_laid_out(
+            net, self.method, rows_in, tol_pu=self.tol_pu, max_iter=self.max_iter,
+            enforce_q_limits=self.enforce_q_limits)
+        return PowerFlowResult(net=net, batched=True, _v=v, _status=status, _iters=iters,
+                               _mismatch=worst, _p_load=p_load, _q_load=q_load,
+                               _gen_p=gp * active, _gen_q_set=gq, _gen_on=active,
+                               _gen_pv=active & vctl, _gen_limited=limited, method=self.method)
+
+
+def _prepared(net: Network, rows: int, method: str, tol_mva: float, max_iter: int,
+              enforce_q_limits: bool) -> PreparedRows:
+    """The network's :class:`PreparedRows` for ``rows`` and these options (made once)."""
+    key = (rows, method, tol_mva, max_iter, enforce_q_limits)
+    kept = net._prepared_rows
+    flow = kept.get(key)
+    if flow is None:
+        flow = PreparedRows(net, rows, method=method, tol_mva=tol_mva, max_iter=max_iter,
+                            enforce_q_limits=enforce_q_limits)
+        if len(kept) > 32:                       # a bound: an optimizer's populations vary
+            kept.clear()
+        kept[key] = flow
+    return flow
 
 
 def _network_rows(net: Network, rows: int) -> dict[str, np.ndarray]:

@@ -402,12 +402,30 @@ def _gen_q_alone(res: PowerFlowResult, q_inj: np.ndarray, q_load: np.ndarray) ->
     injection ``q_inj`` and load ``q_load`` at the units' buses (B, n_gen): the sharing rule
     of :attr:`PowerFlowResult._gen_q` with shares of 1 (the incidence products pick the unit's
     own bus), the same arithmetic in the same order on the units' columns, so the same bits."""
-    net = res.net
-    pv = res._gen_pv
-    q_fixed = res._gen_q_set * (res._gen_on & ~pv)
-    q_min = np.where(pv, net.gens.q_min_mvar if net._gen_q_span_finite else 0.0, 0.0)
+    q_fixed, q_min, q_set, pv_1 = _q_terms(res)
     rest = (q_inj + q_load) - q_fixed - q_min
-    return q_fixed + q_min + np.where(pv, 1.0, 0.0) * rest
+    return q_set + pv_1 * rest
+
+
+def _q_terms(res: PowerFlowResult) -> tuple[np.ndarray, ...]:
+    """The terms of :func:`_gen_q_alone` that do not depend on the solved state: the fixed q
+    of PQ units, the lower limits of PV units, their sum and the PV units' weights; kept per
+    network for each pattern of units in service and setpoints (the same hour after hour
+    until a unit is committed, trips or is repaired)."""
+    net, pv, on, q_set_mvar = res.net, res._gen_pv, res._gen_on, res._gen_q_set
+    key = (pv.shape, pv.tobytes(), on.tobytes(), q_set_mvar.tobytes())
+    kept = net._q_terms_kept
+    got = kept.get(key)
+    if got is None:
+        q_fixed = q_set_mvar * (on & ~pv)
+        q_min = np.where(pv, net.gens.q_min_mvar if net._gen_q_span_finite else 0.0, 0.0)
+        got = (q_fixed, q_min, q_fixed + q_min, np.where(pv, 1.0, 0.0))
+        for a in got:
+            a.setflags(write=False)
+        if len(kept) > 64:                   # a bound: any pattern of units may come
+            kept.clear()
+        kept[key] = got
+    return got
 
 
 def _gen_q_violation(res: PowerFlowResult, q: np.ndarray) -> np.ndarray:
@@ -469,7 +487,7 @@ def _derive(res: PowerFlowResult, names: tuple[str, ...]) -> dict[str, np.ndarra
     if "vm_violation" in want:
         got["vm_violation"] = _vm_violation(net, vm)
     if "va_rad" in want:
-        got["va_rad"] = np.angle(v)
+        got["va_rad"] = np.arctan2(v.imag, v.real)         # np.angle's arithmetic, without its checks
     if "converged" in want:
         got["converged"] = res._status == _radial.CONVERGED
     got["n_iter"] = res._iters
