@@ -71,10 +71,15 @@ class Generators:
         clipped to the fixed range; for the others the fixed range.
         """
         p = np.asarray(p_mw, dtype=float)
-        circle = np.sqrt(np.maximum(self.s_max_mva ** 2 - p ** 2, 0.0))
+        circle = np.sqrt(np.maximum(self._s_max_sq - p ** 2, 0.0))
         q_max = np.minimum(self.q_max_mvar, circle)
         q_min = np.maximum(self.q_min_mvar, -circle)
         return q_min, q_max
+
+    @cached_property
+    def _s_max_sq(self) -> np.ndarray:
+        """``s_max_mva ** 2``, once."""
+        return self.s_max_mva ** 2
 
     @staticmethod
     def empty() -> "Generators":
@@ -244,8 +249,11 @@ class Network:
     # -- the limits as the results compare against them (computed once, the same bits) ----
     @cached_property
     def _vm_limits_pu(self) -> tuple[np.ndarray, np.ndarray]:
-        """The voltage limits widened by 1e-9 p.u. (a voltage at its limit keeps to it)."""
-        return self.vm_min_pu - 1e-9, self.vm_max_pu + 1e-9
+        """The load buses' voltage limits widened by 1e-9 p.u. (a voltage at its limit keeps
+        to it); the slack's are -inf and inf (it holds its own voltage: no load bus)."""
+        low, high = self.vm_min_pu - 1e-9, self.vm_max_pu + 1e-9
+        low[self.slack], high[self.slack] = -np.inf, np.inf
+        return low, high
 
     @cached_property
     def _rate_limit_mva(self) -> np.ndarray:

@@ -368,10 +368,8 @@ class PowerFlowResult:
 
 # -- the derived quantities, each written once: the properties and derive() both run these ----
 def _vm_violation(net: Network, vm: np.ndarray) -> np.ndarray:
-    low, high = net._vm_limits_pu
-    bad = (vm < low) | (vm > high)
-    bad[:, net.slack] = False
-    return bad
+    low, high = net._vm_limits_pu                 # the slack's are -inf and inf: never outside
+    return (vm < low) | (vm > high)
 
 
 def _branch_powers(net: Network, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -462,9 +460,10 @@ def _derive(res: PowerFlowResult, names: tuple[str, ...]) -> dict[str, np.ndarra
             got["loading_percent"] = 100.0 * s / net.rate_mva
             got["branch_overload"] = s > net._rate_limit_mva
         if want & _NEEDS_LOSS:
-            loss = sf + st
-            got["p_loss_mw"] = row_sum(loss.real)
-            got["q_loss_mvar"] = row_sum(loss.imag)
+            # (sf + st).real is sf.real + st.real, value for value (a complex sum adds the
+            # parts apart): the parts' sums come contiguous, with no complex array between
+            got["p_loss_mw"] = row_sum(sf.real + st.real)
+            got["q_loss_mvar"] = row_sum(sf.imag + st.imag)
     if want & _NEEDS_INJ:
         if net._shared_gen_buses:
             s_slack = res._s_inj[:, k]
