@@ -22,7 +22,7 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 
-from twin.arrays import shaped
+from twin.arrays import columns, shaped
 from twin.grid import Network, PowerFlowResult, solve_batch
 
 __all__ = ["POWER_FLOW_DEFAULTS", "GRADED_GRID_PORTS", "GRID_RESULTS", "bound_setpoints",
@@ -64,20 +64,22 @@ def thermal_request(p_mw: np.ndarray, commit: np.ndarray, p_max_mw: np.ndarray) 
     return np.clip(np.where(commit, np.asarray(p_mw, float), 0.0), 0.0, p_max_mw)
 
 
-def dispatch(gen_p_mw, thermal_p_mw, thermal_on, gen_available, thermal_index: np.ndarray
-             ) -> tuple[np.ndarray, np.ndarray]:
+def dispatch(gen_p_mw, thermal_p_mw, thermal_on, gen_available,
+             thermal_index: np.ndarray | slice) -> tuple[np.ndarray, np.ndarray]:
     """Every unit's active output and service flag (B, n_gen) as the power flow takes them.
 
     ``gen_p_mw`` are the bounded setpoints; the thermal units' columns are replaced by their
     actual output ``thermal_p_mw`` (B, N_T). A unit is in service if it is available (no
-    fault) and, for a thermal unit, committed (``thermal_on``).
+    fault) and, for a thermal unit, committed (``thermal_on``). ``thermal_index``: the
+    thermal units' positions, or :func:`twin.arrays.columns` of them (a caller that
+    dispatches every hour works that out once).
     """
     gen_p = np.array(gen_p_mw, dtype=float)
     on = shaped(gen_available, gen_p.shape, bool).copy()
-    th = np.asarray(thermal_index, dtype=np.int64)
-    if th.size:
-        gen_p[:, th] = thermal_p_mw
-        on[:, th] &= np.asarray(thermal_on, dtype=bool)
+    cols = thermal_index if isinstance(thermal_index, slice) else columns(thermal_index)
+    if gen_p[:, cols].shape[1]:          # (no thermal units: nothing to replace)
+        gen_p[:, cols] = thermal_p_mw
+        on[:, cols] &= np.asarray(thermal_on, dtype=bool)
     return gen_p, on
 
 
@@ -132,6 +134,13 @@ def join_start(re_pu, im_pu) -> np.ndarray:
 
 
 def grid_outputs(res: PowerFlowResult, names: Iterable[str] = GRID_RESULTS) -> dict:
-    """The grid's solved outputs ``names`` (ports of :data:`GRID_RESULTS`) of ``res``; only
-    those asked for are derived (a branch flow costs a pass over the branches)."""
-    return {n: getattr(res, GRID_RESULTS[n]) for n in names}
+    """The grid's solved outputs ``names`` (ports of :data:`GRID_RESULTS`) of ``res``, a
+    batched result; only those asked for are derived, in one pass
+    (:meth:`~twin.grid.PowerFlowResult.derive`: what two share is computed once)."""
+    ports = _ALL_PORTS if names is GRID_RESULTS else tuple(names)
+    got = res.derive(_ALL_ATTRS if names is GRID_RESULTS else [GRID_RESULTS[n] for n in ports])
+    return {n: got[GRID_RESULTS[n]] for n in ports}
+
+
+_ALL_PORTS = tuple(GRID_RESULTS)
+_ALL_ATTRS = tuple(GRID_RESULTS.values())

@@ -71,10 +71,15 @@ class Generators:
         clipped to the fixed range; for the others the fixed range.
         """
         p = np.asarray(p_mw, dtype=float)
-        circle = np.sqrt(np.maximum(self.s_max_mva ** 2 - p ** 2, 0.0))
+        circle = np.sqrt(np.maximum(self._s_max_sq - p ** 2, 0.0))
         q_max = np.minimum(self.q_max_mvar, circle)
         q_min = np.maximum(self.q_min_mvar, -circle)
         return q_min, q_max
+
+    @cached_property
+    def _s_max_sq(self) -> np.ndarray:
+        """``s_max_mva ** 2``, once."""
+        return self.s_max_mva ** 2
 
     @staticmethod
     def empty() -> "Generators":
@@ -210,6 +215,60 @@ class Network:
     @cached_property
     def _shared_gen_buses(self) -> bool:
         return len(set(self.gens.bus.tolist())) < self.n_gen
+
+    @cached_property
+    def _gen_bus_int64(self) -> np.ndarray:
+        """The units' buses as the kernels take them (contiguous int64)."""
+        return np.ascontiguousarray(self.gens.bus, np.int64)
+
+    @cached_property
+    def _solver_rows(self) -> dict[int, dict[str, np.ndarray]]:
+        """The power flow's defaults laid out by number of rows
+        (:func:`twin.grid.powerflow._network_rows` fills it)."""
+        return {}
+
+    @cached_property
+    def _prepared_rows(self) -> dict:
+        """The hourly power flows prepared by rows and options
+        (:func:`twin.grid.powerflow._prepared`)."""
+        return {}
+
+    @cached_property
+    def _q_terms_kept(self) -> dict:
+        """The results' reactive terms by pattern of units (:func:`twin.grid.results._q_terms`)."""
+        return {}
+
+    @cached_property
+    def _injection_rows(self):
+        """(buses, rows): the slack bus and then each unit's bus, and those rows of
+        :attr:`ybus` (CSR, each row's entries in the full matrix's order), whose product
+        with the voltages gives each of those buses' current bit for bit as the full one."""
+        buses = np.concatenate([[self.slack], self.gens.bus]).astype(np.int64)
+        return buses, self.ybus[buses]
+
+    # -- the limits as the results compare against them (computed once, the same bits) ----
+    @cached_property
+    def _vm_limits_pu(self) -> tuple[np.ndarray, np.ndarray]:
+        """The load buses' voltage limits widened by 1e-9 p.u. (a voltage at its limit keeps
+        to it); the slack's are -inf and inf (it holds its own voltage: no load bus)."""
+        low, high = self.vm_min_pu - 1e-9, self.vm_max_pu + 1e-9
+        low[self.slack], high[self.slack] = -np.inf, np.inf
+        return low, high
+
+    @cached_property
+    def _rate_limit_mva(self) -> np.ndarray:
+        """The branch ratings widened by 1e-9 of themselves."""
+        return self.rate_mva * (1 + 1e-9)
+
+    @cached_property
+    def _has_shunt_conductance(self) -> bool:
+        return bool(np.any(self.gs_mw != 0.0))
+
+    @cached_property
+    def _gen_q_span_finite(self) -> bool:
+        """Every unit's reactive range finite (its share of a shared bus is by range)."""
+        gens = self.gens
+        return bool(np.all(np.isfinite(gens.q_max_mvar - gens.q_min_mvar)))
 
     @cached_property
     def _radial_arrays(self) -> tuple[np.ndarray, ...]:

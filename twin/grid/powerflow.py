@@ -83,52 +83,47 @@ def solve_batch(net: Network, *, p_load_mw=None, q_load_mvar=None, gen_p_mw=None
 
     Every row equals the single solve of the same inputs (the same kernel runs
     each row). ``batch_size`` sets B when no argument has a batch axis.
+
+    A call that gives the loads, the units' setpoints and service and the start, and leaves
+    the rest to the network (the grid's hour, the hour model's candidates), goes through the
+    network's :class:`PreparedRows` for its number of rows and options, made once.
     """
+    hourly = (p_load_mw, q_load_mvar, gen_p_mw, gen_vm_pu, gen_in_service, v_init)
+    if (gen_q_mvar is None and voltage_control is None and slack_vm_pu is None
+            and batch_size is None and not _single and all(a is not None for a in hourly)):
+        arrays = [np.asarray(a) for a in hourly]
+        rows = max(a.shape[0] if a.ndim == 2 else 1 for a in arrays)
+        return _prepared(net, rows, method, tol_mva, max_iter, enforce_q_limits).solve(
+            p_load_mw=arrays[0], q_load_mvar=arrays[1], gen_p_mw=arrays[2],
+            gen_vm_pu=arrays[3], gen_in_service=arrays[4], v_init=arrays[5])
     n, g = net.n_bus, net.n_gen
-    gens = net.gens
+    given = (p_load_mw, q_load_mvar, gen_p_mw, gen_vm_pu, gen_q_mvar, gen_in_service,
+             voltage_control, v_init)
     if _single:
         rows = 1
     else:
         rows = batch_size or 1
-        for a, width in ((p_load_mw, n), (q_load_mvar, n), (gen_p_mw, g), (gen_vm_pu, g),
-                         (gen_q_mvar, g), (gen_in_service, g), (voltage_control, g),
-                         (v_init, n)):
+        for a in given:
             if a is not None and np.ndim(a) == 2:
                 rows = max(rows, np.shape(a)[0])
         if slack_vm_pu is not None and np.ndim(slack_vm_pu) == 1:
             rows = max(rows, np.shape(slack_vm_pu)[0])
+    own = _network_rows(net, rows)
 
-    def rows_of(a):
-        """``a`` (width,) or (1 | rows, width) as (rows, width): a view, no copy (a plain
-        indexing view where it is enough: np.broadcast_to costs microseconds each call)."""
-        if a.ndim == 2 and a.shape[0] == rows:
-            return a
-        if rows == 1:
-            return a.reshape(1, -1)
-        return np.broadcast_to(a, (rows, a.shape[-1]))
-
-    def arg(a, default, width, name, dtype=float):
+    def arg(a, name, width, dtype=float):
         if a is None:
-            d = np.asarray(default, dtype=dtype)
-            return rows_of(np.full(width, d) if d.ndim == 0 else d)
-        a = np.asarray(a, dtype=dtype)
-        if a.shape[-1:] != (width,) or a.ndim > 2 or (a.ndim == 2 and a.shape[0] not in (1, rows)):
-            want = f"({width},)" if _single else f"({width},) or (B, {width})"
-            raise ValueError(f"{name}: expected shape {want}, got {a.shape}")
-        if dtype is not bool and not np.isfinite(a).all():
-            bad = np.argwhere(~np.isfinite(np.atleast_2d(a)))[0]
-            raise ValueError(f"{name}: not a finite number at row {bad[0]}, column {bad[1]}")
-        return rows_of(a)
+            return own[name]                  # the network's own, laid out once
+        return _laid_out(a, name, width, rows, dtype, _single)
 
-    p_load = arg(p_load_mw, net.p_load_mw, n, "p_load_mw")
-    q_load = arg(q_load_mvar, net.q_load_mvar, n, "q_load_mvar")
-    gp = arg(gen_p_mw, gens.p_set_mw, g, "gen_p_mw")
-    gv = arg(gen_vm_pu, gens.vm_set_pu, g, "gen_vm_pu")
-    gq = arg(gen_q_mvar, gens.q_set_mvar, g, "gen_q_mvar")
-    active = arg(gen_in_service, True, g, "gen_in_service", bool)
-    vctl = arg(voltage_control, gens.voltage_control, g, "voltage_control", bool)
+    p_load = arg(p_load_mw, "p_load_mw", n)
+    q_load = arg(q_load_mvar, "q_load_mvar", n)
+    gp = arg(gen_p_mw, "gen_p_mw", g)
+    gv = arg(gen_vm_pu, "gen_vm_pu", g)
+    gq = arg(gen_q_mvar, "gen_q_mvar", g)
+    active = arg(gen_in_service, "gen_in_service", g, bool)
+    vctl = arg(voltage_control, "voltage_control", g, bool)
     if slack_vm_pu is None:
-        slack_vm = np.full(rows, net.slack_vm_pu)
+        slack_vm = own["slack_vm_pu"]
     else:
         slack_vm = np.broadcast_to(np.asarray(slack_vm_pu, dtype=float), (rows,))
         if not np.all((slack_vm > 0) & np.isfinite(slack_vm)):
@@ -136,10 +131,7 @@ def solve_batch(net: Network, *, p_load_mw=None, q_load_mvar=None, gen_p_mw=None
 
     if net._shared_gen_buses:
         _check_shared_setpoints(net, gv, active & vctl)
-    if v_init is None:
-        v0 = np.empty((0, n), dtype=complex)
-    else:
-        v0 = arg(v_init, 1.0, n, "v_init", complex)
+    v0 = own["flat"] if v_init is None else arg(v_init, "v_init", n, complex)
     method = _resolve_method(net, method)
     tol = float(tol_mva) / net.base_mva
     rows_in = (p_load, q_load, gp, gq, gv, active, vctl, slack_vm, v0)
@@ -152,6 +144,110 @@ def solve_batch(net: Network, *, p_load_mw=None, q_load_mvar=None, gen_p_mw=None
                            _mismatch=worst, _p_load=p_load, _q_load=q_load,
                            _gen_p=gp * active, _gen_q_set=gq, _gen_on=active,
                            _gen_pv=active & vctl, _gen_limited=limited, method=method)
+
+
+def _laid_out(a, name: str, width: int, rows: int, dtype=float, single: bool = False
+              ) -> np.ndarray:
+    """A given argument checked (shape, finite numbers) and laid out as (rows, width): a view,
+    no copy (a plain indexing view where it is enough: np.broadcast_to costs microseconds)."""
+    a = np.asarray(a, dtype=dtype)
+    laid = a.shape == (rows, width)          # mostly: then only its numbers are to check
+    if not laid and (a.shape[-1:] != (width,) or a.ndim > 2
+                     or (a.ndim == 2 and a.shape[0] not in (1, rows))):
+        want = f"({width},)" if single else f"({width},) or (B, {width})"
+        raise ValueError(f"{name}: expected shape {want}, got {a.shape}")
+    if dtype is not bool and not np.isfinite(a).all():
+        bad = np.argwhere(~np.isfinite(np.atleast_2d(a)))[0]
+        raise ValueError(f"{name}: not a finite number at row {bad[0]}, column {bad[1]}")
+    if laid:
+        return a
+    if rows == 1:
+        return a.reshape(1, -1)
+    return np.broadcast_to(a, (rows, a.shape[-1]))
+
+
+class PreparedRows:
+    """:func:`solve_batch` of ``rows`` operating points of ``net`` with fixed options, for a
+    caller that solves them hour after hour with new loads, unit setpoints and starts (the
+    grid's hour): the method is resolved, the tolerance converted and the network's own
+    reactive setpoints, voltage control and slack voltage laid out once; :meth:`solve`
+    checks and lays out only what it is given. Its result is ``solve_batch``'s for the same
+    arguments, bit for bit (the same arrays reach the same kernel)."""
+
+    def __init__(self, net: Network, rows: int, *, method: str = "auto", tol_mva: float = 1e-8,
+                 max_iter: int = 20, enforce_q_limits: bool = False) -> None:
+        self.net = net
+        self.rows = int(rows)
+        self.method = _resolve_method(net, method)
+        self.tol_pu = float(tol_mva) / net.base_mva
+        self.max_iter = int(max_iter)
+        self.enforce_q_limits = bool(enforce_q_limits)
+        self._own = _network_rows(net, self.rows)
+
+    def solve(self, *, p_load_mw, q_load_mvar, gen_p_mw, gen_vm_pu, gen_in_service,
+              v_init) -> PowerFlowResult:
+        """``solve_batch(net, p_load_mw=..., ..., v_init=..., <the options>)`` of (rows, ·)
+        arrays (or any shape ``solve_batch`` takes)."""
+        net, rows, own = self.net, self.rows, self._own
+        n, g = net.n_bus, net.n_gen
+        p_load = _laid_out(p_load_mw, "p_load_mw", n, rows)
+        q_load = _laid_out(q_load_mvar, "q_load_mvar", n, rows)
+        gp = _laid_out(gen_p_mw, "gen_p_mw", g, rows)
+        gv = _laid_out(gen_vm_pu, "gen_vm_pu", g, rows)
+        active = _laid_out(gen_in_service, "gen_in_service", g, rows, bool)
+        v0 = _laid_out(v_init, "v_init", n, rows, complex)
+        rows_in = (p_load, q_load, gp, own["gen_q_mvar"], gv, active, own["voltage_control"],
+                   own["slack_vm_pu"], v0)
+        v, status, iters, worst, gq, vctl, limited = solve_laid_out(
+            net, self.method, rows_in, tol_pu=self.tol_pu, max_iter=self.max_iter,
+            enforce_q_limits=self.enforce_q_limits)
+        return PowerFlowResult(net=net, batched=True, _v=v, _status=status, _iters=iters,
+                               _mismatch=worst, _p_load=p_load, _q_load=q_load,
+                               _gen_p=gp * active, _gen_q_set=gq, _gen_on=active,
+                               _gen_pv=active & vctl, _gen_limited=limited, method=self.method)
+
+
+def _prepared(net: Network, rows: int, method: str, tol_mva: float, max_iter: int,
+              enforce_q_limits: bool) -> PreparedRows:
+    """The network's :class:`PreparedRows` for ``rows`` and these options (made once)."""
+    key = (rows, method, tol_mva, max_iter, enforce_q_limits)
+    kept = net._prepared_rows
+    flow = kept.get(key)
+    if flow is None:
+        flow = PreparedRows(net, rows, method=method, tol_mva=tol_mva, max_iter=max_iter,
+                            enforce_q_limits=enforce_q_limits)
+        if len(kept) > 32:                       # a bound: an optimizer's populations vary
+            kept.clear()
+        kept[key] = flow
+    return flow
+
+
+def _network_rows(net: Network, rows: int) -> dict[str, np.ndarray]:
+    """The network's own value of every argument :func:`solve_batch` may be given, laid out
+    for ``rows`` rows as it lays out a given one, made once per network and number of rows:
+    contiguous, so that the kernels take them without a copy, and read-only (a result hands
+    them out as its loads and setpoints)."""
+    cache = net._solver_rows
+    got = cache.get(rows)
+    if got is None:
+        gens = net.gens
+
+        def laid(a, dtype=float):
+            return np.ascontiguousarray(np.broadcast_to(np.asarray(a, dtype=dtype),
+                                                        (rows, np.shape(a)[-1])))
+        got = {"p_load_mw": laid(net.p_load_mw), "q_load_mvar": laid(net.q_load_mvar),
+               "gen_p_mw": laid(gens.p_set_mw), "gen_vm_pu": laid(gens.vm_set_pu),
+               "gen_q_mvar": laid(gens.q_set_mvar),
+               "gen_in_service": laid(np.ones(net.n_gen, dtype=bool), bool),
+               "voltage_control": laid(gens.voltage_control, bool),
+               "slack_vm_pu": np.full(rows, net.slack_vm_pu),
+               "flat": np.empty((0, net.n_bus), dtype=complex)}
+        for a in got.values():
+            a.setflags(write=False)
+        if len(cache) > 16:                    # a bound: any number of rows may come
+            cache.clear()
+        cache[rows] = got
+    return got
 
 
 def solve_laid_out(net: Network, method: str, rows_in: tuple, *, tol_pu: float, max_iter: int,
@@ -186,7 +282,7 @@ def _run(net: Network, method: str, rows_in: tuple, tol: float, max_iter: int):
     p_load, q_load, gp, gq, gv, active, vctl, slack_vm, v0 = (np.ascontiguousarray(a)
                                                              for a in rows_in)
     rows, n = p_load.shape
-    inputs = (net.slack, float(net.base_mva), np.ascontiguousarray(net.gens.bus, np.int64),
+    inputs = (net.slack, float(net.base_mva), net._gen_bus_int64,
               p_load, q_load, gp, gq, gv, active, vctl, slack_vm, v0)
     v = np.empty((rows, n), dtype=complex)
     status = np.empty(rows, dtype=np.int64)
