@@ -43,7 +43,7 @@ import numpy as np
 from twin.controllers.metaheuristics import Search, gwo_search, hho_search, search_together
 from twin.controllers.nominal import NominalController
 from twin.controllers.screen import screen_for
-from twin.control import Action, Controller, Observation
+from twin.control import Action, Controller, Observation, nominal_hour
 
 
 DIVERGED = 1e6
@@ -209,7 +209,7 @@ class _SwarmController(Controller):
         search_together(lambda rows, z: np.zeros(rows.size), [search])
         if not self.screen:
             return
-        obs = _nominal_hour(self.net)
+        obs = nominal_hour(self.net)
         base = self.nominal.act(obs)
         screen = screen_for(self.model, obs, base.commit, max_iter=self.screen_max_iter)
         if screen is not None:
@@ -226,28 +226,6 @@ class _SwarmController(Controller):
         super().set_state(state)
         self._best = [None if x is None else np.asarray(x, float) for x in state["best"]]
         self._bad = [list(x) for x in state["bad"]]
-
-
-def _nominal_hour(net) -> Observation:
-    """One scenario's hour at the network's nominal point: its loads, every unit up and on at
-    its set point with its whole range reachable, flat voltages (the screen's warm-up)."""
-    gens = net.gens
-    kind = np.array(gens.kind)
-    th = np.flatnonzero(kind == "thermal")
-    g, n_th = net.n_gen, th.size
-    p_max = np.array(gens.p_max_mw, float)[None]
-    lo = np.zeros((1, g))
-    lo[:, th] = np.asarray(gens.p_min_mw, float)[th]
-    ones_th = np.ones((1, n_th), bool)
-    return Observation(
-        t_h=0.0, hour_of_year=np.zeros(1, np.int64), p_load_mw=np.array(net.p_load_mw, float)[None],
-        q_load_mvar=np.array(net.q_load_mvar, float)[None], p_avail_mw=p_max, p_lo_mw=lo,
-        p_hi_mw=p_max.copy(), p_quantiles_mw=p_max[..., None].copy(), thermal_on=ones_th,
-        thermal_p_mw=np.array(gens.p_set_mw, float)[th][None], can_shut_down=ones_th.copy(),
-        can_start_up=ones_th.copy(), vm_pu=np.ones((1, net.n_bus)),
-        va_rad=np.zeros((1, net.n_bus)), branch_p_mw=np.zeros((1, net.f_bus.size)),
-        branch_q_mvar=np.zeros((1, net.f_bus.size)), gen_available=np.ones((1, g), bool),
-        v_start_pu=np.ones((1, net.n_bus), complex), gen_q_mvar=np.zeros((1, g)))
 
 
 class HarrisHawksController(_SwarmController):

@@ -18,6 +18,7 @@ becomes two input events (failure, repair) on the failing unit's component and o
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -28,6 +29,7 @@ from twin.grid import Network, load_case
 from twin.grid.kernels import KernelPrep
 from twin.kernels import prepare as prepare_kernels
 from twin.hour import HourModel
+from twin.nominal import prepare_kernels as rule_kernels
 from twin.schema import Scenario, ScenarioError
 from twin.scheduler import InputEvent, Scheduler
 from twin.wiring import BuildContext, Plant, model_class  # noqa: F401 (model_class: re-exported)
@@ -152,7 +154,8 @@ def build(scenario: Scenario, *, seeds: Sequence[int] | None = None,
     events = _fault_events(scenario, net, idx)
     sched = Scheduler(components, connections, events=events, external=external)
     options = getattr(comps.get("grid"), "options", None) or {}
-    kernels = prepare_kernels(net, components, batch=len(seeds),
+    # the commitment rule every built-in controller shares, then each part's own kernels
+    kernels = prepare_kernels(net, [partial(rule_kernels, net), *components], batch=len(seeds),
                               method=options.get("method", "auto"))
     return Twin(scenario=scenario, net=net, scheduler=sched, controller=ctrl, seeds=seeds,
                 start_hours=start_hours, index=idx, plant=plant, kernels=kernels)

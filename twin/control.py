@@ -152,6 +152,30 @@ class Controller:
             r.bit_generator.state = s
 
 
+def nominal_hour(net: Network) -> Observation:
+    """One scenario's hour at the network's nominal point: its loads, every unit up and on at
+    its set point with its whole range reachable, flat voltages. What a controller's
+    :meth:`Controller.prepare_kernels` can hand its hour's code to ready its kernels."""
+    gens = net.gens
+    kind = np.array(gens.kind)
+    th = np.flatnonzero(kind == "thermal")
+    g, n_th = net.n_gen, th.size
+    p_max = np.array(gens.p_max_mw, float)[None]
+    lo = np.zeros((1, g))
+    lo[:, th] = np.asarray(gens.p_min_mw, float)[th]
+    ones_th = np.ones((1, n_th), bool)
+    return Observation(
+        t_h=0.0, hour_of_year=np.zeros(1, np.int64), p_load_mw=np.array(net.p_load_mw, float)[None],
+        q_load_mvar=np.array(net.q_load_mvar, float)[None], p_avail_mw=p_max, p_lo_mw=lo,
+        p_hi_mw=p_max.copy(), p_quantiles_mw=p_max[..., None].copy(), thermal_on=ones_th,
+        thermal_p_mw=np.array(gens.p_set_mw, float)[th][None], can_shut_down=ones_th.copy(),
+        can_start_up=ones_th.copy(), vm_pu=np.ones((1, net.n_bus)),
+        va_rad=np.zeros((1, net.n_bus)), branch_p_mw=np.zeros((1, net.f_bus.size)),
+        branch_q_mvar=np.zeros((1, net.f_bus.size)), gen_available=np.ones((1, g), bool),
+        v_start_pu=np.ones((1, net.n_bus), complex), gen_q_mvar=np.zeros((1, g)))
+
+
+
 # -- registry ------------------------------------------------------------------------------
 BUILTIN = {
     "nominal": "twin.nominal:NominalController",
@@ -253,8 +277,6 @@ class ControllerStage(Component):
                          np.zeros((1, n_t)), np.zeros((1, n_t)), np.zeros((1, n_w)),
                          np.zeros((1, n_w, 1)), np.zeros((1, n_s)), np.zeros((1, n_s, 1)))
         _held(one, one, one, one, np.ones((1, n_t), bool), self._index[0], self._p_max_th)
-        from twin.nominal import prepare_kernels as rule_kernels   # nominal imports this module
-        rule_kernels(self.net)                     # the commitment every built-in controller shares
         self.controller.prepare_kernels()
 
     @staticmethod

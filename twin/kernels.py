@@ -8,7 +8,8 @@ keeps it on disk, and later processes load it in milliseconds). :func:`prepare` 
 them ready before the first hour, so that no hour's time holds a compile: the power flow's
 through :func:`twin.grid.kernels.prepare`, the others through the ``prepare_kernels()`` method
 of each part that has one (a component, a controller), which calls its kernels once on
-arguments of the types its hours pass. Where that takes longer than
+arguments of the types its hours pass, and the commitment rule every built-in controller
+shares (:func:`twin.nominal.prepare_kernels`). Where that takes longer than
 :data:`~twin.grid.kernels.NOTICE_AFTER_S`, one line on standard error says why the user
 waits. The time goes into ``compile`` of ``summary.json``'s ``times_s`` and ``compile_s`` of
 ``timing.csv``.
@@ -61,7 +62,8 @@ def _misses() -> int:
 def prepare(net: Network, parts: Iterable[object] = (), *, batch: int = 1, method: str = "auto",
             notice: bool = True, stream: TextIO | None = None) -> KernelPrep:
     """The power flow's kernels for ``batch`` rows of ``net`` with ``method``, then each of
-    ``parts``' ``prepare_kernels()``; timed together, ``compiled`` if numba compiled any."""
+    ``parts``: its ``prepare_kernels()``, or the part itself where it is a function; timed
+    together, ``compiled`` if numba compiled any."""
     misses = _misses()
     timer = None
     if notice:
@@ -78,7 +80,7 @@ def prepare(net: Network, parts: Iterable[object] = (), *, batch: int = 1, metho
     try:
         grid = grid_kernels.prepare(net, batch=batch, method=method, notice=False)
         for part in parts:
-            hook = getattr(part, "prepare_kernels", None)
+            hook = getattr(part, "prepare_kernels", part)
             if callable(hook):
                 hook()
     finally:

@@ -12,6 +12,7 @@ Its cost per hour: docs/ddpg.md, "Cost"; README "The learning controller".
 
 from __future__ import annotations
 
+import copy
 import os
 from typing import Any, Mapping
 
@@ -25,7 +26,7 @@ from twin.controllers.ddpg.frozen import FrozenPolicy
 from twin.controllers.ddpg.networks import Policy
 from twin.controllers.ddpg.policyfile import (CheckpointError, load_checkpoint, resolve_policy,
                                          shipped_policies)
-from twin.control import Action, Controller, Observation
+from twin.control import Action, Controller, Observation, nominal_hour
 from twin.env import ExternalController, history_lookback, window_offsets
 from twin.features import hour_features, node_features
 from twin.nominal import commitment, residual_load
@@ -175,8 +176,12 @@ class DDPGController(Controller):
         self._hist, self._filled, self._load = None, 0, None
 
     def prepare_kernels(self) -> None:
-        """The frozen engine's kernels loaded (or, once per machine, compiled) on an hour's
-        arrays of zeros: one scenario's work arrays, as :meth:`act` hands them over."""
+        """The kernels of one scenario's hour loaded (or, once per machine, compiled): the
+        action's mapping (its power flows) on a copy, at the network's nominal hour, and the
+        frozen engine on one scenario's work arrays of zeros, as :meth:`act` hands them over."""
+        obs = nominal_hour(self.net)
+        copy.copy(self.mapping).from_normalised(obs, np.zeros((1, 2 * self.net.n_gen)),
+                                                self._commitment(obs))
         if self._frozen is None:
             return
         n, f = self.policy.keep.shape
