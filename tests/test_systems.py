@@ -105,3 +105,43 @@ def test_cli_exit_codes_for_divergence_and_bad_input():
     assert diverged.returncode == 1 and "DID NOT CONVERGE" in diverged.stdout
     bad = run_cli("case999")
     assert bad.returncode == 2 and "unknown case 'case999'" in bad.stderr
+
+
+def test_a_system_loaded_again_is_its_own_copy_of_the_same_network(tmp_path, monkeypatch):
+    """A second load of an unchanged file (the scenario's check, then the build) skips the
+    ratings' power flow and gives equal data bit for bit, sharing nothing mutable; a file whose
+    bytes or whose case file's bytes changed is read again."""
+    from twin.grid import powerflow, systems
+
+    shipped = systems.system_path("ieee33")
+    system = tmp_path / "mine.yaml"
+    case = tmp_path / "mine.m"
+    case.write_bytes(systems.case_path("case33bw").read_bytes())
+    text = shipped.read_text(encoding="utf-8")
+    assert "case: case33bw" in text and "rule: peak_flow_margin" in text
+    system.write_text(text.replace("case: case33bw", "case: mine.m"), encoding="utf-8")
+    solves = []
+    real = powerflow.solve
+    monkeypatch.setattr(powerflow, "solve", lambda *a, **k: solves.append(1) or real(*a, **k))
+
+    first = load_case(system)
+    first.notes["scribbled"] = True         # what one caller does to its copy ...
+    first.bus_index[-1] = -1
+    second = load_case(system)
+    assert len(solves) == 1
+    assert second is not first and "scribbled" not in second.notes   # ... the next never sees
+    assert -1 not in second.bus_index and second.gens is not first.gens
+    for name in ("bus_id", "p_load_mw", "r_pu", "x_pu", "rate_mva", "vm_min_pu", "vm_max_pu"):
+        a, b = getattr(first, name), getattr(second, name)
+        assert a.tobytes() == b.tobytes() and a is not b and not b.flags.writeable, name
+    assert second.gens.name == first.gens.name
+    assert second.gens.p_max_mw.tobytes() == first.gens.p_max_mw.tobytes()
+
+    case.write_text(case.read_text() + "\n% changed\n")
+    load_case(system)
+    assert len(solves) == 2                 # the case file changed: read again
+    system.write_text(system.read_text(encoding="utf-8") + "\n# changed\n", encoding="utf-8")
+    third = load_case(system)
+    assert len(solves) == 3                 # the system file changed: read again
+    assert third.rate_mva.tobytes() == load_case(system).rate_mva.tobytes()
+    assert len(solves) == 3

@@ -12,6 +12,7 @@ path (``generators[3].p_max_mw: must be > 0``).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import difflib
 from pathlib import Path
@@ -67,9 +68,45 @@ def load_case(case: str | Path, *, base_mva: float | None = None) -> Network:
     return load_matpower_case(case, base_mva=base_mva)
 
 
+_LOADED: dict[tuple[str, bytes], tuple[Path, bytes, Network]] = {}
+"""The system files this process has loaded: (path, the file's bytes) -> (its case file, that
+file's bytes, the network). A scenario's network is loaded while the scenario is checked and
+again by the build; the branch ratings' power flow need not run twice."""
+
+
 def load_system(system: str | Path) -> Network:
-    """Load a modified test system (shipped name or path to its YAML file) as a :class:`Network`."""
+    """Load a modified test system (shipped name or path to its YAML file) as a :class:`Network`.
+
+    A file loaded before in this process, with the same bytes in it and in its case file, is
+    not read again: each call gets its own copy of the network (fresh read-only arrays, its
+    own ``notes`` and cached properties)."""
     path = system_path(system)
+    key = (str(path.resolve()), _file_bytes(path))
+    hit = _LOADED.get(key)
+    if hit is not None and _file_bytes(hit[0]) == hit[1]:
+        return _copy(hit[2])
+    net, case_file = _read_system(path)
+    _LOADED[key] = (case_file, _file_bytes(case_file), net)
+    return _copy(net)
+
+
+def _file_bytes(path: Path) -> bytes:
+    """A file's bytes, or empty where it cannot be read (such a key never matches a load)."""
+    try:
+        return path.read_bytes()
+    except OSError:
+        return b""
+
+
+def _copy(net: Network) -> Network:
+    """A network of its own: the constructor copies and freezes the arrays again, and the copy
+    shares no mutable part (``notes``, the cached properties) with ``net``."""
+    return dataclasses.replace(net, gens=dataclasses.replace(net.gens),
+                               notes=copy.deepcopy(net.notes))
+
+
+def _read_system(path: Path) -> tuple[Network, Path]:
+    """:func:`load_system` of a file: the network, and the case file it is built on."""
     src = str(path)
     try:
         doc = load_yaml(path)
@@ -94,7 +131,8 @@ def load_system(system: str | Path) -> Network:
     if cp.suffix == ".m" and not cp.is_absolute():
         cp = path.parent / cp
     try:
-        mpc = read_matpower(case_path(cp if cp.suffix == ".m" else case))
+        case_file = case_path(cp if cp.suffix == ".m" else case)
+        mpc = read_matpower(case_file)
     except CaseError as exc:
         raise CaseError(f"case: {exc}", file=src) from None
     base_mva = _number(doc, "base_mva", problems, positive=True, default=mpc.base_mva)
@@ -121,7 +159,7 @@ def load_system(system: str | Path) -> Network:
     rate = _ratings(rating_spec, net, problems)
     if problems:
         raise CaseError(_joined(problems), file=src)
-    return dataclasses.replace(net, rate_mva=rate)
+    return dataclasses.replace(net, rate_mva=rate), case_file
 
 
 def _joined(problems: list[str]) -> str:
