@@ -293,3 +293,32 @@ def test_figures_drawn_beside_the_year_are_the_ones_drawn_here(short33, tmp_path
 class _Failed:
     def get(self):
         return "error", "the second process died"
+
+
+def test_exit_now_flushes_and_skips_the_teardown(tmp_path):
+    """``python -m twin.run`` ends with :func:`twin.protocol.exit_now`: the output written so
+    far arrives, the exit status is the one given, and what the interpreter's teardown would
+    run (an atexit handler here) does not."""
+    marker = tmp_path / "teardown-ran"
+    code = ("import atexit, pathlib, sys\n"
+            "from twin.protocol import exit_now\n"
+            f"atexit.register(pathlib.Path({str(marker)!r}).touch)\n"
+            "print('summary line', end='')\n"
+            "sys.stderr.write('note')\n"
+            "exit_now(3)\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120)
+    assert (done.returncode, done.stdout, done.stderr) == (3, "summary line", "note")
+    assert not marker.exists()
+
+
+def test_the_second_process_draws_nothing_once_the_protocol_failed(tmp_path, monkeypatch):
+    """The year's figures are handed to the second process when the year ends, queued behind
+    the protocol; where the protocol failed, the run stops that process, so it draws none
+    (no half-written file for the stop to leave behind)."""
+    from twin import protocol
+
+    monkeypatch.setattr(protocol, "_FAILED", ["ValueError: boom"])
+    status, message = protocol._plots_worker({}, str(tmp_path), ["violations"], {})
+    assert status == "error" and "ValueError: boom" in message
+    assert list(tmp_path.iterdir()) == []

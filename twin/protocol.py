@@ -21,7 +21,7 @@ from twin.errors import RunError
 from twin.recorder import Recorder
 from twin.schema import Scenario
 
-__all__ = ["evaluate_protocol", "Beside", "cpus"]
+__all__ = ["evaluate_protocol", "Beside", "cpus", "exit_now"]
 
 
 def evaluate_protocol(scenario: Scenario, *, controller: str | None = None,
@@ -99,20 +99,44 @@ def cpus() -> int:
         return os.cpu_count() or 1
 
 
+_FAILED: list[str] = []
+"""In the second process: the protocol's error, once it failed (then no figure is drawn there:
+the run stops that process, perhaps while it would draw, and draws nothing itself)."""
+
+
 def _protocol_worker(scenario: Scenario) -> tuple[str, Any]:
     """:func:`evaluate_protocol` in the second process: its result, or its error as text (an
     exception of twin's own does not always survive the way back between processes)."""
     try:
         return "ok", evaluate_protocol(scenario)
     except Exception as exc:                                # noqa: BLE001 (reported whole)
-        return "error", f"{type(exc).__name__}: {exc}"
+        _FAILED.append(f"{type(exc).__name__}: {exc}")
+        return "error", _FAILED[-1]
 
 
-def _ignore_interrupt() -> None:
+def exit_now(code: int) -> None:
+    """End this process with ``code`` once its output is flushed, without the interpreter's
+    teardown: with torch, numba and matplotlib loaded, freeing every module takes about a
+    second of a run's wall time, per process, after everything is written. For a process
+    whose files are all closed and moved into place (``python -m twin.run``'s, once ``main``
+    returned; the second process, once its pool let it go)."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):   # a closed pipe: nothing more can reach it anyway
+            pass
+    os._exit(code)
+
+
+def _worker_start() -> None:
     # Ctrl-C reaches the whole process group: the run's own process reports it and stops this
+    import atexit
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # the pool's last job is done and multiprocessing's own exit has run by the time atexit
+    # calls this (spawn ends its process with sys.exit): what is left is the teardown
+    atexit.register(exit_now, 0)
 
 
 class Beside:
@@ -129,7 +153,7 @@ class Beside:
     def __init__(self, scenario: Scenario, *, plots: bool = False) -> None:
         import multiprocessing
 
-        self._pool = multiprocessing.get_context("spawn").Pool(1, initializer=_ignore_interrupt)
+        self._pool = multiprocessing.get_context("spawn").Pool(1, initializer=_worker_start)
         self._job = self._pool.apply_async(_protocol_worker, (scenario,))
         if plots:
             self._pool.apply_async(_import_plots)         # after the protocol, in its idle time
@@ -145,8 +169,9 @@ class Beside:
         return value
 
     def draw(self, tables: dict, out_dir, figures: Sequence[str], options: dict):
-        """Start drawing ``figures`` of ``tables`` into ``out_dir`` there; the returned job's
-        ``get()`` gives ("ok", paths) or ("error", message)."""
+        """Start drawing ``figures`` of ``tables`` into ``out_dir`` there, once the protocol is
+        done (none where it failed); the returned job's ``get()`` gives ("ok", paths) or
+        ("error", message)."""
         return self._pool.apply_async(_plots_worker, (tables, str(out_dir), list(figures),
                                                       options))
 
@@ -168,6 +193,8 @@ def _plots_worker(tables: dict, out_dir: str, figures: list[str], options: dict
                   ) -> tuple[str, Any]:
     """Figures of :func:`twin.plots.write_all` in the second process: their paths, or the
     error as text."""
+    if _FAILED:
+        return "error", f"not drawn: the evaluation protocol failed ({_FAILED[-1]})"
     try:
         from twin import plots
 

@@ -53,7 +53,7 @@ from twin.checkpoint import CheckpointError, load_state, remove_checkpoints, sav
 from twin.components.base import ComponentError
 from twin.components.reward import HourlyMetrics
 from twin.errors import RunError
-from twin.protocol import Beside, cpus, evaluate_protocol
+from twin.protocol import Beside, cpus, evaluate_protocol, exit_now
 from twin.recorder import Recorder, arrow_table
 from twin.results import ResultsError, ResultsFolder
 from twin.scenario import Scenario, ScenarioError, load_scenario, notes
@@ -122,7 +122,14 @@ def _run_built(twin: Twin, scenario: Scenario, out_dir: str | Path, *, resume: b
             if beside is not None and sys.exc_info()[0] is not None:
                 beside.stop()                    # the year failed or was interrupted
         wall = time.perf_counter() - t_start
-        tables = _write_tables(rec, out, scenario)
+        tables = {name: rec.table(name) for name in rec.tables}
+        figures = None
+        if draw:
+            figures = _Figures(_mask_diverged(tables), out, beside,
+                               dict(title=scenario.name or Path(scenario.source).stem,
+                                    controller=scenario.controller.name, feeder=_feeder(twin),
+                                    vm_limits=_vm_limits(twin)))
+        _write_tables(rec, out, scenario, tables)
         summary = _summary(twin, rec, scenario, wall)
         if notes(scenario):
             summary["notes"] = notes(scenario)
@@ -144,11 +151,8 @@ def _run_built(twin: Twin, scenario: Scenario, out_dir: str | Path, *, resume: b
         _write_json(out / "summary.json", summary)
         _write_events(out / "events.csv", twin)
         try:
-            if draw:
-                _draw(_mask_diverged(tables), out, beside,
-                      dict(title=scenario.name or Path(scenario.source).stem,
-                           controller=scenario.controller.name, feeder=_feeder(twin),
-                           vm_limits=_vm_limits(twin)))
+            if figures is not None:
+                figures.draw()
         finally:
             if beside is not None:
                 if sys.exc_info()[0] is not None:
@@ -261,12 +265,12 @@ def _replace_file(path: Path, write) -> None:
     os.replace(tmp, path)
 
 
-def _write_tables(rec: Recorder, out: Path, scenario: Scenario) -> dict:
+def _write_tables(rec: Recorder, out: Path, scenario: Scenario,
+                  tables: dict | None = None) -> None:
+    """The hourly tables (those of ``tables`` where given, else the recorder's) and timing.csv."""
     out.mkdir(parents=True, exist_ok=True)
-    tables = {}
     for name in rec.tables:
-        df = rec.table(name)
-        tables[name] = df
+        df = tables[name] if tables is not None else rec.table(name)
         if scenario.outputs.format == "parquet":
             import pyarrow.parquet as pq  # type: ignore[import-untyped]
             table = arrow_table(df, rec.units(name))
@@ -275,7 +279,6 @@ def _write_tables(rec: Recorder, out: Path, scenario: Scenario) -> dict:
             _replace_file(out / f"{name}.csv", lambda p, df=df: df.to_csv(p, index=False))
     timing = rec.timing_table()
     _replace_file(out / "timing.csv", lambda p: timing.to_csv(p, index=False))
-    return tables
 
 
 BESIDE_FIGURES = ("voltage_heatmap", "voltage_profile", "generation_mix")
@@ -283,21 +286,29 @@ BESIDE_FIGURES = ("voltage_heatmap", "voltage_profile", "generation_mix")
 the drawing time of a year's figures); this process draws the others meanwhile."""
 
 
-def _draw(tables: dict, out: Path, beside: Beside | None, options: dict) -> None:
+class _Figures:
     """The year's figures (:func:`twin.plots.write_all`), shared with the second process where
-    there is one; those it could not draw are drawn here, so a failure there loses nothing."""
-    from twin import plots as twin_plots
+    there is one. Its share is handed over at once, when the year ends, and drawn there once
+    the protocol is done, while this process writes the tables and the summary; this process
+    draws the rest in :meth:`draw`, and whatever the second process could not draw."""
 
-    job = None
-    if beside is not None:
-        job = beside.draw({k: tables[k] for k in ("buses", "metrics") if k in tables}, out,
-                          BESIDE_FIGURES, options)
-    mine = [f for f in twin_plots.FIGURES if job is None or f not in BESIDE_FIGURES]
-    twin_plots.write_all(tables, out, figures=mine, **options)
-    if job is not None:
-        status, _ = job.get()
-        if status != "ok":                    # e.g. the process died: draw its share here
-            twin_plots.write_all(tables, out, figures=BESIDE_FIGURES, **options)
+    def __init__(self, tables: dict, out: Path, beside: Beside | None, options: dict) -> None:
+        self.tables, self.out, self.options = tables, out, options
+        self.job = None
+        if beside is not None:
+            self.job = beside.draw({k: tables[k] for k in ("buses", "metrics") if k in tables},
+                                   out, BESIDE_FIGURES, options)
+
+    def draw(self) -> None:
+        from twin import plots as twin_plots
+
+        mine = [f for f in twin_plots.FIGURES if self.job is None or f not in BESIDE_FIGURES]
+        twin_plots.write_all(self.tables, self.out, figures=mine, **self.options)
+        if self.job is not None:
+            status, _ = self.job.get()
+            if status != "ok":                # e.g. the process died: draw its share here
+                twin_plots.write_all(self.tables, self.out, figures=BESIDE_FIGURES,
+                                     **self.options)
 
 
 def _mask_diverged(tables: dict) -> dict:
@@ -515,4 +526,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_now(main())        # everything is written: the interpreter's teardown is not waited for
