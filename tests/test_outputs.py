@@ -322,3 +322,16 @@ def test_the_second_process_draws_nothing_once_the_protocol_failed(tmp_path, mon
     status, message = protocol._plots_worker({}, str(tmp_path), ["violations"], {})
     assert status == "error" and "ValueError: boom" in message
     assert list(tmp_path.iterdir()) == []
+
+
+def test_exit_now_under_a_profiler_lets_it_write_its_data(tmp_path):
+    """A profile of ``python -m twin.run`` (cProfile.run of the module) is still written: under
+    a profiler exit_now leaves the teardown, where it writes, in place."""
+    prof = tmp_path / "run.prof"
+    code = ("import cProfile\n"
+            "from twin.protocol import exit_now\n"
+            f"cProfile.run('exit_now(0)', {str(prof)!r})\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert prof.stat().st_size > 0

@@ -119,13 +119,26 @@ def exit_now(code: int) -> None:
     teardown: with torch, numba and matplotlib loaded, freeing every module takes about a
     second of a run's wall time, per process, after everything is written. For a process
     whose files are all closed and moved into place (``python -m twin.run``'s, once ``main``
-    returned; the second process, once its pool let it go)."""
+    returned; the second process, once its pool let it go). Under a profiler, a tracer or
+    coverage, which write what they gathered in the teardown, it is an ordinary ``sys.exit``."""
+    if _teardown_wanted():
+        sys.exit(code)
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
         except (OSError, ValueError):   # a closed pipe: nothing more can reach it anyway
             pass
     os._exit(code)
+
+
+def _teardown_wanted() -> bool:
+    return (sys.getprofile() is not None or sys.gettrace() is not None
+            or "coverage" in sys.modules)
+
+
+def _end_worker() -> None:
+    if not _teardown_wanted():
+        exit_now(0)
 
 
 def _worker_start() -> None:
@@ -136,7 +149,7 @@ def _worker_start() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     # the pool's last job is done and multiprocessing's own exit has run by the time atexit
     # calls this (spawn ends its process with sys.exit): what is left is the teardown
-    atexit.register(exit_now, 0)
+    atexit.register(_end_worker)
 
 
 class Beside:
