@@ -58,7 +58,8 @@ def load_case(case: str | Path, *, base_mva: float | None = None) -> Network:
     name such as ``case33bw``, or a ``.m`` file, :func:`twin.grid.cases.load_matpower_case`).
 
     ``base_mva`` re-bases a MATPOWER case's per-unit impedances (the paper uses 100 MVA; the
-    radial case files use 10): voltages are unchanged by a re-base.
+    radial case files use 10): voltages are unchanged by a re-base. A system file is read once
+    per process while its bytes stay the same; every call gets its own copy of the network.
     """
     if Path(case).suffix in (".yaml", ".yml") or str(case) in SHIPPED_SYSTEMS:
         if base_mva is not None:
