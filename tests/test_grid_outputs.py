@@ -166,3 +166,30 @@ def test_prepared_rows_solve_as_the_general_path_bit_for_bit(case, method, enfor
         flow.solve(**bad)
     with pytest.raises(ValueError, match=r"p_load_mw: expected shape"):
         flow.solve(**dict(args, p_load_mw=args["p_load_mw"][:, :3]))
+
+
+def test_one_pass_at_the_capability_circle_an_unrated_branch_and_shared_inputs():
+    """The compiled parts of the pass (twin.grid.results._flow_rows, _unit_rows) where their
+    rules bite: inverter units at and beyond their rating (the circle clipped to 0), an unrated
+    branch (inf: loading 0), and inputs broadcast to the rows (read-only views), bit for bit."""
+    base = load_case("ieee33")
+    rate = np.array(base.rate_mva)
+    rate[3] = np.inf
+    net = dataclasses.replace(base, rate_mva=rate)
+    g = net.gens
+    inverter = np.isfinite(g.s_max_mva)
+    rng = np.random.default_rng(11)
+    b = 4
+    p = np.where(inverter, rng.uniform(0.0, 1.5, size=(b, net.n_gen)) * np.where(
+        inverter, g.s_max_mva, 0.0), g.p_set_mw)
+    p[0, inverter] = g.s_max_mva[inverter]                 # exactly at the rating: circle 0
+    on = np.ones(net.n_gen, bool)
+    on[-1] = False                                          # (n_gen,): broadcast to the rows
+    res = solve_batch(net, p_load_mw=net.p_load_mw, q_load_mvar=net.q_load_mvar, gen_p_mw=p,
+                      gen_in_service=on, v_init=np.ones((b, net.n_bus), complex))
+    want = plain(res)
+    got = res.derive(sorted(DERIVED))
+    for name in DERIVED:
+        assert same_bits(got[name], want[name]), name
+    assert (got["loading_percent"][:, 3] == 0.0).all() and not got["branch_overload"][:, 3].any()
+    assert got["gen_q_violation"].any() and not got["gen_q_violation"][:, -1].any()

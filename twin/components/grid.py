@@ -26,6 +26,7 @@ import numpy as np
 from twin.arrays import columns
 from twin.components.base import Component, Port
 from twin.grid import Network
+from twin.grid.results import prepare_kernels as prepare_result_kernels
 from twin.plant import (GRID_RESULTS, POWER_FLOW_DEFAULTS, dispatch, flat_start, grid_outputs,
                         next_start, solve_hour, split_start)
 
@@ -81,6 +82,12 @@ class GridPowerFlow(Component):
         self.options = dict(method=method, tol_mva=tol_mva, max_iter=max_iter,
                             enforce_q_limits=enforce_q_limits)
         self.warm_start = warm_start
+
+    def prepare_kernels(self) -> None:
+        """Load (or, once per machine, compile) the compiled parts of the grid's outputs
+        (:meth:`~twin.grid.PowerFlowResult.derive`) before the first hour
+        (:func:`twin.kernels.prepare`, at build)."""
+        prepare_result_kernels()
 
     def _setup(self) -> None:
         self._v = flat_start(self.n_scenarios, self.net)

@@ -261,6 +261,21 @@ class Network:
         return self.rate_mva * (1 + 1e-9)
 
     @cached_property
+    def _branch_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """(rate_mva, :attr:`_rate_limit_mva`) as the results' compiled pass takes them
+        (writable C arrays of its own: one argument type, whoever built the network)."""
+        return (np.array(self.rate_mva, dtype=float, order="C"),
+                np.array(self._rate_limit_mva, dtype=float, order="C"))
+
+    @cached_property
+    def _unit_limits(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The units' ``s_max_mva ** 2``, ``q_min_mvar`` and ``q_max_mvar`` as the results'
+        compiled pass takes them (writable C arrays of its own, like :attr:`_branch_limits`)."""
+        g = self.gens
+        return tuple(np.array(a, dtype=float, order="C")  # type: ignore[return-value]
+                     for a in (g._s_max_sq, g.q_min_mvar, g.q_max_mvar))
+
+    @cached_property
     def _has_shunt_conductance(self) -> bool:
         return bool(np.any(self.gs_mw != 0.0))
 

@@ -14,9 +14,10 @@ from dataclasses import dataclass
 from functools import cached_property
 from typing import Iterable
 
+import numba
 import numpy as np
 
-from twin.arrays import row_sum
+from twin.arrays import pairwise_sum, row_sum
 from twin.grid import _radial
 from twin.grid.network import Network
 
@@ -417,13 +418,36 @@ def _q_terms(res: PowerFlowResult) -> tuple[np.ndarray, ...]:
     if got is None:
         q_fixed = q_set_mvar * (on & ~pv)
         q_min = np.where(pv, net.gens.q_min_mvar if net._gen_q_span_finite else 0.0, 0.0)
-        got = (q_fixed, q_min, q_fixed + q_min, np.where(pv, 1.0, 0.0))
+        # C order whatever the inputs' (one argument type of the compiled pass, _unit_rows)
+        got = tuple(np.ascontiguousarray(a) for a in (q_fixed, q_min, q_fixed + q_min,
+                                                      np.where(pv, 1.0, 0.0)))
         for a in got:
             a.setflags(write=False)
         if len(kept) > 64:                   # a bound: any pattern of units may come
             kept.clear()
         kept[key] = got
     return got
+
+
+def _unit_part(res: PowerFlowResult, s_rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_gen_q_alone` and :func:`_gen_q_violation` of the units, each alone at its bus,
+    from ``s_rows`` (the injections at the slack, then at each unit's bus; (B, 1 + n_gen)),
+    in one compiled pass (:func:`_unit_rows`), the same bits."""
+    net = res.net
+    q_fixed, q_min, q_set, pv_1 = _q_terms(res)
+    s_max_sq, q_lo, q_hi = net._unit_limits
+    c = np.ascontiguousarray                  # (a batch's voltages may come in F order)
+    return _unit_rows(c(s_rows), c(res._q_load[:, net.gens.bus]), q_fixed, q_min, q_set, pv_1,
+                      _owned(res._gen_p, np.float64), _owned(res._gen_on, np.bool_),
+                      s_max_sq, q_lo, q_hi)
+
+
+def _owned(a: np.ndarray, dtype) -> np.ndarray:
+    """``a`` as a writable C-contiguous array of ``dtype`` (itself where it is one, else a
+    copy): one argument type of the compiled passes whoever built the result."""
+    if a.dtype == dtype and a.flags.c_contiguous and a.flags.writeable:
+        return a
+    return np.array(a, dtype=dtype, order="C")
 
 
 def _gen_q_violation(res: PowerFlowResult, q: np.ndarray) -> np.ndarray:
@@ -455,15 +479,13 @@ def _derive(res: PowerFlowResult, names: tuple[str, ...]) -> dict[str, np.ndarra
     if want & _NEEDS_BRANCH:
         sf, st = _branch_powers(net, v)
         got["p_from_mw"], got["q_from_mvar"] = sf.real, sf.imag
-        if want & _NEEDS_LARGER_END:
+        if want & (_NEEDS_LARGER_END | _NEEDS_LOSS):
+            # the magnitudes are complex arithmetic (numpy's); the rest is real, compiled
             s = _s_larger_end(sf, st)
-            got["loading_percent"] = 100.0 * s / net.rate_mva
-            got["branch_overload"] = s > net._rate_limit_mva
-        if want & _NEEDS_LOSS:
-            # (sf + st).real is sf.real + st.real, value for value (a complex sum adds the
-            # parts apart): the parts' sums come contiguous, with no complex array between
-            got["p_loss_mw"] = row_sum(sf.real + st.real)
-            got["q_loss_mvar"] = row_sum(sf.imag + st.imag)
+            rate, limit = net._branch_limits
+            c = np.ascontiguousarray          # (a batch's voltages may come in F order)
+            (got["loading_percent"], got["branch_overload"], got["p_loss_mw"],
+             got["q_loss_mvar"]) = _flow_rows(c(sf), c(st), c(s), rate, limit)
     if want & _NEEDS_INJ:
         if net._shared_gen_buses:
             s_slack = res._s_inj[:, k]
@@ -474,12 +496,12 @@ def _derive(res: PowerFlowResult, names: tuple[str, ...]) -> dict[str, np.ndarra
             rows, y_rows = net._injection_rows
             s_rows = v[:, rows] * np.conj((y_rows @ v.T).T) * net.base_mva
             s_slack = s_rows[:, 0]
-            b = net.gens.bus
-            q = _gen_q_alone(res, s_rows[:, 1:].imag, res._q_load[:, b])
+            q, q_bad = _unit_part(res, s_rows)
+            got["gen_q_violation"] = q_bad
         got["slack_p_mw"] = slack_p = s_slack.real + res._p_load[:, k]
         got["slack_q_mvar"] = s_slack.imag + res._q_load[:, k]
         got["gen_q_mvar"] = q
-        if "gen_q_violation" in want:
+        if "gen_q_violation" in want and "gen_q_violation" not in got:
             got["gen_q_violation"] = _gen_q_violation(res, q)
         if "balance_error_mw" in want:
             got["balance_error_mw"] = _balance_error(res, slack_p, got["p_loss_mw"], vm)
@@ -492,3 +514,68 @@ def _derive(res: PowerFlowResult, names: tuple[str, ...]) -> dict[str, np.ndarra
     got["n_iter"] = res._iters
     got["gen_p_mw"] = res._gen_p
     return {n: got[n] if n in DERIVED else getattr(res, n) for n in names}
+
+
+# -- the real arithmetic of the pass, compiled ----------------------------------------------
+# Each is numpy's arithmetic on the same values in the same order, element by element (IEEE
+# sums, products, quotients and square roots round the same wherever they run; no fused
+# multiply-add: numba compiles without fastmath), and numpy's pairwise order for row sums
+# (twin.arrays.pairwise_sum): the same bits in one call instead of a dozen numpy calls.
+@numba.njit(cache=True, error_model="numpy")   # x / 0 is numpy's inf or nan, no exception
+def _flow_rows(sf, st, s, rate, limit):  # pragma: no cover (compiled)
+    """The branch results of the complex powers at both ends ``sf``, ``st`` and the larger
+    end's magnitude ``s`` (B, n_branch): ``100 * s / rate``, ``s > limit``, and the rows'
+    sums of ``sf.real + st.real`` and ``sf.imag + st.imag`` (the losses)."""
+    b, m = s.shape
+    loading = np.empty((b, m))
+    overload = np.empty((b, m), np.bool_)
+    p_loss = np.empty(b)
+    q_loss = np.empty(b)
+    p_row = np.empty(m)
+    q_row = np.empty(m)
+    for i in range(b):
+        for j in range(m):
+            loading[i, j] = 100.0 * s[i, j] / rate[j]
+            overload[i, j] = s[i, j] > limit[j]
+            p_row[j] = sf[i, j].real + st[i, j].real
+            q_row[j] = sf[i, j].imag + st[i, j].imag
+        p_loss[i] = pairwise_sum(p_row, 0, m)
+        q_loss[i] = pairwise_sum(q_row, 0, m)
+    return loading, overload, p_loss, q_loss
+
+
+@numba.njit(cache=True)
+def _unit_rows(s_rows, q_load, q_fixed, q_min, q_set, pv_1, gen_p, on, s_max_sq, q_lo,
+               q_hi):  # pragma: no cover (compiled)
+    """Each unit's reactive output (:func:`_gen_q_alone`: ``q_set + pv_1 * (((q_inj +
+    q_load) - q_fixed) - q_min)``, q_inj the imaginary part of column 1 + j of ``s_rows``)
+    and whether it is outside its limits at its active output (:func:`_gen_q_violation`,
+    :meth:`~twin.grid.network.Generators.q_limits_mvar`: np.maximum's and np.minimum's
+    choice, a NaN kept, the first of equal values taken)."""
+    b, g = gen_p.shape
+    q = np.empty((b, g))
+    bad = np.empty((b, g), np.bool_)
+    for i in range(b):
+        for j in range(g):
+            rest = ((s_rows[i, j + 1].imag + q_load[i, j]) - q_fixed[i, j]) - q_min[i, j]
+            x = q_set[i, j] + pv_1[i, j] * rest
+            q[i, j] = x
+            p = gen_p[i, j]
+            room = s_max_sq[j] - p * p
+            room = room if (room >= 0.0 or room != room) else 0.0
+            circle = np.sqrt(room)
+            hi = q_hi[j] if (q_hi[j] <= circle or q_hi[j] != q_hi[j]) else circle
+            lo = q_lo[j] if (q_lo[j] >= -circle or q_lo[j] != q_lo[j]) else -circle
+            bad[i, j] = ((x < lo - 1e-6) or (x > hi + 1e-6)) and on[i, j]
+    return q, bad
+
+
+def prepare_kernels() -> None:
+    """Load (or compile) the pass's kernels on arguments of the types :func:`_derive` hands
+    them (writable C arrays; the units' kept terms read-only), before any hour."""
+    z2, c1, c2 = np.zeros((1, 1)), np.zeros((1, 1), complex), np.zeros((1, 2), complex)
+    ro = np.zeros((1, 1))
+    ro.setflags(write=False)
+    z1 = np.zeros(1)
+    _flow_rows(c1, c1, z2, z1, z1)
+    _unit_rows(c2, z2, ro, ro, ro, ro, z2, np.zeros((1, 1), bool), z1, z1, z1)
