@@ -10,7 +10,8 @@ from scipy.stats import weibull_min
 
 from twin.components import ComponentError
 from twin.components.solar import SolarPV, clear_sky_ghi_w_m2
-from twin.components.wind import WindFarm, speed_autocorr, weibull_of_normal, wind_power_mw
+from twin.components.wind import (WindFarm, available_only, quantile_rows, speed_autocorr,
+                                   weibull_of_normal, wind_power_mw)
 
 YEAR = 8760
 N_UNITS = 8
@@ -293,3 +294,35 @@ def test_a_fault_inside_a_block_acts_in_its_hour(make):
     assert np.any(free["p_quantiles_mw"][30:, :, 1] > 0.0)
     for key in ("p_avail_mw", "p_quantiles_mw"):
         assert np.array_equal(faulted[key][:, :, [0, 2]], free[key][30:, :, [0, 2]]), key
+
+
+@pytest.mark.parametrize("cls", [WindFarm, SolarPV])
+def test_one_scenario_publishes_the_rows_of_two_bit_for_bit(cls):
+    """Published quantile rows are views with one scenario and copies with several; the
+    numbers are the same, hour by hour, and a fault zeroes its unit's power and quantiles."""
+    one, two = cls(name="w", p_rated_mw=[1.0, 2.0]), cls(name="w", p_rated_mw=[1.0, 2.0])
+    one.setup([100], [5])
+    two.setup([100, 100], [5, 5])
+    for t in range(1, 40):
+        if t == 30:
+            for c in (one, two):
+                c.set_inputs({"available": np.array([True, False])})
+        one.do_step(float(t), 1.0)
+        two.do_step(float(t), 1.0)
+        for port, value in one.outputs().items():
+            assert value.tobytes() == two.outputs()[port][:1].tobytes(), (t, port)
+    assert np.all(one.outputs()["p_quantiles_mw"][:, 1] == 0.0)
+    assert np.all(one.outputs()["p_avail_mw"][:, 1] == 0.0)
+
+
+def test_quantile_rows_and_available_only():
+    table = np.arange(2 * 3 * 4, dtype=float).reshape(2, 3, 4)
+    view = quantile_rows(table, np.array([1]))
+    assert np.shares_memory(view, table) and np.array_equal(view, table[[1]])
+    assert np.array_equal(quantile_rows(table, np.array([1, 0])), table[[1, 0]])
+    p, q = np.ones((2, 3)), np.ones((2, 3, 4))
+    assert available_only({}, p, q)[0] is p
+    assert available_only({"available": np.ones(3, bool)}, p, q)[1] is q
+    p2, q2 = available_only({"available": np.array([True, False, True])}, p, q)
+    assert np.array_equal(p2[:, 1], [0.0, 0.0]) and np.all(q2[:, 1] == 0.0)
+    assert np.all(p2[:, [0, 2]] == 1.0) and np.all(q2[:, [0, 2]] == 1.0)

@@ -24,6 +24,17 @@ def row_sum(x) -> np.ndarray:
     return np.add.reduce(np.ascontiguousarray(x), axis=-1)
 
 
+def owned(x, dtype) -> np.ndarray:
+    """``x`` as a writable C-contiguous array of ``dtype``: ``x`` itself where it is one, else
+    a copy. ``np.require(x, dtype, ("C", "W"))``'s array, without its Python cost (microseconds
+    a call) on the hour's paths; what a compiled kernel takes as one argument type (numba
+    compiles a read-only or non-contiguous array apart)."""
+    a = np.asarray(x)
+    if a.dtype == dtype and a.flags.c_contiguous and a.flags.writeable:
+        return a
+    return np.array(a, dtype=dtype, order="C")
+
+
 def columns(idx) -> np.ndarray | slice:
     """The indices ``idx`` as a slice where they are a contiguous ascending run (a network's
     units of one kind usually are), else as they are: ``x[:, columns(idx)]`` has the values

@@ -22,7 +22,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from twin.arrays import columns, pairwise_sum, row_sum
+from twin.arrays import columns, owned, pairwise_sum, row_sum
 from twin.control import Action, Controller, Observation
 
 
@@ -41,9 +41,11 @@ def commitment(obs: Observation, thermal: np.ndarray | slice, residual_mw: np.nd
     go first. The thermal units enforce minimum up and down times themselves.
     """
     # writable, contiguous: numba compiles a read-only array apart (prepare_kernels readies one)
-    p_max = np.require(np.asarray(obs.p_avail_mw)[:, thermal], float, ("C", "W"))
-    up = np.require(np.asarray(obs.gen_available)[:, thermal], bool, ("C", "W"))
-    residual = np.require(np.broadcast_to(residual_mw, p_max.shape[:1]), float, ("C", "W"))
+    p_max = owned(np.asarray(obs.p_avail_mw)[:, thermal], np.float64)
+    up = owned(np.asarray(obs.gen_available)[:, thermal], np.bool_)
+    residual = np.asarray(residual_mw)
+    residual = owned(residual if residual.shape == p_max.shape[:1]
+                     else np.broadcast_to(residual, p_max.shape[:1]), np.float64)
     return _commit_rows(p_max, up, residual, 1.0 + reserve_margin)
 
 

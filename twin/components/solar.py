@@ -28,8 +28,8 @@ import numpy as np
 from scipy.special import ndtr, ndtri
 
 from twin.components.base import HOURS_PER_YEAR, Component, Port
-from twin.components.wind import (BLOCK_H, Ahead, availability, check, hours_to_advance,
-                                   per_unit, raise_problems, unit_arrays)
+from twin.components.wind import (BLOCK_H, Ahead, available_only, check, hours_to_advance,
+                                   per_unit, quantile_rows, raise_problems, unit_arrays)
 
 DEFAULT_MEAN_CLEARNESS = 0.7
 """Mean clearness (after clipping) that the default ``clearness_mu`` gives."""
@@ -227,16 +227,13 @@ class SolarPV(Component):
         if t_h > self._ahead.t0_h:            # an hour of the block: its days are filled
             ahead = self._ahead
             irradiance, power = ahead.row("irradiance", t_h), ahead.row("power", t_h)
-            quantiles = self._p_q[ahead.row("hours", t_h)]
+            quantiles = quantile_rows(self._p_q, ahead.row("hours", t_h))
         else:                                 # the hour drawn at setup or saved in a state
             hours = self.hour_of_year(t_h)
             irradiance, power = self._irradiance_power(hours, self._y, self._e)
             self._fill_days(hours)
             quantiles = self._p_q[hours]
-        up = availability(self._in, irradiance.shape)
-        if not up.all():
-            power = np.where(up, power, 0.0)
-            quantiles = np.where(up[..., None], quantiles, 0.0)
+        power, quantiles = available_only(self._in, power, quantiles)
         self._out = {"irradiance_w_m2": irradiance, "p_avail_mw": power,
                      "p_quantiles_mw": quantiles}
 

@@ -101,6 +101,28 @@ def availability(inputs: Mapping[str, np.ndarray], shape: tuple[int, int]) -> np
     return shaped(inputs["available"], shape, bool)
 
 
+def quantile_rows(table: np.ndarray, hours: np.ndarray) -> np.ndarray:
+    """The rows ``hours`` (B,) of a quantile table (8760, n, Q) whose hours are filled: with
+    one scenario a view (a filled row is never written again), else a copy."""
+    if hours.shape == (1,):
+        h = int(hours[0])
+        return table[h:h + 1]
+    return table[hours]
+
+
+def available_only(inputs: Mapping[str, np.ndarray], power: np.ndarray,
+                   quantiles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``power`` (B, n) and ``quantiles`` (B, n, Q) with the units that are not
+    :func:`availability` zeroed: the arrays themselves where every unit is (or the input
+    was never set)."""
+    if "available" not in inputs:
+        return power, quantiles
+    up = shaped(inputs["available"], power.shape, bool)
+    if up.all():
+        return power, quantiles
+    return np.where(up, power, 0.0), np.where(up[..., None], quantiles, 0.0)
+
+
 # -- physics ---------------------------------------------------------------------------------
 BLOCK_H = 24
 """Hours of weather a component draws and transforms at once (a day); changes no number."""
@@ -332,16 +354,13 @@ class WindFarm(Component):
         if t_h > self._ahead.t0_h:            # an hour of the block: its days are filled
             ahead = self._ahead
             speed, power = ahead.row("speed", t_h), ahead.row("power", t_h)
-            quantiles = self._p_q[ahead.row("hours", t_h)]
+            quantiles = quantile_rows(self._p_q, ahead.row("hours", t_h))
         else:                                 # the hour drawn at setup or saved in a state
             hours = self.hour_of_year(t_h)
             speed, power = self._speed_power(hours, self._z)
             self._fill_days(hours)
             quantiles = self._p_q[hours]
-        up = availability(self._in, speed.shape)
-        if not up.all():
-            power = np.where(up, power, 0.0)
-            quantiles = np.where(up[..., None], quantiles, 0.0)
+        power, quantiles = available_only(self._in, power, quantiles)
         self._out = {"wind_speed_m_s": speed, "p_avail_mw": power, "p_quantiles_mw": quantiles}
 
     def _fill_days(self, hours: np.ndarray) -> None:

@@ -17,7 +17,7 @@ from typing import Iterable
 import numba
 import numpy as np
 
-from twin.arrays import pairwise_sum, row_sum
+from twin.arrays import owned, pairwise_sum, row_sum
 from twin.grid import _radial
 from twin.grid.network import Network
 
@@ -438,16 +438,8 @@ def _unit_part(res: PowerFlowResult, s_rows: np.ndarray) -> tuple[np.ndarray, np
     s_max_sq, q_lo, q_hi = net._unit_limits
     c = np.ascontiguousarray                  # (a batch's voltages may come in F order)
     return _unit_rows(c(s_rows), c(res._q_load[:, net.gens.bus]), q_fixed, q_min, q_set, pv_1,
-                      _owned(res._gen_p, np.float64), _owned(res._gen_on, np.bool_),
+                      owned(res._gen_p, np.float64), owned(res._gen_on, np.bool_),
                       s_max_sq, q_lo, q_hi)
-
-
-def _owned(a: np.ndarray, dtype) -> np.ndarray:
-    """``a`` as a writable C-contiguous array of ``dtype`` (itself where it is one, else a
-    copy): one argument type of the compiled passes whoever built the result."""
-    if a.dtype == dtype and a.flags.c_contiguous and a.flags.writeable:
-        return a
-    return np.array(a, dtype=dtype, order="C")
 
 
 def _gen_q_violation(res: PowerFlowResult, q: np.ndarray) -> np.ndarray:
