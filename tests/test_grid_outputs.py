@@ -85,6 +85,15 @@ def shared_bus_net():
     return dataclasses.replace(base, gens=Generators(**extra), gs_mw=gs)
 
 
+def shunt_net():
+    """ieee118 with a shunt conductance at two buses, every unit alone at its bus: the
+    compiled units' pass with the balance's shunt term added apart."""
+    base = load_case("ieee118")
+    gs = np.array(base.gs_mw)
+    gs[[5, 17]] = [0.01, 0.02]
+    return dataclasses.replace(base, gs_mw=gs)
+
+
 def points(net, rng, b):
     scale = rng.uniform(0.4, 1.4, size=(b, 1)) * rng.uniform(0.9, 1.1, size=(b, net.n_bus))
     on = rng.uniform(size=(b, net.n_gen)) > 0.15
@@ -92,11 +101,12 @@ def points(net, rng, b):
                        gen_in_service=on)
 
 
-@pytest.mark.parametrize("case", ["ieee33", "ieee118", "shared"])
+@pytest.mark.parametrize("case", ["ieee33", "ieee118", "shared", "shunt"])
 @pytest.mark.parametrize("b", [1, 5])
 def test_one_pass_gives_each_quantity_bit_for_bit(case, b):
-    net = shared_bus_net() if case == "shared" else load_case(case)
+    net = {"shared": shared_bus_net, "shunt": shunt_net}.get(case, lambda: load_case(case))()
     assert net._shared_gen_buses == (case == "shared")
+    assert net._has_shunt_conductance == (case in ("shared", "shunt"))
     rng = np.random.default_rng(7)
     res = points(net, rng, b)
     want = plain(res)

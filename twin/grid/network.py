@@ -268,12 +268,14 @@ class Network:
                 np.array(self._rate_limit_mva, dtype=float, order="C"))
 
     @cached_property
-    def _unit_limits(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The units' ``s_max_mva ** 2``, ``q_min_mvar`` and ``q_max_mvar`` as the results'
-        compiled pass takes them (writable C arrays of its own, like :attr:`_branch_limits`)."""
+    def _unit_pass(self) -> tuple[np.ndarray, ...]:
+        """The units' buses (int64), ``s_max_mva ** 2``, ``q_min_mvar`` and ``q_max_mvar`` as
+        the results' compiled pass takes them (writable C arrays of its own, like
+        :attr:`_branch_limits`)."""
         g = self.gens
-        return tuple(np.array(a, dtype=float, order="C")  # type: ignore[return-value]
-                     for a in (g._s_max_sq, g.q_min_mvar, g.q_max_mvar))
+        return (np.array(g.bus, dtype=np.int64, order="C"),
+                *(np.array(a, dtype=float, order="C")
+                  for a in (g._s_max_sq, g.q_min_mvar, g.q_max_mvar)))
 
     @cached_property
     def _has_shunt_conductance(self) -> bool:

@@ -429,17 +429,22 @@ def _q_terms(res: PowerFlowResult) -> tuple[np.ndarray, ...]:
     return got
 
 
-def _unit_part(res: PowerFlowResult, s_rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_gen_q_alone` and :func:`_gen_q_violation` of the units, each alone at its bus,
-    from ``s_rows`` (the injections at the slack, then at each unit's bus; (B, 1 + n_gen)),
-    in one compiled pass (:func:`_unit_rows`), the same bits."""
+def _unit_part(res: PowerFlowResult, s_rows: np.ndarray, p_loss: np.ndarray | None
+               ) -> tuple[np.ndarray, ...]:
+    """The units' and the slack's results where each unit is alone at its bus, from
+    ``s_rows`` (the injections at the slack, then at each unit's bus; (B, 1 + n_gen)) and the
+    losses ``p_loss`` (None: not asked for; the balance is then meaningless), in one compiled
+    pass (:func:`_unit_rows`), the same bits: :func:`_gen_q_alone`, :func:`_gen_q_violation`,
+    the slack's active and reactive power and :func:`_balance_error` without shunts."""
     net = res.net
     q_fixed, q_min, q_set, pv_1 = _q_terms(res)
-    s_max_sq, q_lo, q_hi = net._unit_limits
-    c = np.ascontiguousarray                  # (a batch's voltages may come in F order)
-    return _unit_rows(c(s_rows), c(res._q_load[:, net.gens.bus]), q_fixed, q_min, q_set, pv_1,
-                      owned(res._gen_p, np.float64), owned(res._gen_on, np.bool_),
-                      s_max_sq, q_lo, q_hi)
+    bus, s_max_sq, q_lo, q_hi = net._unit_pass
+    b = s_rows.shape[0]
+    return _unit_rows(np.ascontiguousarray(s_rows),   # (a batch's voltages may come in F order)
+                      owned(res._p_load, np.float64), owned(res._q_load, np.float64), bus,
+                      net.slack, q_fixed, q_min, q_set, pv_1, owned(res._gen_p, np.float64),
+                      owned(res._gen_on, np.bool_), s_max_sq, q_lo, q_hi,
+                      np.zeros(b) if p_loss is None else p_loss)
 
 
 def _gen_q_violation(res: PowerFlowResult, q: np.ndarray) -> np.ndarray:
@@ -481,22 +486,24 @@ def _derive(res: PowerFlowResult, names: tuple[str, ...]) -> dict[str, np.ndarra
     if want & _NEEDS_INJ:
         if net._shared_gen_buses:
             s_slack = res._s_inj[:, k]
-            q = res._gen_q
+            got["gen_q_mvar"] = q = res._gen_q
+            got["slack_p_mw"] = slack_p = s_slack.real + res._p_load[:, k]
+            got["slack_q_mvar"] = s_slack.imag + res._q_load[:, k]
+            if "gen_q_violation" in want:
+                got["gen_q_violation"] = _gen_q_violation(res, q)
+            if "balance_error_mw" in want:
+                got["balance_error_mw"] = _balance_error(res, slack_p, got["p_loss_mw"], vm)
         else:
             # the injections at the slack and the units' buses alone: the admittance matrix's
             # rows of those buses give each the sum of the full product's row, in its order
             rows, y_rows = net._injection_rows
             s_rows = v[:, rows] * np.conj((y_rows @ v.T).T) * net.base_mva
-            s_slack = s_rows[:, 0]
-            q, q_bad = _unit_part(res, s_rows)
-            got["gen_q_violation"] = q_bad
-        got["slack_p_mw"] = slack_p = s_slack.real + res._p_load[:, k]
-        got["slack_q_mvar"] = s_slack.imag + res._q_load[:, k]
-        got["gen_q_mvar"] = q
-        if "gen_q_violation" in want and "gen_q_violation" not in got:
-            got["gen_q_violation"] = _gen_q_violation(res, q)
-        if "balance_error_mw" in want:
-            got["balance_error_mw"] = _balance_error(res, slack_p, got["p_loss_mw"], vm)
+            (got["gen_q_mvar"], got["gen_q_violation"], got["slack_p_mw"],
+             got["slack_q_mvar"], balance) = _unit_part(res, s_rows, got.get("p_loss_mw"))
+            if "balance_error_mw" in want:
+                got["balance_error_mw"] = (balance if not net._has_shunt_conductance else
+                                           _balance_error(res, got["slack_p_mw"],
+                                                          got["p_loss_mw"], vm))
     if "vm_violation" in want:
         got["vm_violation"] = _vm_violation(net, vm)
     if "va_rad" in want:
@@ -537,19 +544,25 @@ def _flow_rows(sf, st, s, rate, limit):  # pragma: no cover (compiled)
 
 
 @numba.njit(cache=True)
-def _unit_rows(s_rows, q_load, q_fixed, q_min, q_set, pv_1, gen_p, on, s_max_sq, q_lo,
-               q_hi):  # pragma: no cover (compiled)
+def _unit_rows(s_rows, p_load, q_load, bus, k, q_fixed, q_min, q_set, pv_1, gen_p, on,
+               s_max_sq, q_lo, q_hi, p_loss):  # pragma: no cover (compiled)
     """Each unit's reactive output (:func:`_gen_q_alone`: ``q_set + pv_1 * (((q_inj +
-    q_load) - q_fixed) - q_min)``, q_inj the imaginary part of column 1 + j of ``s_rows``)
-    and whether it is outside its limits at its active output (:func:`_gen_q_violation`,
-    :meth:`~twin.grid.network.Generators.q_limits_mvar`: np.maximum's and np.minimum's
-    choice, a NaN kept, the first of equal values taken)."""
+    q_load[bus]) - q_fixed) - q_min)``, q_inj the imaginary part of column 1 + j of
+    ``s_rows``) and whether it is outside its limits at its active output
+    (:func:`_gen_q_violation`, :meth:`~twin.grid.network.Generators.q_limits_mvar`:
+    np.maximum's and np.minimum's choice, a NaN kept, the first of equal values taken); the
+    slack's power (column 0 of ``s_rows`` plus the load at bus ``k``) and the balance error
+    without shunts (``((slack_p + sum(gen_p)) - sum(p_load)) - p_loss``, numpy's row sums)."""
     b, g = gen_p.shape
+    n = p_load.shape[1]
     q = np.empty((b, g))
     bad = np.empty((b, g), np.bool_)
+    slack_p = np.empty(b)
+    slack_q = np.empty(b)
+    balance = np.empty(b)
     for i in range(b):
         for j in range(g):
-            rest = ((s_rows[i, j + 1].imag + q_load[i, j]) - q_fixed[i, j]) - q_min[i, j]
+            rest = ((s_rows[i, j + 1].imag + q_load[i, bus[j]]) - q_fixed[i, j]) - q_min[i, j]
             x = q_set[i, j] + pv_1[i, j] * rest
             q[i, j] = x
             p = gen_p[i, j]
@@ -559,7 +572,11 @@ def _unit_rows(s_rows, q_load, q_fixed, q_min, q_set, pv_1, gen_p, on, s_max_sq,
             hi = q_hi[j] if (q_hi[j] <= circle or q_hi[j] != q_hi[j]) else circle
             lo = q_lo[j] if (q_lo[j] >= -circle or q_lo[j] != q_lo[j]) else -circle
             bad[i, j] = ((x < lo - 1e-6) or (x > hi + 1e-6)) and on[i, j]
-    return q, bad
+        slack_p[i] = s_rows[i, 0].real + p_load[i, k]
+        slack_q[i] = s_rows[i, 0].imag + q_load[i, k]
+        balance[i] = (((slack_p[i] + pairwise_sum(gen_p[i], 0, g))
+                       - pairwise_sum(p_load[i], 0, n)) - p_loss[i])
+    return q, bad, slack_p, slack_q, balance
 
 
 def prepare_kernels() -> None:
@@ -570,4 +587,5 @@ def prepare_kernels() -> None:
     ro.setflags(write=False)
     z1 = np.zeros(1)
     _flow_rows(c1, c1, z2, z1, z1)
-    _unit_rows(c2, z2, ro, ro, ro, ro, z2, np.zeros((1, 1), bool), z1, z1, z1)
+    _unit_rows(c2, z2, z2, np.zeros(1, np.int64), 0, ro, ro, ro, ro, z2, np.zeros((1, 1), bool),
+               z1, z1, z1, z1)
