@@ -505,7 +505,8 @@ def _derive(res: PowerFlowResult, names: tuple[str, ...]) -> dict[str, np.ndarra
                                            _balance_error(res, got["slack_p_mw"],
                                                           got["p_loss_mw"], vm))
     if "vm_violation" in want:
-        got["vm_violation"] = _vm_violation(net, vm)
+        low, high = net._vm_limits_pu
+        got["vm_violation"] = _outside(np.ascontiguousarray(vm), low, high)
     if "va_rad" in want:
         got["va_rad"] = np.arctan2(v.imag, v.real)         # np.angle's arithmetic, without its checks
     if "converged" in want:
@@ -579,6 +580,17 @@ def _unit_rows(s_rows, p_load, q_load, bus, k, q_fixed, q_min, q_set, pv_1, gen_
     return q, bad, slack_p, slack_q, balance
 
 
+@numba.njit(cache=True)
+def _outside(x, low, high):  # pragma: no cover (compiled)
+    """``(x < low) | (x > high)`` (B, n) for limits (n,): :func:`_vm_violation`'s flags."""
+    b, n = x.shape
+    out = np.empty((b, n), np.bool_)
+    for i in range(b):
+        for j in range(n):
+            out[i, j] = x[i, j] < low[j] or x[i, j] > high[j]
+    return out
+
+
 def prepare_kernels() -> None:
     """Load (or compile) the pass's kernels on arguments of the types :func:`_derive` hands
     them (writable C arrays; the units' kept terms read-only), before any hour."""
@@ -587,5 +599,6 @@ def prepare_kernels() -> None:
     ro.setflags(write=False)
     z1 = np.zeros(1)
     _flow_rows(c1, c1, z2, z1, z1)
+    _outside(z2, z1, z1)
     _unit_rows(c2, z2, z2, np.zeros(1, np.int64), 0, ro, ro, ro, ro, z2, np.zeros((1, 1), bool),
                z1, z1, z1, z1)
