@@ -85,6 +85,15 @@ def shared_bus_net():
     return dataclasses.replace(base, gens=Generators(**extra), gs_mw=gs)
 
 
+def shunt_net():
+    """ieee118 with a shunt conductance at two buses, every unit alone at its bus: the
+    compiled units' pass with the balance's shunt term added apart."""
+    base = load_case("ieee118")
+    gs = np.array(base.gs_mw)
+    gs[[5, 17]] = [0.01, 0.02]
+    return dataclasses.replace(base, gs_mw=gs)
+
+
 def points(net, rng, b):
     scale = rng.uniform(0.4, 1.4, size=(b, 1)) * rng.uniform(0.9, 1.1, size=(b, net.n_bus))
     on = rng.uniform(size=(b, net.n_gen)) > 0.15
@@ -92,11 +101,12 @@ def points(net, rng, b):
                        gen_in_service=on)
 
 
-@pytest.mark.parametrize("case", ["ieee33", "ieee118", "shared"])
+@pytest.mark.parametrize("case", ["ieee33", "ieee118", "shared", "shunt"])
 @pytest.mark.parametrize("b", [1, 5])
 def test_one_pass_gives_each_quantity_bit_for_bit(case, b):
-    net = shared_bus_net() if case == "shared" else load_case(case)
+    net = {"shared": shared_bus_net, "shunt": shunt_net}.get(case, lambda: load_case(case))()
     assert net._shared_gen_buses == (case == "shared")
+    assert net._has_shunt_conductance == (case in ("shared", "shunt"))
     rng = np.random.default_rng(7)
     res = points(net, rng, b)
     want = plain(res)
@@ -166,3 +176,30 @@ def test_prepared_rows_solve_as_the_general_path_bit_for_bit(case, method, enfor
         flow.solve(**bad)
     with pytest.raises(ValueError, match=r"p_load_mw: expected shape"):
         flow.solve(**dict(args, p_load_mw=args["p_load_mw"][:, :3]))
+
+
+def test_one_pass_at_the_capability_circle_an_unrated_branch_and_shared_inputs():
+    """The compiled parts of the pass (twin.grid.results._flow_rows, _unit_rows) where their
+    rules bite: inverter units at and beyond their rating (the circle clipped to 0), an unrated
+    branch (inf: loading 0), and inputs broadcast to the rows (read-only views), bit for bit."""
+    base = load_case("ieee33")
+    rate = np.array(base.rate_mva)
+    rate[3] = np.inf
+    net = dataclasses.replace(base, rate_mva=rate)
+    g = net.gens
+    inverter = np.isfinite(g.s_max_mva)
+    rng = np.random.default_rng(11)
+    b = 4
+    p = np.where(inverter, rng.uniform(0.0, 1.5, size=(b, net.n_gen)) * np.where(
+        inverter, g.s_max_mva, 0.0), g.p_set_mw)
+    p[0, inverter] = g.s_max_mva[inverter]                 # exactly at the rating: circle 0
+    on = np.ones(net.n_gen, bool)
+    on[-1] = False                                          # (n_gen,): broadcast to the rows
+    res = solve_batch(net, p_load_mw=net.p_load_mw, q_load_mvar=net.q_load_mvar, gen_p_mw=p,
+                      gen_in_service=on, v_init=np.ones((b, net.n_bus), complex))
+    want = plain(res)
+    got = res.derive(sorted(DERIVED))
+    for name in DERIVED:
+        assert same_bits(got[name], want[name]), name
+    assert (got["loading_percent"][:, 3] == 0.0).all() and not got["branch_overload"][:, 3].any()
+    assert got["gen_q_violation"].any() and not got["gen_q_violation"][:, -1].any()
