@@ -1,8 +1,8 @@
 """Every compiled kernel of a twin's run made ready at build, apart from the hours' work.
 
 The power flow's kernels (:mod:`twin.grid.kernels`) are not the only numba functions a run
-takes: the controller stage, the nominal dispatch, the metrics, the thermal units, the
-metaheuristics' screen and the ``ddpg`` controller's frozen engine have their own. numba
+takes: the grid component's outputs, the controller stage, the nominal dispatch, the
+metrics, the thermal units, the metaheuristics' screen and the ``ddpg`` controller's frozen engine have their own. numba
 compiles a function for each argument type on its first call (once per machine: ``cache=True``
 keeps it on disk, and later processes load it in milliseconds). :func:`prepare` makes all of
 them ready before the first hour, so that no hour's time holds a compile: the power flow's
