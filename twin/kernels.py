@@ -2,9 +2,10 @@
 
 The power flow's kernels (:mod:`twin.grid.kernels`) are not the only numba functions a run
 takes: the grid component's outputs, the controller stage, the nominal dispatch, the
-metrics, the thermal units, the metaheuristics' screen and the ``ddpg`` controller's frozen engine have their own. numba
-compiles a function for each argument type on its first call (once per machine: ``cache=True``
-keeps it on disk, and later processes load it in milliseconds). :func:`prepare` makes all of
+metrics, the thermal units, the metaheuristics' screen and the ``ddpg`` controller's frozen
+engine have their own. numba compiles a function for each argument type on its first call
+(once per machine: ``cache=True`` keeps it on disk, and later processes load it in
+milliseconds). :func:`prepare` makes all of
 them ready before the first hour, so that no hour's time holds a compile: the power flow's
 through :func:`twin.grid.kernels.prepare`, the others through the ``prepare_kernels()`` method
 of each part that has one (a component, a controller), which calls its kernels once on
