@@ -12,7 +12,7 @@ import numpy as np
 from twin.control import Action, Controller, Observation
 from twin.nominal import NominalController
 from twin.reactive import q_window, v_setpoints
-from twin.sensitivity import correct
+from twin.sensitivity import Corrector, Limits
 
 __all__ = ["ACTION_MODES", "check_action_mode", "ExternalController"]
 
@@ -37,6 +37,7 @@ class ExternalController(Controller):
     """
 
     alias = "external"
+    _corrector: Corrector | None
 
     def __init__(self, net, *, reserve_margin: float = 0.1, action_mode: str = "q",
                  correction=None) -> None:
@@ -46,14 +47,23 @@ class ExternalController(Controller):
         if correction is not None and self.action_mode != "q":
             raise ValueError("the correction step works on q actions (action_mode 'q')")
         self.correction = correction
-        """:class:`twin.sensitivity.Limits` of the correction step every q action goes
-        through (:func:`twin.sensitivity.correct`), or None: the action as it is."""
         self.pending: np.ndarray | None = None
         self.nominal_log: list[np.ndarray] = []
         """The normalised actions (B, 2 n_gen) ``nominal`` took in the hours without one pending
         (in q mode its q entries are NaN: ``nominal`` sets voltages, its q is the grid's)."""
         self.last_q_mvar: np.ndarray | None = None
         """(B, n_gen) in q mode, the reactive output the last action asked of each unit."""
+
+    @property
+    def correction(self) -> Limits | None:
+        """:class:`twin.sensitivity.Limits` of the correction step every q action goes
+        through (:func:`twin.sensitivity.correct`), or None: the action as it is."""
+        return self._corrector.limits if self._corrector is not None else None
+
+    @correction.setter
+    def correction(self, limits: Limits | None) -> None:
+        # checked here, once, not in every hour's step
+        self._corrector = None if limits is None else Corrector(limits)
 
     def normalise(self, obs: Observation, action: Action, q_mvar: np.ndarray | None = None
                   ) -> np.ndarray:
@@ -99,9 +109,8 @@ class ExternalController(Controller):
         p_out, on = self.model.unit_output(obs, p, commit)
         lo, hi = q_window(self.net, p_out)
         q = lo + u_2 * (hi - lo)
-        if self.correction is not None:
-            fixed = correct(self.model, obs, p, q, commit, limits=self.correction,
-                            units=(p_out, on))
+        if self._corrector is not None:
+            fixed = self._corrector(self.model, obs, p, q, commit, units=(p_out, on))
             self.last_q_mvar = fixed.q_mvar
             return Action(p_mw=fixed.p_mw, vm_pu=fixed.vm_pu, commit=commit)
         held = v_setpoints(self.model, obs, p, q, commit, units=(p_out, on))

@@ -10,7 +10,7 @@ power flow, and leaves an action that is already inside them untouched.
 from __future__ import annotations
 
 import weakref
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -262,13 +262,38 @@ def correct(model: "HourModel", obs: Observation, p_mw: np.ndarray, q_mvar: np.n
     the rows that are not. ``limits``: :class:`Limits` (default margins 0.005 p.u.,
     3 % of the rating, 5 % of the q window). The sensitivities need a radial feeder.
     ``units``: ``model.unit_output(obs, p_mw, commit)`` where the caller has it already.
+    A caller that corrects every hour holds a :class:`Corrector` instead: the same step,
+    its parameters checked once.
     """
-    limits = limits or Limits()
-    limits.check("correct")
-    check_params("correct", [("iterations", iterations, range(1, 101)),
-                             ("passes", passes, range(1, 6)), ("rho", rho, (0.0,), None),
-                             ("w_curtail", w_curtail, 0.0, None)])
-    return optimise(model, obs, p_mw, q_mvar, commit, limits, w_vm=0.0, w_anchor=1.0,
-                    q_ref_mvar=None, curtail=curtail, w_curtail=w_curtail, rho=rho,
-                    iterations=iterations, passes=passes, only_outside=True, units=units)
+    step = Corrector(limits or Limits(), curtail=curtail, iterations=iterations, passes=passes,
+                     rho=rho, w_curtail=w_curtail)
+    return step(model, obs, p_mw, q_mvar, commit, units=units)
 
+
+@dataclass(frozen=True)
+class Corrector:
+    """:func:`correct` with its parameters (the same, with the same defaults) checked once, at
+    construction: ``Corrector(limits)(model, obs, p_mw, q_mvar, commit, units=...)`` is
+    ``correct(model, obs, p_mw, q_mvar, commit, limits=limits, units=...)``."""
+
+    limits: Limits = field(default_factory=Limits)
+    curtail: bool = True
+    iterations: int = 8
+    passes: int = 2
+    rho: float = 100.0
+    w_curtail: float = 1.0
+
+    def __post_init__(self) -> None:
+        self.limits.check("correct")
+        check_params("correct", [("iterations", self.iterations, range(1, 101)),
+                                 ("passes", self.passes, range(1, 6)),
+                                 ("rho", self.rho, (0.0,), None),
+                                 ("w_curtail", self.w_curtail, 0.0, None)])
+
+    def __call__(self, model: "HourModel", obs: Observation, p_mw: np.ndarray,
+                 q_mvar: np.ndarray, commit: np.ndarray | None = None, *,
+                 units: tuple[np.ndarray, np.ndarray] | None = None) -> Correction:
+        return optimise(model, obs, p_mw, q_mvar, commit, self.limits, w_vm=0.0, w_anchor=1.0,
+                        q_ref_mvar=None, curtail=self.curtail, w_curtail=self.w_curtail,
+                        rho=self.rho, iterations=self.iterations, passes=self.passes,
+                        only_outside=True, units=units)
