@@ -165,3 +165,35 @@ def test_bad_engine_is_refused_naming_the_choices():
     net = load_case("ieee118")
     with pytest.raises(ValueError, match=r"engine must be one of \('frozen', 'torch'\), got 'numba'"):
         DDPGController(net, engine="numba")
+
+
+def test_window_runs_cover_the_kept_entries_in_order():
+    """Each run is a stretch of consecutive kept entries: together they are flat_keep, each
+    run's source the entry's place among the kept ones."""
+    from twin.controllers.ddpg.frozen import window_runs
+
+    keep = np.array([[1, 1, 0, 1], [1, 0, 0, 0], [0, 0, 1, 1]], dtype=bool)
+    np.testing.assert_array_equal(window_runs(keep), [[0, 0, 2], [2, 3, 2], [4, 10, 2]])
+    assert window_runs(np.zeros((2, 3), dtype=bool)).shape == (0, 3)
+
+
+@pytest.mark.parametrize("hours", [3, 530])
+def test_engine_windows_are_the_plain_gather_bit_for_bit(hours):
+    """The engine's time-major windows (fill_window, run by run from the history) are the plain
+    construction: each window hour's kept entries put at flat_keep in a zero (T, N F') row,
+    before a full history (the oldest hour padding) and after it wraps."""
+    tw = build(load_scenario(SCENARIOS / "short_33.yaml", hours=hours), controller="ddpg")
+    tw.setup()
+    tw.run(hours)
+    ctrl = tw.controller
+    work = ctrl._work
+    assert work is not None and work.layout == "time"
+    got = [w.clone() for w in ctrl._windows(work)[1:]]
+    n, f = ctrl.policy.keep.shape
+    pos = np.maximum(ctrl._filled - 1 - np.concatenate(ctrl.offsets), 0) % ctrl.span
+    packed = torch.from_numpy(ctrl._hist[:, pos])
+    full = torch.zeros((1, pos.size, n * f)).index_copy_(2, torch.as_tensor(ctrl.flat_keep),
+                                                          packed)
+    want = full.view(1, pos.size, n, f).split([o.size for o in ctrl.offsets], dim=1)
+    for g, w in zip(got, want):
+        assert torch.equal(g, w)

@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from twin.controllers.ddpg.astgcn import MGASTGCN
-from twin.controllers.ddpg.frozen import FrozenPolicy
+from twin.controllers.ddpg.frozen import FrozenPolicy, fill_window, window_runs
 from twin.controllers.ddpg.networks import Policy
 from twin.controllers.ddpg.policyfile import (CheckpointError, load_checkpoint, resolve_policy,
                                          shipped_policies)
@@ -155,6 +155,7 @@ class DDPGController(Controller):
         self._frozen = FrozenPolicy.of(self.policy) if engine == "frozen" else None
         self._sources = {layout: [torch.from_numpy(_window_sources(self.policy.keep, t, layout))
                                   for t in self._grain_sizes] for layout in _LAYOUTS}
+        self._runs = window_runs(self.policy.keep)
         self._work: _HourBuffers | None = None
         self._hour_keep = None if self.policy.hour is None else self.policy.hour.keep.numpy().copy()
         self.last_action: np.ndarray | None = None
@@ -187,6 +188,9 @@ class DDPGController(Controller):
         n, f = self.policy.keep.shape
         k_h = 0 if self.policy.hour is None else self.policy.hour.size
         work = _HourBuffers(1, n, f, self._grain_sizes, self.flat_keep.size, k_h, "time")
+        hist = np.zeros((self.span + 1, self.flat_keep.size), dtype=np.float32)
+        for size, rows in zip(self._grain_sizes, work.window_rows):
+            fill_window(hist, np.zeros(size, dtype=np.int64), self._runs, rows)
         self._set_threads(1)
         self._frozen(work.state, *work.windows)
 
@@ -205,19 +209,28 @@ class DDPGController(Controller):
         time-major for the frozen engine], normalised, in ``work``'s arrays: the history holds
         normalised hours, so each grain costs one gather of its T hours and the history's zero
         row, and one fixed gather of those onto its window (:func:`_window_sources`; the
-        entries no feature fills read 0)."""
+        entries no feature fills read 0). The engine's single scenario takes one kernel per
+        grain instead (:func:`~twin.controllers.ddpg.frozen.fill_window`), copying each hour's
+        runs of kept entries straight from the history into place: the same values, without
+        the two gathers' Python calls and the unkept entries' copies."""
         now = self._filled - 1
         assert self._hist_rows is not None                                   # act fills it first
-        zero = np.array([self.span])                                         # the zero row
         pos = np.maximum(now - self._offsets_all, 0) % self.span            # oldest X pads the start
         start = 0
-        for i, size in enumerate(self._grain_sizes):
-            rows = torch.from_numpy(np.concatenate([pos[start:start + size], zero]))
-            torch.index_select(self._hist_rows, 1, rows, out=work.packed[i])  # (B, T + 1, K)
-            torch.index_select(work.packed[i].view(work.batch, -1), 1,
-                               self._sources[work.layout][i],
-                               out=work.windows[i].view(work.batch, -1))
-            start += size
+        if work.layout == "time":
+            hist = self._hist_rows.numpy()[0]                                # (span + 1, K)
+            for size, rows in zip(self._grain_sizes, work.window_rows):
+                fill_window(hist, pos[start:start + size], self._runs, rows)
+                start += size
+        else:
+            zero = np.array([self.span])                                     # the zero row
+            for i, size in enumerate(self._grain_sizes):
+                rows = torch.from_numpy(np.concatenate([pos[start:start + size], zero]))
+                torch.index_select(self._hist_rows, 1, rows, out=work.packed[i])  # (B, T + 1, K)
+                torch.index_select(work.packed[i].view(work.batch, -1), 1,
+                                   self._sources[work.layout][i],
+                                   out=work.windows[i].view(work.batch, -1))
+                start += size
         work.state[:, :self.flat_keep.size] = work.row       # X_t: the latest hour (offset 0)
         return [work.state, *work.windows]
 
@@ -367,7 +380,8 @@ class _HourBuffers:
     """The arrays one hour of :class:`DDPGController` works in, for a batch of ``batch``,
     allocated once: the normalised new hour (``row``), each grain's hours and a zero one
     (``packed``, (B, T + 1, K)), its window (``windows``, (B, N, T, F') channels-last or for
-    ``layout`` "time" (B, T, N, F'), zero where no entry is kept), the actor's state
+    ``layout`` "time" (B, T, N, F'), zero where no entry is kept; for one scenario time-major
+    also as (T, N F') numpy views, ``window_rows``), the actor's state
     [X_t, Z_t] (``state``) and its Z_t part (``hour``, a view of ``state``)."""
 
     def __init__(self, batch: int, n: int, f: int, grain_sizes: list[int], k: int, k_h: int,
@@ -379,6 +393,9 @@ class _HourBuffers:
                         for t in grain_sizes]
         self.state = torch.empty((batch, k + k_h))
         self.hour = self.state[:, k:]
+        # the time-major windows of one scenario as (T, N F') numpy views, for fill_window
+        self.window_rows = ([w.numpy().reshape(w.shape[1], -1) for w in self.windows]
+                            if layout == "time" and batch == 1 else [])
 
 
 class _Acting(nn.Module):

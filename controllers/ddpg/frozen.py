@@ -28,7 +28,7 @@ from torch import nn
 from twin.controllers.ddpg.astgcn import GRAIN_NAMES, MGASTGCN
 from twin.controllers.ddpg.networks import Policy
 
-__all__ = ["FrozenPolicy"]
+__all__ = ["FrozenPolicy", "window_runs", "fill_window"]
 
 _F32 = np.float32
 
@@ -343,3 +343,32 @@ def _head(x, h0, f0, b0, h1, f1, b1, h2, f2, b2, fc_w, fc_b, actor):
         if i < last:
             v = np.maximum(v, np.float32(0.0))
     return np.tanh(v)
+
+
+def window_runs(keep: np.ndarray) -> np.ndarray:
+    """(R, 3) ``[source, target, length]`` of each run of consecutive kept entries of a bus
+    feature mask ``keep`` (N, F'): where it starts among an hour's K kept entries (the order
+    of ``flat_keep``), where in the hour's flattened (N F') row, and how many entries long."""
+    flat = np.flatnonzero(np.asarray(keep, dtype=bool).ravel())
+    if not flat.size:
+        return np.zeros((0, 3), dtype=np.int64)
+    start = np.flatnonzero(np.diff(flat, prepend=-2) != 1)       # a kept entry after a gap
+    length = np.diff(np.append(start, flat.size))
+    return np.ascontiguousarray(np.stack([start, flat[start], length], axis=1), dtype=np.int64)
+
+
+@numba.njit(cache=True)
+def fill_window(hist, rows, runs, out):
+    """A time-major window (T, N F') of one scenario's normalised hours ``hist`` (R, K): hour
+    ``rows[t]``'s kept entries copied run by run (:func:`window_runs`) into ``out[t]``; the
+    entries no run covers are left as they are (zero in the controller's work arrays). Copies
+    only, so the window holds the history's values themselves. The offsets are unsigned: with
+    signed ones numba checks every index for a negative one, a branch that stops the copy
+    from vectorising (3.5x slower)."""
+    for t in range(rows.size):
+        src = hist[rows[t]]
+        dst = out[t]
+        for r in range(runs.shape[0]):
+            a, b, m = np.uint64(runs[r, 0]), np.uint64(runs[r, 1]), np.uint64(runs[r, 2])
+            for j in range(m):
+                dst[b + j] = src[a + j]
