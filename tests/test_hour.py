@@ -71,6 +71,31 @@ def test_a_population_is_one_batch_and_rows_are_independent(recorded):
         model.evaluate(obs, p[:, :3], v, scenario=0)
 
 
+def test_unit_output_reads_the_rows_in_place_as_the_gathered_rows(recorded):
+    """``unit_output`` takes every observation row as it is (ALL_ROWS, views): what the thermal
+    rules give for the rows gathered one by one, bit for bit, through the outage and repair
+    hours, with the commitment kept, all asked off, and one per row."""
+    from twin.hour import ALL_ROWS
+
+    tw, hours = recorded
+    model = tw.controller.model
+    th = model.index["thermal"]
+    rng = np.random.default_rng(1)
+    for t_h, obs, ctrl, met in hours:
+        p = rng.uniform(obs.p_lo_mw - 5.0, obs.p_hi_mw + 5.0)
+        for commit in (None, np.zeros(th.size, bool), rng.random((2, th.size)) < 0.5):
+            p_all, on_all = model.unit_output(obs, p, commit)
+            for b in range(2):
+                row = None if commit is None else commit if commit.ndim == 1 else commit[b:b + 1]
+                got, on = model.thermal_output(obs, [b], p[b:b + 1, th], row)
+                np.testing.assert_array_equal(p_all[b:b + 1, th], got, err_msg=f"{t_h} h")
+                np.testing.assert_array_equal(on_all[b:b + 1, th], on)
+            whole = model.thermal_output(obs, ALL_ROWS, p[:, th], commit)
+            gathered = model.thermal_output(obs, np.arange(2), p[:, th], commit)
+            for a, b_ in zip(whole, gathered):
+                np.testing.assert_array_equal(a, b_)
+
+
 class Chatty(NominalController):
     def act(self, obs):
         if obs.t_h == 3:

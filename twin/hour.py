@@ -36,6 +36,7 @@ from typing import TYPE_CHECKING, Any, Mapping
 import numpy as np
 
 from twin import metrics
+from twin.arrays import columns
 from twin.components.reward import HourlyMetrics
 from twin.components.thermal import thermal_response
 from twin.grid import Network
@@ -56,6 +57,18 @@ HOUR_INPUTS = {("controller", "gen_p_mw"): "p", ("controller", "gen_vm_pu"): "v"
 stage's bounded setpoints, the thermal units' output and commitment."""
 INJECTIONS = {"bus_p_inj_mw": "p_load_mw", "bus_q_inj_mvar": "q_load_mvar"}
 """The grid's injection inputs and the load each counts against (as a negative load)."""
+
+
+ALL_ROWS = slice(None)
+"""The ``scenario`` of :meth:`HourModel.thermal_output` for requests one per observation row,
+in order."""
+
+
+def _as_bool(x, shape: tuple[int, ...]) -> np.ndarray:
+    """``x`` as a bool array of ``shape``: itself where it is one already, else broadcast."""
+    if isinstance(x, np.ndarray) and x.dtype == bool and x.shape == shape:
+        return x
+    return np.broadcast_to(np.asarray(x, bool), shape)
 
 
 class HourModel:
@@ -81,6 +94,7 @@ class HourModel:
         self.index = {k: np.flatnonzero(kind == k) for k in ("thermal", "wind", "pv")}
         self.index["renewable"] = np.concatenate([self.index["wind"], self.index["pv"]])
         n_t = self.index["thermal"].size
+        self._th_cols = columns(self.index["thermal"])     # a view's slice where contiguous
         self.cost_a = np.broadcast_to(np.asarray(cost_a, float), (n_t,)).copy()
         self.cost_b = np.broadcast_to(np.asarray(cost_b, float), (n_t,)).copy()
         self.cost_c = np.broadcast_to(np.asarray(cost_c, float), (n_t,)).copy()
@@ -180,11 +194,14 @@ class HourModel:
 
     def thermal_output(self, obs: Observation, scenario, p_request_mw: np.ndarray,
                        commit: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """What the thermal units do this hour with these requests: ``(p_mw, on)``, each (P, N_T)."""
-        th = self.index["thermal"]
-        s = np.broadcast_to(np.asarray(scenario), (np.shape(p_request_mw)[0],))
+        """What the thermal units do this hour with these requests: ``(p_mw, on)``, each (P, N_T).
+        ``scenario``: the observation row of each request (an int for all), or the slice
+        ``ALL_ROWS``: row i of the requests is observation row i (views, no gathers)."""
+        th = self._th_cols
+        s = (scenario if isinstance(scenario, slice)
+             else np.broadcast_to(np.asarray(scenario), (np.shape(p_request_mw)[0],)))
         on = np.asarray(obs.thermal_on, bool)[s]
-        commit = on if commit is None else np.broadcast_to(np.asarray(commit, bool), on.shape)
+        commit = on if commit is None else _as_bool(commit, on.shape)
         lo, hi = obs.p_lo_mw[s][:, th], obs.p_hi_mw[s][:, th]
         return thermal_response(np.asarray(p_request_mw, float), commit,
                                 obs.gen_available[s][:, th], on=on, p_lo_mw=lo, p_hi_mw=hi,
@@ -310,10 +327,9 @@ class HourModel:
         """What the units of every observation row put out this hour for requests ``p_mw``
         (B, n_gen): ``(p_mw, in_service)``, the stage's bounds and the thermal rules applied
         exactly as :meth:`evaluate` applies them."""
-        rows = np.arange(np.shape(obs.p_lo_mw)[0])
         p, _ = bound_setpoints(self.net, obs.p_lo_mw, obs.p_hi_mw, np.asarray(p_mw, float),
                                np.ones_like(np.asarray(p_mw, float)))
-        p, in_service, *_ = self._units(obs, rows, p, obs.gen_available, commit, cost=False)
+        p, in_service, *_ = self._units(obs, ALL_ROWS, p, obs.gen_available, commit, cost=False)
         return p, in_service
 
     def warm_start(self, obs: Observation) -> np.ndarray:
@@ -330,12 +346,12 @@ class HourModel:
             none = np.zeros((p.shape[0], 0))
             return dispatch(p, None, None, available, th) + (none, none, none > 0)
         on = np.asarray(obs.thermal_on, bool)[s]
-        keep = on if commit is None else np.broadcast_to(np.asarray(commit, bool), on.shape)
-        request = thermal_request(p[:, th], keep, self.net.gens.p_max_mw[th])
+        keep = on if commit is None else _as_bool(commit, on.shape)
+        request = thermal_request(p[:, self._th_cols], keep, self.net.gens.p_max_mw[th])
         p_th, on_th = self.thermal_output(obs, s, request, keep)
         c_th = (metrics.thermal_cost(p_th, self.cost_a, self.cost_b, self.cost_c, on=on_th)
                 if cost else None)
-        gen_p, in_service = dispatch(p, p_th, on_th, available, th)
+        gen_p, in_service = dispatch(p, p_th, on_th, available, self._th_cols)
         return gen_p, in_service, c_th, p_th, on_th
 
     def _quantiles(self, obs: Observation, rows) -> dict[str, np.ndarray]:
