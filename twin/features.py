@@ -29,6 +29,7 @@ outside), averaged over the bus's units, 0 at a bus without any.
 
 from __future__ import annotations
 
+import functools
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -120,7 +121,7 @@ def hour_features(net: Network, obs: "Observation", n_quantiles: int = HOUR_QUAN
     if gens.name:
         p_hi = np.asarray(obs.p_hi_mw, float)
         quant = np.asarray(obs.p_quantiles_mw, float)                  # (B, n_gen, Q)
-        pick = np.round(np.linspace(0, quant.shape[-1] - 1, n_q)).astype(int)
+        pick = _quantile_pick(quant.shape[-1], n_q)
         q_lo, q_hi = gens.q_limits_mvar(p_hi)
         # the units' columns 2 .. 8 + n_q, (B, n_gen, 7 + n_q), then summed per bus
         per_unit = np.empty((b, net.n_gen, 7 + n_q))
@@ -143,6 +144,15 @@ def hour_features(net: Network, obs: "Observation", n_quantiles: int = HOUR_QUAN
     z[:, :, 9 + n_q] = np.sin(2 * np.pi * hour / 24.0)[:, None]
     z[:, :, 10 + n_q] = np.cos(2 * np.pi * hour / 24.0)[:, None]
     return z
+
+
+@functools.lru_cache(maxsize=16)
+def _quantile_pick(n_have: int, n_keep: int) -> np.ndarray:
+    """Which of ``n_have`` forecast quantiles Z_t keeps: ``n_keep`` evenly spaced, first and
+    last included (read-only; the same for every hour)."""
+    pick = np.round(np.linspace(0, n_have - 1, n_keep)).astype(int)
+    pick.setflags(write=False)
+    return pick
 
 
 def _sum_at_buses(net: Network, per_unit: np.ndarray, out: np.ndarray) -> None:
