@@ -110,7 +110,8 @@ class ExternalController(Controller):
         lo, hi = q_window(self.net, p_out)
         q = lo + u_2 * (hi - lo)
         if self._corrector is not None:
-            fixed = self._corrector(self.model, obs, p, q, commit, units=(p_out, on))
+            fixed = self._corrector(self.model, obs, p, q, commit, units=(p_out, on),
+                                    window=(lo, hi))
             self.last_q_mvar = fixed.q_mvar
             return Action(p_mw=fixed.p_mw, vm_pu=fixed.vm_pu, commit=commit)
         held = v_setpoints(self.model, obs, p, q, commit, units=(p_out, on))

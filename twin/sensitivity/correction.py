@@ -90,15 +90,17 @@ def optimise(model: "HourModel", obs: Observation, p_mw: np.ndarray, q_mvar: np.
              commit: np.ndarray | None, limits: Limits, *, w_vm: float, w_anchor: float,
              q_ref_mvar: np.ndarray | None, curtail: bool, w_curtail: float, rho: float,
              iterations: int, passes: int, only_outside: bool,
-             units: tuple[np.ndarray, np.ndarray] | None = None) -> Correction:
+             units: tuple[np.ndarray, np.ndarray] | None = None,
+             window: tuple[np.ndarray, np.ndarray] | None = None) -> Correction:
     """The passes shared by :func:`correct` (``w_vm = 0``, anchored at the proposal, rows
     inside the limits skipped) and the ``qsens`` controller (voltages toward 1.0 p.u.).
-    ``units``: ``model.unit_output(obs, p_mw, commit)`` where the caller has it already."""
+    ``units``: ``model.unit_output(obs, p_mw, commit)`` where the caller has it already;
+    ``window``: ``q_window(net, units[0])`` likewise."""
     net = model.net
     sens = sensitivities(net)
     ren = model.index["renewable"]
     p_out, on = model.unit_output(obs, p_mw, commit) if units is None else units
-    lo, hi = q_window(net, p_out)
+    lo, hi = q_window(net, p_out) if window is None or units is None else window
     width = hi - lo
     a = limits.accept if only_outside else 1.0
     q_in = np.where(on, np.clip(np.asarray(q_mvar, float), lo + a * limits.q_margin * width,
@@ -292,8 +294,11 @@ class Corrector:
 
     def __call__(self, model: "HourModel", obs: Observation, p_mw: np.ndarray,
                  q_mvar: np.ndarray, commit: np.ndarray | None = None, *,
-                 units: tuple[np.ndarray, np.ndarray] | None = None) -> Correction:
+                 units: tuple[np.ndarray, np.ndarray] | None = None,
+                 window: tuple[np.ndarray, np.ndarray] | None = None) -> Correction:
+        """The step (:func:`correct`); ``units`` and ``window`` (``q_window`` at ``units[0]``):
+        what the caller has computed already."""
         return optimise(model, obs, p_mw, q_mvar, commit, self.limits, w_vm=0.0, w_anchor=1.0,
                         q_ref_mvar=None, curtail=self.curtail, w_curtail=self.w_curtail,
                         rho=self.rho, iterations=self.iterations, passes=self.passes,
-                        only_outside=True, units=units)
+                        only_outside=True, units=units, window=window)
