@@ -273,11 +273,13 @@ def _graph(xa, rhs_tn, y_steps, nbr, n_valid, w_t, w_ft, v_s, b_s, has_s, coef, 
                 for jj in range(k):
                     amat[jj, i, d] = coef[jj, i, d] * s
     c = y_steps.shape[3]
-    for t in range(t_n):
+    for jj in range(k):                  # in y's order: its writes run on, 2x faster a copy
         for i in range(n):
-            for jj in range(k):
+            row = y[jj, i]
+            for t in range(t_n):
+                src = y_steps[t, i, jj]
                 for q in range(c):
-                    y[jj, i, t * c + q] = y_steps[t, i, jj, q]
+                    row[t * c + q] = src[q]
     width = g.shape[1]
     for i in range(n):
         out = g[i]
