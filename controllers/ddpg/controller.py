@@ -219,8 +219,8 @@ class DDPGController(Controller):
         start = 0
         if work.layout == "time":
             hist = self._hist_rows.numpy()[0]                                # (span + 1, K)
-            for size, rows in zip(self._grain_sizes, work.window_rows):
-                fill_window(hist, pos[start:start + size], self._runs, rows)
+            for size, window in zip(self._grain_sizes, work.window_rows):
+                fill_window(hist, pos[start:start + size], self._runs, window)
                 start += size
         else:
             zero = np.array([self.span])                                     # the zero row
