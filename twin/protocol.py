@@ -147,6 +147,10 @@ def _worker_start() -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # the year is the run's critical path; the protocol beside it yields the CPU to it (its
+    # batched power flow would otherwise take a share of the year's core)
+    if hasattr(os, "nice"):
+        os.nice(10)
     # the pool's last job is done and multiprocessing's own exit has run by the time atexit
     # calls this (spawn ends its process with sys.exit): what is left is the teardown
     atexit.register(_end_worker)
