@@ -97,7 +97,8 @@ def pairwise_sum(x: np.ndarray, start: int, n: int) -> float:  # pragma: no cove
     the sums of the two halves (the first rounded down to a multiple of 8) added.
 
     The halving runs on an explicit stack, not by recursion: numba's cache does not
-    keep recursive functions."""
+    keep recursive functions. Callers pass ``start`` as a value (``np.int64(0)``, not ``0``):
+    a literal compiles a second copy of this function and of its leaf."""
     if n <= _PW_BLOCK:
         return _block_sum(x, start, n)
     # frames of the halving tree, depth-first: a frame's segment, and the left half's sum
@@ -152,8 +153,8 @@ def mismatch_rows(p, w, c_reserve, c_penalty, reserve, penalty):  # pragma: no c
             gap = p[i] - w[i, k]
             over[k] = gap if gap > 0.0 or gap != gap else 0.0      # np.maximum(gap, 0.0)
             under[k] = -gap if -gap > 0.0 or gap != gap else 0.0
-        reserve[i] = c_reserve * (pairwise_sum(over, 0, q) / q)
-        penalty[i] = c_penalty * (pairwise_sum(under, 0, q) / q)
+        reserve[i] = c_reserve * (pairwise_sum(over, np.int64(0), q) / q)
+        penalty[i] = c_penalty * (pairwise_sum(under, np.int64(0), q) / q)
 
 
 # -- the hour's metrics, row by row ----------------------------------------------------------------
@@ -181,8 +182,8 @@ def _mismatch_one(p, w, c_reserve, c_penalty, over, under):  # pragma: no cover 
         gap = p - w[k]
         over[k] = gap if gap > 0.0 or gap != gap else 0.0          # np.maximum(gap, 0.0)
         under[k] = -gap if -gap > 0.0 or gap != gap else 0.0
-    return (c_reserve * (pairwise_sum(over, 0, q) / q),
-            c_penalty * (pairwise_sum(under, 0, q) / q))
+    return (c_reserve * (pairwise_sum(over, np.int64(0), q) / q),
+            c_penalty * (pairwise_sum(under, np.int64(0), q) / q))
 
 
 @numba.njit(cache=True)
@@ -254,16 +255,16 @@ def metric_rows(ok, p_ren, a_ren, q_w, q_s, c_th, vm_load, vm_bad, q_bad, br_bad
             args[i, nl + nr + nt + j] = -c_ren[j]
         for k in range(nt):
             args[i, nl + nr + k] = -c_th[i, k]
-        floats[_J_VOL, i] = np.sqrt(pairwise_sum(dev2, 0, nl))
-        floats[_J_RER, i] = pairwise_sum(ratio, 0, nr)
-        floats[_C_TH, i] = pairwise_sum(c_th[i], 0, nt)
-        floats[_C_REN, i] = pairwise_sum(c_ren, 0, nr)
+        floats[_J_VOL, i] = np.sqrt(pairwise_sum(dev2, np.int64(0), nl))
+        floats[_J_RER, i] = pairwise_sum(ratio, np.int64(0), nr)
+        floats[_C_TH, i] = pairwise_sum(c_th[i], np.int64(0), nt)
+        floats[_C_REN, i] = pairwise_sum(c_ren, np.int64(0), nr)
         floats[_J_GEN, i] = floats[_C_TH, i] + floats[_C_REN, i]
-        floats[_P_LOAD, i] = pairwise_sum(p_load[i], 0, p_load.shape[1])
-        floats[_P_AVAIL, i] = pairwise_sum(a_ren[i], 0, nr)
-        floats[_P_REN, i] = pairwise_sum(p_ren[i], 0, nr)
-        floats[_P_CURT, i] = pairwise_sum(curt, 0, nr)
-        floats[_P_TH, i] = pairwise_sum(p_th[i], 0, p_th.shape[1])
+        floats[_P_LOAD, i] = pairwise_sum(p_load[i], np.int64(0), p_load.shape[1])
+        floats[_P_AVAIL, i] = pairwise_sum(a_ren[i], np.int64(0), nr)
+        floats[_P_REN, i] = pairwise_sum(p_ren[i], np.int64(0), nr)
+        floats[_P_CURT, i] = pairwise_sum(curt, np.int64(0), nr)
+        floats[_P_TH, i] = pairwise_sum(p_th[i], np.int64(0), p_th.shape[1])
         floats[_VM_MIN, i] = vm_lo
         floats[_VM_MAX, i] = vm_hi
         good = ok[i]
@@ -287,7 +288,7 @@ def metric_exp_terms(floats, counts, ok, e, nl, nr, nt, w_vol, w_rer, w_gen,
     the reward (an unconverged row's without its voltage term) and the objective, Eqs.
     (reward_func) and (optimization_obj) as :func:`twin.metrics.hourly_metrics` states them."""
     for i in range(e.shape[0]):
-        r_vol = w_vol * np.sqrt(pairwise_sum(e[i], 0, nl))
+        r_vol = w_vol * np.sqrt(pairwise_sum(e[i], np.int64(0), nl))
         r_rer = w_rer * pairwise_sum(e[i], nl, nr)
         r_gen = w_gen * (pairwise_sum(e[i], nl + nr, nt) + pairwise_sum(e[i], nl + nr + nt, nr))
         pen = penalty * counts[0, i]

@@ -427,14 +427,18 @@ def _observed_bounds(avail_gen, p_max_th, index, th_lo, th_hi, w_avail, q_w, s_a
             lo[i, j] = th_lo[i, k]
             hi[i, j] = th_hi[i, k]
             quant[i, j, :] = a
+        # element by element: a slice assigned from an array brings in numba's shape-error
+        # message (string formatting), seconds of compile on a machine's first run
         for k in range(wind.size):
             j = wind[k]
             p_avail[i, j] = hi[i, j] = w_avail[i, k]
-            quant[i, j, :] = q_w[i, k, :]
+            for m in range(n_q):
+                quant[i, j, m] = q_w[i, k, m]
         for k in range(pv.size):
             j = pv[k]
             p_avail[i, j] = hi[i, j] = s_avail[i, k]
-            quant[i, j, :] = q_s[i, k, :]
+            for m in range(n_q):
+                quant[i, j, m] = q_s[i, k, m]
     return p_avail, lo, hi, quant
 
 

@@ -94,7 +94,7 @@ def _dispatch_rows(p, th, on, p_max_th, residual_mw, p_lo_mw, p_hi_mw):  # pragm
     for i in range(p.shape[0]):
         for k in range(n):
             share[k] = p_max_th[k] if on[i, k] else 0.0
-        total = pairwise_sum(share, 0, n)
+        total = pairwise_sum(share, np.int64(0), n)
         r = residual_mw[i]
         r = r if r > 0.0 or r != r else 0.0                 # np.maximum(r, 0.0)
         for k in range(n):

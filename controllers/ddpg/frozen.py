@@ -240,7 +240,9 @@ def _temporal(x, rhs_tn, u_n, u_fn, b_e, v_e):
     for j in range(t_n):                                                   # softmax over sources
         top = e[:, j].max()
         col = np.exp(e[:, j] - top)
-        e_t[j] = col / col.sum()
+        total = col.sum()
+        for i in range(t_n):       # element by element: no array-to-slice copy (see _fold)
+            e_t[j, i] = col[i] / total
     return e_t
 
 
@@ -324,7 +326,11 @@ def _fold(h, w, b, out, at):
     part = np.zeros((n, nd), dtype=np.float32)
     for s in range(t_out):
         part += _mm(h[s], w[s * co:(s + 1) * co])
-    out[:, at:at + nd] = part + b
+    # element by element: a slice assigned from an array brings in numba's shape-error
+    # message (string formatting), about a second of compile on a machine's first run
+    for i in range(n):
+        for c in range(nd):
+            out[i, at + c] = part[i, c] + b[c]
 
 
 @numba.njit(cache=True)
@@ -334,7 +340,7 @@ def _head(x, h0, f0, b0, h1, f1, b1, h2, f2, b2, fc_w, fc_b, actor):
     n = h0.shape[1]
     nd = b0.size
     fused = np.empty((n, 3 * nd), dtype=np.float32)
-    _fold(h0, f0, b0, fused, 0)
+    _fold(h0, f0, b0, fused, np.int64(0))       # not a literal: one compiled _fold
     _fold(h1, f1, b1, fused, nd)
     _fold(h2, f2, b2, fused, 2 * nd)
     y = np.maximum(_vm(fused.reshape(-1), fc_w) + fc_b, np.float32(0.0))

@@ -96,8 +96,8 @@ def prepare(net: Network, *, batch: int = 1, method: str = "auto", notice: bool 
             rows = PARALLEL_ROWS if parallel else 1
 
             def hourly(a, dtype=float):
-                # the arrays an hour hands the solver are its own (writable): numba compiles
-                # a read-only array apart, so the nominal point comes as the hour's would
+                # laid out as an hour's (the solver hands every row array to the kernels
+                # read-only, so the kernels' one specialisation serves both)
                 return np.array(np.broadcast_to(np.asarray(a, dtype), (rows, np.shape(a)[-1])))
             solve_batch(net, p_load_mw=hourly(net.p_load_mw), q_load_mvar=hourly(net.q_load_mvar),
                         gen_p_mw=hourly(gens.p_set_mw), gen_vm_pu=hourly(gens.vm_set_pu),

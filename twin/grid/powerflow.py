@@ -278,9 +278,10 @@ def solve_laid_out(net: Network, method: str, rows_in: tuple, *, tol_pu: float, 
 
 def _run(net: Network, method: str, rows_in: tuple, tol: float, max_iter: int):
     """One call of the chosen kernel on every row of ``rows_in``."""
-    # contiguous copies: one compiled specialisation of each kernel serves every call
-    p_load, q_load, gp, gq, gv, active, vctl, slack_vm, v0 = (np.ascontiguousarray(a)
-                                                             for a in rows_in)
+    # contiguous and read-only: one compiled specialisation of each kernel serves every call
+    # (numba compiles a read-only array apart from a writable one, and the rows come as both:
+    # the hour's own, the network's defaults)
+    p_load, q_load, gp, gq, gv, active, vctl, slack_vm, v0 = (_read_only(a) for a in rows_in)
     rows, n = p_load.shape
     inputs = (net.slack, float(net.base_mva), net._gen_bus_int64,
               p_load, q_load, gp, gq, gv, active, vctl, slack_vm, v0)
@@ -310,6 +311,15 @@ def _run(net: Network, method: str, rows_in: tuple, tol: float, max_iter: int):
                             status, iters, worst)
         v[:] = vm * np.exp(1j * va)
     return v, status, iters, worst
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    """``a`` contiguous, as a read-only view where it is writable (no copy)."""
+    a = np.ascontiguousarray(a)
+    if a.flags.writeable:
+        a = a.view()
+        a.flags.writeable = False
+    return a
 
 
 def _enforce_q_limits(net, method, rows_in, tol, max_iter, v, status, iters, worst,

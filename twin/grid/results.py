@@ -539,8 +539,8 @@ def _flow_rows(sf, st, s, rate, limit):  # pragma: no cover (compiled)
             overload[i, j] = s[i, j] > limit[j]
             p_row[j] = sf[i, j].real + st[i, j].real
             q_row[j] = sf[i, j].imag + st[i, j].imag
-        p_loss[i] = pairwise_sum(p_row, 0, m)
-        q_loss[i] = pairwise_sum(q_row, 0, m)
+        p_loss[i] = pairwise_sum(p_row, np.int64(0), m)
+        q_loss[i] = pairwise_sum(q_row, np.int64(0), m)
     return loading, overload, p_loss, q_loss
 
 
@@ -575,8 +575,8 @@ def _unit_rows(s_rows, p_load, q_load, bus, k, q_fixed, q_min, q_set, pv_1, gen_
             bad[i, j] = ((x < lo - 1e-6) or (x > hi + 1e-6)) and on[i, j]
         slack_p[i] = s_rows[i, 0].real + p_load[i, k]
         slack_q[i] = s_rows[i, 0].imag + q_load[i, k]
-        balance[i] = (((slack_p[i] + pairwise_sum(gen_p[i], 0, g))
-                       - pairwise_sum(p_load[i], 0, n)) - p_loss[i])
+        balance[i] = (((slack_p[i] + pairwise_sum(gen_p[i], np.int64(0), g))
+                       - pairwise_sum(p_load[i], np.int64(0), n)) - p_loss[i])
     return q, bad, slack_p, slack_q, balance
 
 
