@@ -14,6 +14,8 @@ the kernel gives numpy's bits.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numba
 import numpy as np
 
@@ -89,7 +91,7 @@ def _block_sum(x: np.ndarray, start: int, n: int) -> float:  # pragma: no cover 
 
 
 @numba.njit(cache=True)
-def pairwise_sum(x: np.ndarray, start: int, n: int) -> float:  # pragma: no cover (compiled)
+def pairwise_sum(x: np.ndarray, start: Any, n: int) -> float:  # pragma: no cover (compiled)
     """The sum of ``x[start:start + n]`` in exactly the order ``np.add.reduce`` takes over a
     contiguous row (numpy's ``pairwise_sum``): under 8 values one after another; up to
     :data:`_PW_BLOCK` in 8 interleaved accumulators combined as

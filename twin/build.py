@@ -106,8 +106,15 @@ def episode_plan(scenario: Scenario) -> tuple[tuple[int, ...], tuple[int, ...]]:
 
 def build(scenario: Scenario, *, seeds: Sequence[int] | None = None,
           start_hours: Sequence[int] | None = None, controller: str | None = None,
-          controller_params: dict | None = None, net: Network | None = None) -> Twin:
-    """Build the twin of ``scenario`` for the given scenario seeds (default: ``seed + b``)."""
+          controller_params: dict | None = None, net: Network | None = None,
+          compile_helper: bool = False) -> Twin:
+    """Build the twin of ``scenario`` for the given scenario seeds (default: ``seed + b``).
+
+    ``compile_helper``: on a machine's first run, share compiling the kernels with a helper
+    process that builds the same twin (:func:`twin.kernels.prepare`; ``python -m twin.run``
+    does)."""
+    again = (partial(build, scenario, seeds=seeds, start_hours=start_hours, controller=controller,
+                     controller_params=controller_params, net=net) if compile_helper else None)
     seeds = tuple(int(s) for s in (seeds if seeds is not None else scenario_seeds(scenario)))
     if start_hours is None:
         start_hours = (scenario.start_hour,) * len(seeds)
@@ -156,7 +163,7 @@ def build(scenario: Scenario, *, seeds: Sequence[int] | None = None,
     options = getattr(comps.get("grid"), "options", None) or {}
     # the commitment rule every built-in controller shares, then each part's own kernels
     kernels = prepare_kernels(net, [partial(rule_kernels, net), *components], batch=len(seeds),
-                              method=options.get("method", "auto"))
+                              method=options.get("method", "auto"), helper=again)
     return Twin(scenario=scenario, net=net, scheduler=sched, controller=ctrl, seeds=seeds,
                 start_hours=start_hours, index=idx, plant=plant, kernels=kernels)
 

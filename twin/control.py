@@ -144,6 +144,12 @@ class Controller:
         arguments of the hours' types; the build calls it (:func:`twin.kernels.prepare`), so
         no hour's time holds a compile. Nothing by default."""
 
+    def kernel_tasks(self) -> list:
+        """:meth:`prepare_kernels` as separate calls, each readying its own kernels, that
+        :func:`twin.kernels.prepare` may share between two processes on a machine's first
+        run; by default the one call."""
+        return [self.prepare_kernels]
+
     def get_state(self) -> dict:
         return {"rngs": [r.bit_generator.state for r in getattr(self, "rngs", [])]}
 
@@ -270,6 +276,14 @@ class ControllerStage(Component):
     def prepare_kernels(self) -> None:
         """Load (or, once per machine, compile) the stage's kernels and its controller's, on
         arguments of the hours' types (:func:`twin.kernels.prepare`, at build)."""
+        for task in self.kernel_tasks():
+            task()
+
+    def kernel_tasks(self) -> list:
+        """The stage's kernels, then its controller's tasks (:meth:`Controller.kernel_tasks`)."""
+        return [self._stage_kernels, *self.controller.kernel_tasks()]
+
+    def _stage_kernels(self) -> None:
         g, n_t = self.net.n_gen, self.idx["thermal"].size
         one = np.zeros((1, g))
         n_w, n_s = self.idx["wind"].size, self.idx["pv"].size
@@ -277,7 +291,6 @@ class ControllerStage(Component):
                          np.zeros((1, n_t)), np.zeros((1, n_t)), np.zeros((1, n_w)),
                          np.zeros((1, n_w, 1)), np.zeros((1, n_s)), np.zeros((1, n_s, 1)))
         _held(one, one, one, one, np.ones((1, n_t), bool), self._index[0], self._p_max_th)
-        self.controller.prepare_kernels()
 
     @staticmethod
     def device_ports(devices: Mapping[str, type[Component]],

@@ -18,6 +18,7 @@ from twin.build import build, episode_plan
 from twin.components.reward import HourlyMetrics
 from twin.control import resolve_controller
 from twin.errors import RunError
+from twin.machine import cpus
 from twin.recorder import Recorder
 from twin.schema import Scenario
 
@@ -89,14 +90,6 @@ def evaluate_protocol(scenario: Scenario, *, controller: str | None = None,
                controller_s_per_batch_step=ctrl_s / (ev.episode_hours * len(groups)),
                batched=len(groups) == 1, messages=messages)
     return res
-
-
-def cpus() -> int:
-    """CPUs this process may run on."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:                                  # not on every platform
-        return os.cpu_count() or 1
 
 
 _FAILED: list[str] = []

@@ -77,7 +77,7 @@ def run_scenario(scenario: Scenario, out_dir: str | Path, *, resume: bool = Fals
     does so only where fewer than two CPUs are free to the process, else the protocol runs
     beside the year in a second process (:class:`twin.protocol.Beside`). The twin's components
     are closed (an FMU's instances freed) when it ends, also after an error or Ctrl-C."""
-    with build(scenario) as twin:
+    with build(scenario, compile_helper=True) as twin:
         return _run_built(twin, scenario, out_dir, resume=resume, progress=progress,
                           evaluate=evaluate, plots=plots, log=log, serial=serial)
 
@@ -440,7 +440,8 @@ def _summary(twin: Twin, rec: Recorder, scenario: Scenario, wall: float) -> dict
                     # making the power flow's kernels ready at build: apart from the hours' work
                     "compile": twin.kernels.seconds if twin.kernels else 0.0},
         "kernels": {"compiled": bool(twin.kernels and twin.kernels.compiled),
-                    "cache_dir": twin.kernels.cache_dir if twin.kernels else ""},
+                    "cache_dir": twin.kernels.cache_dir if twin.kernels else "",
+                    "helped": twin.kernels.helped if twin.kernels else 0},
         "events": [[t, label] for t, label in twin.scheduler.event_log if label],
         **extra,
     }

@@ -180,11 +180,22 @@ class DDPGController(Controller):
         """The kernels of one scenario's hour loaded (or, once per machine, compiled): the
         action's mapping (its power flows) on a copy, at the network's nominal hour, and the
         frozen engine on one scenario's work arrays of zeros, as :meth:`act` hands them over."""
+        for task in self.kernel_tasks():
+            task()
+
+    def kernel_tasks(self) -> list:
+        """The mapping's kernels, and the frozen engine's where it acts (two tasks that
+        :func:`twin.kernels.prepare` may share between two processes)."""
+        return [self._mapping_kernels] + ([self._engine_kernels] if self._frozen is not None
+                                          else [])
+
+    def _mapping_kernels(self) -> None:
         obs = nominal_hour(self.net)
         copy.copy(self.mapping).from_normalised(obs, np.zeros((1, 2 * self.net.n_gen)),
                                                 self._commitment(obs))
-        if self._frozen is None:
-            return
+
+    def _engine_kernels(self) -> None:
+        assert self._frozen is not None
         n, f = self.policy.keep.shape
         k_h = 0 if self.policy.hour is None else self.policy.hour.size
         work = _HourBuffers(1, n, f, self._grain_sizes, self.flat_keep.size, k_h, "time")

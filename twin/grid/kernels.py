@@ -44,11 +44,13 @@ _READY: set[tuple[str, bool]] = set()
 @dataclass(frozen=True)
 class KernelPrep:
     """What :func:`prepare` did: ``seconds`` it took, whether numba ``compiled`` anything
-    (False: all loaded from its cache, or ready before in this process), and where the cache is."""
+    (False: all loaded from its cache, or ready before in this process), where the cache is,
+    and how many of the tasks a helper process made ready (:func:`twin.kernels.prepare`)."""
 
     seconds: float
     compiled: bool
     cache_dir: str
+    helped: int = 0
 
 
 def _misses() -> int:

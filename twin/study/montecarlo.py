@@ -92,7 +92,7 @@ def _plan(args, scenario: Scenario, problems: list[str]) -> dict:
 
 
 def _cpus() -> int:
-    from twin.protocol import cpus
+    from twin.machine import cpus
     return cpus()
 
 
