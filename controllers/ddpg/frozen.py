@@ -57,78 +57,90 @@ def _time_matrix(conv) -> tuple[np.ndarray, np.ndarray]:
 
 
 class _Block:
-    """One ST component's weights as the kernels read them (float32, contiguous; dummies where
-    the block has no spatial attention) and its work arrays, torch tensors whose ``numpy()``
-    views the kernels fill: the three larger matrix products go to torch's BLAS, on the
-    thread count the controller set (numba's BLAS would start threads of its own)."""
+    """One ST component's weights as the kernels read them (float32, contiguous) and its work
+    arrays, torch tensors whose ``numpy()`` views the kernels fill: the three larger matrix
+    products go to torch's BLAS, on the thread count the controller set (numba's BLAS would
+    start threads of its own).
 
-    def __init__(self, block, graph) -> None:
-        one, one2 = np.ones(1, _F32), np.ones((1, 1), _F32)
+    Every view and argument tuple a call needs is made once, in :meth:`bind` (for the block's
+    input) and here (for its own arrays): a call is the products and the kernels, with no
+    conversion in between (Python's share of the forward was ~0.1 ms of ~1 ms)."""
+
+    def __init__(self, block, graph, nbr: np.ndarray, n_valid: np.ndarray) -> None:
         t_att, s_att = block.t_att, block.s_att
         self.has_t, self.has_s = t_att is not None, s_att is not None
-        t_params: tuple[np.ndarray, ...] = (one, one2, one2, one2) if t_att is None else tuple(
+        t_params = () if t_att is None else tuple(
             _f32(p) for p in (t_att.u_n, t_att.u_fn, t_att.b_e, t_att.v_e))
-        self.u_n, self.u_fn, self.b_e, self.v_e = t_params
         self.u_f = torch.ones(1) if t_att is None else torch.from_numpy(_f32(t_att.u_f))
-        s_params: tuple[np.ndarray, ...] = (one, one2, one2, one2) if s_att is None else tuple(
+        s_params = () if s_att is None else tuple(
             _f32(p) for p in (s_att.w_t, s_att.w_ft, s_att.v_s, s_att.b_s))
-        self.w_t, self.w_ft, self.v_s, self.b_s = s_params
         self.w_f = torch.ones(1) if s_att is None else torch.from_numpy(_f32(s_att.w_f))
-        nbr, valid = graph.nbr.numpy(), graph.valid.numpy()
-        coef = graph.cheb.double().numpy()[:, np.arange(graph.n)[:, None], nbr]      # (K, N, D)
+        valid = graph.valid.numpy()
+        coef = graph.cheb.double().numpy()[:, np.arange(graph.n)[:, None], graph.nbr.numpy()]
         if s_att is not None:                # T_k scaled as the attention enters it (_ChebConv)
             coef = coef * graph.ball_size.double().numpy()[None, :, None]
-        self.coef = np.ascontiguousarray(np.where(valid[None], coef.astype(_F32), _F32(0.0)))
+        coef = np.ascontiguousarray(np.where(valid[None], coef.astype(_F32), _F32(0.0)))
         theta = block.graph_conv.theta.detach()                                      # (K, F, C)
-        k, f, self.c = theta.shape
-        self.theta = torch.from_numpy(_f32(theta.permute(1, 0, 2).reshape(f, k * self.c)))
+        k, f, c = theta.shape
+        self.theta = torch.from_numpy(_f32(theta.permute(1, 0, 2).reshape(f, k * c)))
         tmat, tbias = _time_matrix(block.time_conv)
         self.tmat, self.tbias = torch.from_numpy(tmat), torch.from_numpy(tbias)
         res = block.residual
-        self.steps = np.arange(block.time_conv.n_steps)[res.first::res.stride].astype(np.int64)
-        self.steps_t = torch.from_numpy(self.steps)
+        steps = np.arange(block.time_conv.n_steps)[res.first::res.stride].astype(np.int64)
         self.wr = torch.from_numpy(_f32(res.linear.weight.T))
         self.br = torch.from_numpy(_f32(res.linear.bias))
-        self.ln_w, self.ln_b = _f32(block.norm.weight), _f32(block.norm.bias)
-        self.eps = float(block.norm.eps)
         t, n, co = block.time_conv.n_steps, graph.n, self.br.numel()
-        self.xa = torch.empty((t, n, f))
-        self.y_steps = torch.empty((t, n, k, self.c))
+        self.shape = (t, n, f)
         self.rhs = torch.empty((t, n))
-        self.y = torch.empty((k, n, t * self.c))
-        self.picked = torch.empty((self.steps.size, n, f))
-        self.res = torch.empty((self.steps.size * n, co))
-        self.g = torch.empty((n, t * self.c))
-        self.tc = torch.empty((n, self.steps.size * co))
-        self.h = torch.empty((self.steps.size, n, co))
-        # numpy views of the work arrays and flat views for the products, made once
-        self.np = {name: getattr(self, name).numpy() for name in
-                   ("xa", "y_steps", "y", "rhs", "g", "tc", "res", "h")}
-        self.rhs_flat, self.xa_rows = self.rhs.view(-1), self.xa.view(t, n * f)
-        self.y_rows, self.picked_rows = self.y_steps.view(t * n, -1), self.picked.view(-1, f)
+        self.e_t = torch.empty((t, t))
+        self.xa = torch.empty((t, n, f))
+        y_steps = torch.empty((t, n, k, c))
+        self.picked = torch.empty((steps.size * n, f))
+        self.res = torch.empty((steps.size * n, co))
+        self.g = torch.empty((n, t * c))
+        self.tc = torch.empty((n, steps.size * co))
+        self.h = torch.empty((steps.size, n, co))
+        self.rhs_flat, self.y_rows = self.rhs.view(-1), y_steps.view(t * n, -1)
+        self.xa_rows, self.xa_tn = self.xa.view(t * n, f), self.xa.view(t, n * f)
+        # the kernels' arguments but the block input's (bind puts those in)
+        self._t_params = (self.rhs.numpy(), *t_params, self.e_t.numpy())
+        weight = np.ones((n, coef.shape[2]), _F32)          # S, 1 without spatial attention
+        self._s_params = (self.rhs.numpy(), nbr, n_valid, *s_params, weight)
+        self.g_tail = (steps, self.picked.numpy())
+        self._g_params = (y_steps.numpy(), nbr, n_valid, coef, weight,
+                          np.empty((k, n, t * c), _F32), self.g.numpy())
+        self.f_args = (self.tc.numpy(), self.res.numpy(), _f32(block.norm.weight),
+                       _f32(block.norm.bias), float(block.norm.eps), self.h.numpy())
 
-    def __call__(self, x: torch.Tensor, nbr: np.ndarray, n_valid: np.ndarray) -> torch.Tensor:
-        """STBlock.forward on one scenario, time-major: (T, N, F) -> (T', N, C_t)."""
-        t, n, f = x.shape
-        w = self.np
-        xn, rows = x.numpy(), x.view(t * n, f)
-        xa, xa_np = x, xn
+    def bind(self, x: torch.Tensor) -> None:
+        """Take ``x`` (T, N, F), float32 contiguous, as the input of every later call (its
+        values are read at each call: the views share its memory)."""
+        if x.shape != self.shape or x.dtype != torch.float32 or not x.is_contiguous():
+            raise ValueError(f"FrozenPolicy: a window must be a contiguous float32 tensor of "
+                             f"(1, {', '.join(map(str, self.shape))}), got {x.dtype} "
+                             f"{tuple(x.shape)}{'' if x.is_contiguous() else ' (strided)'}")
+        t, n, f = self.shape
+        xn = x.numpy()
+        self.x_rows, self.x_tn = x.view(t * n, f), x.view(t, n * f)
+        self.t_args = (xn, *self._t_params)
+        self.rows = self.xa_rows if self.has_t else self.x_rows
+        self.s_args = (self.xa.numpy() if self.has_t else xn, *self._s_params)
+        self.g_args = (*self._g_params, xn, *self.g_tail)
+
+    def __call__(self) -> None:
+        """STBlock.forward on the bound input, time-major: (T, N, F) -> ``h`` (T', N, C_t)."""
         if self.has_t:                                                     # X~ = X E
-            torch.mv(rows, self.u_f, out=self.rhs_flat)
-            e_t = _temporal(xn, w["rhs"], self.u_n, self.u_fn, self.b_e, self.v_e)
-            torch.mm(torch.from_numpy(e_t), x.view(t, n * f), out=self.xa_rows)
-            xa, xa_np = self.xa, w["xa"]
-            rows = xa.view(t * n, f)
-        torch.mm(rows, self.theta, out=self.y_rows)                        # theta_k X~
+            torch.mv(self.x_rows, self.u_f, out=self.rhs_flat)
+            _temporal(*self.t_args)
+            torch.mm(self.e_t, self.x_tn, out=self.xa_tn)
+        torch.mm(self.rows, self.theta, out=self.y_rows)                   # theta_k X~
         if self.has_s:
-            torch.mv(rows, self.w_f, out=self.rhs_flat)
-        _graph(xa_np, w["rhs"], w["y_steps"], nbr, n_valid, self.w_t, self.w_ft, self.v_s,
-               self.b_s, self.has_s, self.coef, w["y"], w["g"])
+            torch.mv(self.rows, self.w_f, out=self.rhs_flat)
+            _spatial(*self.s_args)
+        _graph(*self.g_args)
         torch.addmm(self.tbias, self.g, self.tmat, out=self.tc)
-        torch.index_select(x, 0, self.steps_t, out=self.picked)            # the residual's steps
-        torch.addmm(self.br, self.picked_rows, self.wr, out=self.res)
-        _finish(w["tc"], w["res"], self.ln_w, self.ln_b, self.eps, w["h"])
-        return self.h
+        torch.addmm(self.br, self.picked, self.wr, out=self.res)          # the residual
+        _finish(*self.f_args)
 
 
 class FrozenPolicy:
@@ -137,22 +149,32 @@ class FrozenPolicy:
 
     ``x`` is the state's node part (1, K [+ K_h]) and the windows time-major
     (1, T, N, F'), float32 contiguous torch tensors (what ``DDPGController`` builds for it);
-    returns the tanh action (1, 2 n_gen) float32 as a numpy array.
+    returns the tanh action (1, 2 n_gen) float32 as a new numpy array. The engine keeps
+    views of the last tensors it was given: called again with the same ones (the
+    controller's work arrays), it reads their new values without making any view again.
     """
 
     def __init__(self, policy: Policy) -> None:
         enc = policy.encoder
         assert isinstance(enc, MGASTGCN)
         graph = enc.graph
-        self.nbr = np.ascontiguousarray(graph.nbr.numpy().astype(np.int64))
-        self.n_valid = graph.valid.numpy().sum(axis=1).astype(np.int64)
-        self.grains = [[_Block(b, graph) for b in cast(nn.ModuleList, enc.blocks[name])]
-                       for name in GRAIN_NAMES]
+        nbr = np.ascontiguousarray(graph.nbr.numpy().astype(np.int64))
+        n_valid = graph.valid.numpy().sum(axis=1).astype(np.int64)
+        self.grains = [[_Block(b, graph, nbr, n_valid)
+                        for b in cast(nn.ModuleList, enc.blocks[name])] for name in GRAIN_NAMES]
+        for blocks in self.grains:                   # each later block reads the one before
+            for before, block in zip(blocks, blocks[1:]):
+                block.bind(before.h)
+        self.blocks = [b for blocks in self.grains for b in blocks]
         folds = [cast(nn.Linear, enc.fold[name]) for name in GRAIN_NAMES]
-        self.fold = [(_f32(f.weight.T), _f32(f.bias)) for f in folds]
-        self.fc = (_f32(enc.fc.weight.T), _f32(enc.fc.bias))
         linears = [m for m in policy.actor.net if isinstance(m, nn.Linear)]
-        self.actor = tuple((_f32(m.weight.T), _f32(m.bias)) for m in linears)
+        self._head_params = (
+            tuple(blocks[-1].h.numpy() for blocks in self.grains),
+            tuple(_f32(f.weight.T) for f in folds), tuple(_f32(f.bias) for f in folds),
+            _f32(enc.fc.weight.T), _f32(enc.fc.bias),
+            tuple((_f32(m.weight.T), _f32(m.bias)) for m in linears))
+        self._inputs: tuple[torch.Tensor, ...] = ()
+        self.head_args: tuple = ()
 
     @classmethod
     def of(cls, policy: Policy) -> "FrozenPolicy | None":
@@ -168,113 +190,128 @@ class FrozenPolicy:
             return None
         return cls(policy)
 
+    def _bind(self, inputs: tuple[torch.Tensor, ...]) -> None:
+        x = inputs[0]
+        if x.dim() != 2 or x.shape[0] != 1 or x.dtype != torch.float32 or not x.is_contiguous():
+            raise ValueError(f"FrozenPolicy: the state must be a contiguous float32 tensor of "
+                             f"(1, K), got {x.dtype} {tuple(x.shape)}")
+        for blocks, window in zip(self.grains, inputs[1:]):
+            blocks[0].bind(window[0])
+        self.head_args = (x[0].numpy(), *self._head_params)
+        self._inputs = inputs
+
     def __call__(self, x: torch.Tensor, recent: torch.Tensor, daily: torch.Tensor,
                  weekly: torch.Tensor) -> np.ndarray:
-        hs = []
-        for blocks, h in zip(self.grains, (recent, daily, weekly)):
-            h = h[0]
-            for block in blocks:
-                h = block(h, self.nbr, self.n_valid)
-            hs.append(h.numpy())
-        (f0, b0), (f1, b1), (f2, b2) = self.fold
-        return _head(x[0].numpy(), hs[0], f0, b0, hs[1], f1, b1, hs[2], f2, b2,
-                     self.fc[0], self.fc[1], self.actor)[None]
+        bound = self._inputs
+        if not bound or (x is not bound[0] or recent is not bound[1] or daily is not bound[2]
+                         or weekly is not bound[3]):
+            self._bind((x, recent, daily, weekly))
+        for block in self.blocks:
+            block()
+        return _head(*self.head_args)
+
+
+# The kernels are explicit loops, one compiled signature each: numba types and lowers numpy
+# array expressions (a + b, np.exp(v), x.max(), slices assigned from arrays) into far more code
+# than a loop, seconds of compile on a machine's first run. Each keeps the float32 operations,
+# and the order of every sum, of the array expressions it replaced, so its results are the
+# same bits: a sum runs from 0 in its index's order, sigmoid(v) is 1 / (1 + exp(-v)).
 
 
 @numba.njit(cache=True)
-def _mm(a, b):
-    """a @ b for C-contiguous float32 (m, k) and (k, n), row by row as sums of b's rows: no
-    BLAS (its threads stall on a busy machine), and each entry summed in k's order, so the
-    result does not depend on the vector width of the processor."""
-    m, kk = a.shape
-    out = np.zeros((m, b.shape[1]), dtype=np.float32)
-    for i in range(m):
-        row = out[i]
-        for q in range(kk):
-            av = a[i, q]
-            brow = b[q]
-            for j in range(row.size):
-                row[j] += av * brow[j]
-    return out
-
-
-@numba.njit(cache=True)
-def _vm(v, b):
-    """v @ b for a float32 vector (k,) and C-contiguous (k, n), as :func:`_mm`."""
-    out = np.zeros(b.shape[1], dtype=np.float32)
-    for q in range(v.size):
-        av = v[q]
-        brow = b[q]
-        for j in range(out.size):
-            out[j] += av * brow[j]
-    return out
-
-
-@numba.njit(cache=True)
-def _dot(a, b):
-    total = np.float32(0.0)
-    for q in range(a.size):
-        total += a[q] * b[q]
-    return total
-
-
-@numba.njit(cache=True)
-def _sigmoid(v):
-    return _F32(1.0) / (_F32(1.0) + np.exp(-v))
-
-
-@numba.njit(cache=True)
-def _temporal(x, rhs_tn, u_n, u_fn, b_e, v_e):
-    """E^T (T, T) of Eqs. temporal_att, temporal_att_softmax for x time-major (T, N, F) and
-    its features folded by U_F, rhs_tn (T, N)."""
+def _temporal(x, rhs_tn, u_n, u_fn, b_e, v_e, e_t):
+    """E^T (T, T) of Eqs. temporal_att, temporal_att_softmax, into ``e_t``, for x time-major
+    (T, N, F) and its features folded by U_F, rhs_tn (T, N)."""
     t_n, n, f = x.shape
-    a = np.zeros((t_n, f), dtype=np.float32)
+    a = np.zeros((t_n, f), dtype=np.float32)                               # U_1 X
     for t in range(t_n):
         for i in range(n):
             u = u_n[i]
             for q in range(f):
                 a[t, q] += u * x[t, i, q]
-    lhs = _mm(a, u_fn)                                                     # (T, N)
-    e = v_e * _sigmoid(_mm(lhs, np.ascontiguousarray(rhs_tn.T)) + b_e)
-    e_t = np.empty((t_n, t_n), dtype=np.float32)
-    for j in range(t_n):                                                   # softmax over sources
-        top = e[:, j].max()
-        col = np.exp(e[:, j] - top)
-        total = col.sum()
-        for i in range(t_n):       # element by element: no array-to-slice copy (see _fold)
-            e_t[j, i] = col[i] / total
-    return e_t
+    lhs = np.zeros((t_n, n), dtype=np.float32)                             # (U_1 X) U_2
+    for t in range(t_n):
+        for q in range(f):
+            av = a[t, q]
+            for i in range(n):
+                lhs[t, i] += av * u_fn[q, i]
+    rhs = np.empty((n, t_n), dtype=np.float32)          # rhs_tn's transpose: the sums below
+    for s in range(t_n):                                 # run along its rows, s innermost
+        for i in range(n):
+            rhs[i, s] = rhs_tn[s, i]
+    e = np.zeros((t_n, t_n), dtype=np.float32)
+    for t in range(t_n):
+        row = e[t]
+        for i in range(n):
+            av = lhs[t, i]
+            for s in range(t_n):
+                row[s] += av * rhs[i, s]
+        for s in range(t_n):
+            v = row[s] + b_e[t, s]
+            row[s] = v_e[t, s] * (np.float32(1.0) / (np.float32(1.0) + np.exp(-v)))
+    col = np.empty(t_n, dtype=np.float32)
+    for s in range(t_n):                                                   # softmax over sources
+        top = e[0, s]
+        for t in range(1, t_n):
+            if e[t, s] > top:
+                top = e[t, s]
+        total = np.float32(0.0)
+        for t in range(t_n):
+            col[t] = np.exp(e[t, s] - top)
+            total += col[t]
+        for t in range(t_n):
+            e_t[s, t] = col[t] / total
 
 
 @numba.njit(cache=True)
-def _graph(xa, rhs_tn, y_steps, nbr, n_valid, w_t, w_ft, v_s, b_s, has_s, coef, y, g):
-    """The attended graph convolution, Eq. spatial_graph_conv_rewrite, into g (N, T C):
-    S on the balls (Eqs. spatial_att, spatial_att_softmax) of X~ (T, N, F), times T_k's
-    entries, applied to y = X~ theta_k (T, N, K, C) per bus over its ball, ReLU; rhs_tn
-    (T, N) is X~ folded by W_F, ``y`` (K, N, T C) the work array y is laid out in per order
-    and bus, so each ball's sum runs over rows of T C values."""
+def _spatial(xa, rhs_tn, nbr, n_valid, w_t, w_ft, v_s, b_s, weight):
+    """S on the balls (Eqs. spatial_att, spatial_att_softmax) of X~ (T, N, F), into
+    ``weight`` (N, D) (its first ``n_valid[i]`` entries of row i); rhs_tn (T, N) is X~
+    folded by W_F."""
     t_n, n, f = xa.shape
-    k, _, d_max = coef.shape
-    amat = coef.copy()
-    if has_s:
-        fold = _vm(w_t, xa.reshape(t_n, n * f)).reshape(n, f)
-        lhs = _mm(fold, w_ft)                                              # (N, T)
-        rhs = np.ascontiguousarray(rhs_tn.T)                               # (N, T)
-        logit = np.empty(d_max, dtype=np.float32)
+    fold = np.zeros((n, f), dtype=np.float32)                              # X~ w_1
+    for t in range(t_n):
+        wv = w_t[t]
         for i in range(n):
-            m = n_valid[i]
-            for d in range(m):
-                logit[d] = v_s[i, d] * _sigmoid(_dot(lhs[i], rhs[nbr[i, d]]) + b_s[i, d])
-            top = logit[:m].max()
+            for q in range(f):
+                fold[i, q] += wv * xa[t, i, q]
+    lhs = np.zeros((n, t_n), dtype=np.float32)                             # (X~ w_1) W_2
+    for i in range(n):
+        for q in range(f):
+            av = fold[i, q]
+            for t in range(t_n):
+                lhs[i, t] += av * w_ft[q, t]
+    logit = np.empty(weight.shape[1], dtype=np.float32)
+    for i in range(n):
+        m = n_valid[i]
+        for d in range(m):
+            j = nbr[i, d]
             total = np.float32(0.0)
-            for d in range(m):
-                logit[d] = np.exp(logit[d] - top)
-                total += logit[d]
-            for d in range(m):
-                s = logit[d] / total
-                for jj in range(k):
-                    amat[jj, i, d] = coef[jj, i, d] * s
-    c = y_steps.shape[3]
+            for t in range(t_n):
+                total += lhs[i, t] * rhs_tn[t, j]
+            v = total + b_s[i, d]
+            logit[d] = v_s[i, d] * (np.float32(1.0) / (np.float32(1.0) + np.exp(-v)))
+        top = logit[0]
+        for d in range(1, m):
+            if logit[d] > top:
+                top = logit[d]
+        total = np.float32(0.0)
+        for d in range(m):
+            logit[d] = np.exp(logit[d] - top)
+            total += logit[d]
+        for d in range(m):
+            weight[i, d] = logit[d] / total
+
+
+@numba.njit(cache=True)
+def _graph(y_steps, nbr, n_valid, coef, weight, y, g, x, steps, picked):
+    """The attended graph convolution, Eq. spatial_graph_conv_rewrite, into g (N, T C):
+    T_k's entries times S (``weight``, all 1 where the block has no spatial attention: the
+    same bits as T_k alone) applied to y = X~ theta_k (T, N, K, C) per bus over its ball,
+    ReLU; ``y`` (K, N, T C) is the work array y is laid out in per order and bus, so each
+    ball's sum runs over rows of T C values. Also the residual's input: the block input x's
+    time ``steps`` (T, N, F) into ``picked`` (T' N, F)."""
+    t_n, n, k, c = y_steps.shape
     for jj in range(k):                  # in y's order: its writes run on, 2x faster a copy
         for i in range(n):
             row = y[jj, i]
@@ -285,15 +322,22 @@ def _graph(xa, rhs_tn, y_steps, nbr, n_valid, w_t, w_ft, v_s, b_s, has_s, coef, 
     width = g.shape[1]
     for i in range(n):
         out = g[i]
-        out[:] = 0.0
+        for m in range(width):
+            out[m] = 0.0
         for jj in range(k):
             for d in range(n_valid[i]):
-                a = amat[jj, i, d]
+                a = coef[jj, i, d] * weight[i, d]
                 src = y[jj, nbr[i, d]]
                 for m in range(width):
                     out[m] += a * src[m]
         for m in range(width):
             out[m] = max(out[m], np.float32(0.0))
+    f = x.shape[2]
+    for s in range(steps.size):
+        src2 = x[steps[s]]
+        for i in range(n):
+            for q in range(f):
+                picked[s * n + i, q] = src2[i, q]
 
 
 @numba.njit(cache=True)
@@ -319,38 +363,61 @@ def _finish(tc, res, ln_w, ln_b, eps, h):
 
 
 @numba.njit(cache=True)
-def _fold(h, w, b, out, at):
-    """One grain's last output (T', N, C_t) folded per bus into ``out[:, at:at + nd]``."""
-    t_out, n, co = h.shape
-    nd = b.size
-    part = np.zeros((n, nd), dtype=np.float32)
-    for s in range(t_out):
-        part += _mm(h[s], w[s * co:(s + 1) * co])
-    # element by element: a slice assigned from an array brings in numba's shape-error
-    # message (string formatting), about a second of compile on a machine's first run
-    for i in range(n):
-        for c in range(nd):
-            out[i, at + c] = part[i, c] + b[c]
+def _head(x, hs, fold_w, fold_b, fc_w, fc_b, actor):
+    """Each grain's last output (T', N, C_t) folded per bus and the folds side by side
+    (N, 3 n_d), the output layer with ReLU (Eq. output_ASTGCN), then the actor on [x, y]:
+    the tanh action (1, 2 n_gen). Each fold is a sum over T' of per-step sums over C_t."""
+    n = hs[0].shape[1]
+    nd = fold_b[0].size
+    fused = np.empty(n * 3 * nd, dtype=np.float32)                         # (N, 3 n_d) flat
+    part = np.empty(nd, dtype=np.float32)
+    step = np.empty(nd, dtype=np.float32)
+    for grain in range(3):
+        h, w, b = hs[grain], fold_w[grain], fold_b[grain]
+        t_out, _, co = h.shape
+        for i in range(n):
+            for c in range(nd):
+                part[c] = 0.0
+            for s in range(t_out):
+                for c in range(nd):
+                    step[c] = 0.0
+                for q in range(co):
+                    hv = h[s, i, q]
+                    for c in range(nd):
+                        step[c] += hv * w[s * co + q, c]
+                for c in range(nd):
+                    part[c] += step[c]
+            for c in range(nd):
+                fused[i * 3 * nd + grain * nd + c] = part[c] + b[c]
+    v = np.empty(x.size + fc_b.size, dtype=np.float32)                     # [x, y]
+    for q in range(x.size):
+        v[q] = x[q]
+    y = _row_times(fused, fc_w)
+    for j in range(y.size):
+        v[x.size + j] = max(y[j] + fc_b[j], np.float32(0.0))
+    last = len(actor) - 1
+    for layer, (w, b) in enumerate(actor):
+        out = _row_times(v, w)
+        for j in range(b.size):
+            out[j] = out[j] + b[j] if layer == last else max(out[j] + b[j], np.float32(0.0))
+        v = out
+    action = np.empty((1, v.size), dtype=np.float32)
+    for j in range(v.size):
+        action[0, j] = np.tanh(v[j])
+    return action
 
 
 @numba.njit(cache=True)
-def _head(x, h0, f0, b0, h1, f1, b1, h2, f2, b2, fc_w, fc_b, actor):
-    """Each grain folded per bus, concatenated, the output layer with ReLU (Eq. output_ASTGCN),
-    then the actor on [x, y]: the tanh action (2 n_gen,)."""
-    n = h0.shape[1]
-    nd = b0.size
-    fused = np.empty((n, 3 * nd), dtype=np.float32)
-    _fold(h0, f0, b0, fused, np.int64(0))       # not a literal: one compiled _fold
-    _fold(h1, f1, b1, fused, nd)
-    _fold(h2, f2, b2, fused, 2 * nd)
-    y = np.maximum(_vm(fused.reshape(-1), fc_w) + fc_b, np.float32(0.0))
-    v = np.concatenate((x, y))
-    last = len(actor) - 1
-    for i, (w, b) in enumerate(actor):
-        v = _vm(v, w) + b
-        if i < last:
-            v = np.maximum(v, np.float32(0.0))
-    return np.tanh(v)
+def _row_times(v, w):
+    """v @ w for a float32 vector (k,) and C-contiguous (k, m), each entry summed from 0 in
+    k's order: as rows of w added, the inner loop over m (vectorised, the order kept)."""
+    out = np.zeros(w.shape[1], dtype=np.float32)
+    for q in range(v.size):
+        av = v[q]
+        row = w[q]
+        for j in range(out.size):
+            out[j] += av * row[j]
+    return out
 
 
 def window_runs(keep: np.ndarray) -> np.ndarray:
