@@ -72,8 +72,10 @@ class _Block:
         t_params = () if t_att is None else tuple(
             _f32(p) for p in (t_att.u_n, t_att.u_fn, t_att.b_e, t_att.v_e))
         self.u_f = torch.ones(1) if t_att is None else torch.from_numpy(_f32(t_att.u_f))
-        s_params = () if s_att is None else tuple(
-            _f32(p) for p in (s_att.w_t, s_att.w_ft, s_att.v_s, s_att.b_s))
+        # without spatial attention the kernel reads none of these: dummies of the same types
+        s_params: tuple[np.ndarray, ...] = (
+            (np.ones(1, _F32), *(np.ones((1, 1), _F32) for _ in range(3))) if s_att is None
+            else tuple(_f32(p) for p in (s_att.w_t, s_att.w_ft, s_att.v_s, s_att.b_s)))
         self.w_f = torch.ones(1) if s_att is None else torch.from_numpy(_f32(s_att.w_f))
         valid = graph.valid.numpy()
         coef = graph.cheb.double().numpy()[:, np.arange(graph.n)[:, None], graph.nbr.numpy()]
@@ -105,10 +107,10 @@ class _Block:
         # the kernels' arguments but the block input's (bind puts those in)
         self._t_params = (self.rhs.numpy(), *t_params, self.e_t.numpy())
         weight = np.ones((n, coef.shape[2]), _F32)          # S, 1 without spatial attention
-        self._s_params = (self.rhs.numpy(), nbr, n_valid, *s_params, weight)
+        self._g_params = (self.rhs.numpy(), y_steps.numpy(), nbr, n_valid, *s_params,
+                          self.has_s, coef, weight, np.empty((k, n, t * c), _F32),
+                          self.g.numpy())
         self.g_tail = (steps, self.picked.numpy())
-        self._g_params = (y_steps.numpy(), nbr, n_valid, coef, weight,
-                          np.empty((k, n, t * c), _F32), self.g.numpy())
         self.f_args = (self.tc.numpy(), self.res.numpy(), _f32(block.norm.weight),
                        _f32(block.norm.bias), float(block.norm.eps), self.h.numpy())
 
@@ -124,8 +126,7 @@ class _Block:
         self.x_rows, self.x_tn = x.view(t * n, f), x.view(t, n * f)
         self.t_args = (xn, *self._t_params)
         self.rows = self.xa_rows if self.has_t else self.x_rows
-        self.s_args = (self.xa.numpy() if self.has_t else xn, *self._s_params)
-        self.g_args = (*self._g_params, xn, *self.g_tail)
+        self.g_args = (self.xa.numpy() if self.has_t else xn, *self._g_params, xn, *self.g_tail)
 
     def __call__(self) -> None:
         """STBlock.forward on the bound input, time-major: (T, N, F) -> ``h`` (T', N, C_t)."""
@@ -136,7 +137,6 @@ class _Block:
         torch.mm(self.rows, self.theta, out=self.y_rows)                   # theta_k X~
         if self.has_s:
             torch.mv(self.rows, self.w_f, out=self.rhs_flat)
-            _spatial(*self.s_args)
         _graph(*self.g_args)
         torch.addmm(self.tbias, self.g, self.tmat, out=self.tc)
         torch.addmm(self.br, self.picked, self.wr, out=self.res)          # the residual
@@ -264,54 +264,50 @@ def _temporal(x, rhs_tn, u_n, u_fn, b_e, v_e, e_t):
 
 
 @numba.njit(cache=True)
-def _spatial(xa, rhs_tn, nbr, n_valid, w_t, w_ft, v_s, b_s, weight):
-    """S on the balls (Eqs. spatial_att, spatial_att_softmax) of X~ (T, N, F), into
-    ``weight`` (N, D) (its first ``n_valid[i]`` entries of row i); rhs_tn (T, N) is X~
-    folded by W_F."""
+def _graph(xa, rhs_tn, y_steps, nbr, n_valid, w_t, w_ft, v_s, b_s, has_s, coef, weight,  # noqa: C901 (one kernel, not two: each costs ~0.2 s of compile on a first run)
+           y, g, x, steps, picked):
+    """The attended graph convolution, Eq. spatial_graph_conv_rewrite, into g (N, T C):
+    S on the balls (Eqs. spatial_att, spatial_att_softmax) of X~ (T, N, F) into ``weight``
+    (N, D) where ``has_s`` (else its ones: the same bits as T_k alone), times T_k's entries,
+    applied to y = X~ theta_k (T, N, K, C) per bus over its ball, ReLU; rhs_tn (T, N) is X~
+    folded by W_F, ``y`` (K, N, T C) the work array y is laid out in per order and bus, so
+    each ball's sum runs over rows of T C values. Also the residual's input: the block input
+    x's time ``steps`` (T, N, F) into ``picked`` (T' N, F)."""
     t_n, n, f = xa.shape
-    fold = np.zeros((n, f), dtype=np.float32)                              # X~ w_1
-    for t in range(t_n):
-        wv = w_t[t]
+    if has_s:
+        fold = np.zeros((n, f), dtype=np.float32)                          # X~ w_1
+        for t in range(t_n):
+            wv = w_t[t]
+            for i in range(n):
+                for q in range(f):
+                    fold[i, q] += wv * xa[t, i, q]
+        lhs = np.zeros((n, t_n), dtype=np.float32)                         # (X~ w_1) W_2
         for i in range(n):
             for q in range(f):
-                fold[i, q] += wv * xa[t, i, q]
-    lhs = np.zeros((n, t_n), dtype=np.float32)                             # (X~ w_1) W_2
-    for i in range(n):
-        for q in range(f):
-            av = fold[i, q]
-            for t in range(t_n):
-                lhs[i, t] += av * w_ft[q, t]
-    logit = np.empty(weight.shape[1], dtype=np.float32)
-    for i in range(n):
-        m = n_valid[i]
-        for d in range(m):
-            j = nbr[i, d]
+                av = fold[i, q]
+                for t in range(t_n):
+                    lhs[i, t] += av * w_ft[q, t]
+        logit = np.empty(weight.shape[1], dtype=np.float32)
+        for i in range(n):
+            m = n_valid[i]
+            for d in range(m):
+                j = nbr[i, d]
+                total = np.float32(0.0)
+                for t in range(t_n):
+                    total += lhs[i, t] * rhs_tn[t, j]
+                v = total + b_s[i, d]
+                logit[d] = v_s[i, d] * (np.float32(1.0) / (np.float32(1.0) + np.exp(-v)))
+            top = logit[0]
+            for d in range(1, m):
+                if logit[d] > top:
+                    top = logit[d]
             total = np.float32(0.0)
-            for t in range(t_n):
-                total += lhs[i, t] * rhs_tn[t, j]
-            v = total + b_s[i, d]
-            logit[d] = v_s[i, d] * (np.float32(1.0) / (np.float32(1.0) + np.exp(-v)))
-        top = logit[0]
-        for d in range(1, m):
-            if logit[d] > top:
-                top = logit[d]
-        total = np.float32(0.0)
-        for d in range(m):
-            logit[d] = np.exp(logit[d] - top)
-            total += logit[d]
-        for d in range(m):
-            weight[i, d] = logit[d] / total
-
-
-@numba.njit(cache=True)
-def _graph(y_steps, nbr, n_valid, coef, weight, y, g, x, steps, picked):
-    """The attended graph convolution, Eq. spatial_graph_conv_rewrite, into g (N, T C):
-    T_k's entries times S (``weight``, all 1 where the block has no spatial attention: the
-    same bits as T_k alone) applied to y = X~ theta_k (T, N, K, C) per bus over its ball,
-    ReLU; ``y`` (K, N, T C) is the work array y is laid out in per order and bus, so each
-    ball's sum runs over rows of T C values. Also the residual's input: the block input x's
-    time ``steps`` (T, N, F) into ``picked`` (T' N, F)."""
-    t_n, n, k, c = y_steps.shape
+            for d in range(m):
+                logit[d] = np.exp(logit[d] - top)
+                total += logit[d]
+            for d in range(m):
+                weight[i, d] = logit[d] / total
+    k, c = y_steps.shape[2], y_steps.shape[3]
     for jj in range(k):                  # in y's order: its writes run on, 2x faster a copy
         for i in range(n):
             row = y[jj, i]
@@ -332,12 +328,11 @@ def _graph(y_steps, nbr, n_valid, coef, weight, y, g, x, steps, picked):
                     out[m] += a * src[m]
         for m in range(width):
             out[m] = max(out[m], np.float32(0.0))
-    f = x.shape[2]
     for s in range(steps.size):
-        src2 = x[steps[s]]
+        src = x[steps[s]]
         for i in range(n):
             for q in range(f):
-                picked[s * n + i, q] = src2[i, q]
+                picked[s * n + i, q] = src[i, q]
 
 
 @numba.njit(cache=True)
@@ -392,32 +387,27 @@ def _head(x, hs, fold_w, fold_b, fc_w, fc_b, actor):
     v = np.empty(x.size + fc_b.size, dtype=np.float32)                     # [x, y]
     for q in range(x.size):
         v[q] = x[q]
-    y = _row_times(fused, fc_w)
-    for j in range(y.size):
-        v[x.size + j] = max(y[j] + fc_b[j], np.float32(0.0))
+    out = np.zeros(fc_b.size, dtype=np.float32)            # y, as rows of fc_w added
+    for q in range(fused.size):
+        av = fused[q]
+        for j in range(out.size):
+            out[j] += av * fc_w[q, j]
+    for j in range(out.size):
+        v[x.size + j] = max(out[j] + fc_b[j], np.float32(0.0))
     last = len(actor) - 1
     for layer, (w, b) in enumerate(actor):
-        out = _row_times(v, w)
-        for j in range(b.size):
+        out = np.zeros(b.size, dtype=np.float32)
+        for q in range(v.size):
+            av = v[q]
+            for j in range(out.size):
+                out[j] += av * w[q, j]
+        for j in range(out.size):
             out[j] = out[j] + b[j] if layer == last else max(out[j] + b[j], np.float32(0.0))
         v = out
     action = np.empty((1, v.size), dtype=np.float32)
     for j in range(v.size):
         action[0, j] = np.tanh(v[j])
     return action
-
-
-@numba.njit(cache=True)
-def _row_times(v, w):
-    """v @ w for a float32 vector (k,) and C-contiguous (k, m), each entry summed from 0 in
-    k's order: as rows of w added, the inner loop over m (vectorised, the order kept)."""
-    out = np.zeros(w.shape[1], dtype=np.float32)
-    for q in range(v.size):
-        av = v[q]
-        row = w[q]
-        for j in range(out.size):
-            out[j] += av * row[j]
-    return out
 
 
 def window_runs(keep: np.ndarray) -> np.ndarray:
