@@ -122,8 +122,9 @@ def compile_figures() -> None:
     got = json.loads(done.stdout.strip().splitlines()[-1])
     spent = {name.split(":", 1)[1]: s for name, s in got["spent"].items()
              if name.startswith("twin.controllers.ddpg.frozen:")}
-    others = sum(s for name, s in got["spent"].items()
-                 if not name.startswith("twin.controllers.ddpg.frozen:"))
+    other = {name: s for name, s in got["spent"].items()
+             if not name.startswith("twin.controllers.ddpg.frozen:")}
+    others = sum(other.values())
     print("compile, cold cache (exclusive seconds per kernel; signatures; earlier in the main job)")
     for name in sorted(set(spent) | set(EARLIER_COMPILE_S), key=lambda k: -spent.get(k, 0.0)):
         earlier = EARLIER_COMPILE_S.get(name)
@@ -133,6 +134,9 @@ def compile_figures() -> None:
     print(f"  {'engine total':<14} {sum(spent.values()):6.2f} s          "
           f"(earlier {sum(EARLIER_COMPILE_S.values()):.2f} s); other kernels {others:.2f} s; "
           f"first call's wall {got['wall']:.2f} s")
+    top = sorted(other.items(), key=lambda kv: -kv[1])[:3]
+    print("  other kernels (numba's own, compiled for the engine's): "
+          + ", ".join(f"{name} {s:.2f} s" for name, s in top))
 
 
 def capture(hours: int):

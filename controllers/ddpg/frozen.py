@@ -105,12 +105,14 @@ class _Block:
         self.rhs_flat, self.y_rows = self.rhs.view(-1), y_steps.view(t * n, -1)
         self.xa_rows, self.xa_tn = self.xa.view(t * n, f), self.xa.view(t, n * f)
         # the kernels' arguments but the block input's (bind puts those in)
-        self._t_params = (self.rhs.numpy(), *t_params, self.e_t.numpy())
+        self._t_params = (self.rhs.numpy(), *t_params, self.e_t.numpy(), np.empty((t, f), _F32),
+                          np.empty((t, n), _F32), np.empty((n, t), _F32), np.empty((t, t), _F32))
         weight = np.ones((n, coef.shape[2]), _F32)          # S, 1 without spatial attention
         self._g_params = (self.rhs.numpy(), y_steps.numpy(), nbr, n_valid, *s_params,
                           self.has_s, coef, weight, np.empty((k, n, t * c), _F32),
                           self.g.numpy())
-        self.g_tail = (steps, self.picked.numpy())
+        self.g_tail = (steps, self.picked.numpy(), np.empty((n, f), _F32),
+                       np.empty((n, t), _F32), np.empty(coef.shape[2], _F32))
         self.f_args = (self.tc.numpy(), self.res.numpy(), _f32(block.norm.weight),
                        _f32(block.norm.bias), float(block.norm.eps), self.h.numpy())
 
@@ -168,11 +170,16 @@ class FrozenPolicy:
         self.blocks = [b for blocks in self.grains for b in blocks]
         folds = [cast(nn.Linear, enc.fold[name]) for name in GRAIN_NAMES]
         linears = [m for m in policy.actor.net if isinstance(m, nn.Linear)]
+        n, nd = graph.n, folds[0].bias.numel()
         self._head_params = (
             tuple(blocks[-1].h.numpy() for blocks in self.grains),
             tuple(_f32(f.weight.T) for f in folds), tuple(_f32(f.bias) for f in folds),
             _f32(enc.fc.weight.T), _f32(enc.fc.bias),
-            tuple((_f32(m.weight.T), _f32(m.bias)) for m in linears))
+            tuple((_f32(m.weight.T), _f32(m.bias), np.empty(m.out_features, _F32))
+                  for m in linears),
+            np.empty(n * 3 * nd, _F32), np.empty(nd, _F32), np.empty(nd, _F32),
+            np.empty(linears[0].in_features, _F32))
+        self.n_actions = linears[-1].out_features
         self._inputs: tuple[torch.Tensor, ...] = ()
         self.head_args: tuple = ()
 
@@ -208,7 +215,9 @@ class FrozenPolicy:
             self._bind((x, recent, daily, weekly))
         for block in self.blocks:
             block()
-        return _head(*self.head_args)
+        action = np.empty((1, self.n_actions), _F32)
+        _head(*self.head_args, action)
+        return action
 
 
 # The kernels are explicit loops, one compiled signature each: numba types and lowers numpy
@@ -219,29 +228,30 @@ class FrozenPolicy:
 
 
 @numba.njit(cache=True)
-def _temporal(x, rhs_tn, u_n, u_fn, b_e, v_e, e_t):
+def _temporal(x, rhs_tn, u_n, u_fn, b_e, v_e, e_t, a, lhs, rhs, e):
     """E^T (T, T) of Eqs. temporal_att, temporal_att_softmax, into ``e_t``, for x time-major
-    (T, N, F) and its features folded by U_F, rhs_tn (T, N)."""
+    (T, N, F) and its features folded by U_F, rhs_tn (T, N); ``a`` (T, F), ``lhs`` (T, N),
+    ``rhs`` (N, T) and ``e`` (T, T) are work arrays."""
     t_n, n, f = x.shape
-    a = np.zeros((t_n, f), dtype=np.float32)                               # U_1 X
     for t in range(t_n):
-        for i in range(n):
+        for q in range(f):
+            a[t, q] = 0.0
+        for i in range(n):                                                 # U_1 X
             u = u_n[i]
             for q in range(f):
                 a[t, q] += u * x[t, i, q]
-    lhs = np.zeros((t_n, n), dtype=np.float32)                             # (U_1 X) U_2
-    for t in range(t_n):
-        for q in range(f):
+            lhs[t, i] = 0.0
+        for q in range(f):                                                 # (U_1 X) U_2
             av = a[t, q]
             for i in range(n):
                 lhs[t, i] += av * u_fn[q, i]
-    rhs = np.empty((n, t_n), dtype=np.float32)          # rhs_tn's transpose: the sums below
-    for s in range(t_n):                                 # run along its rows, s innermost
-        for i in range(n):
+    for s in range(t_n):                 # rhs_tn's transpose: the sums below run along its
+        for i in range(n):               # rows, s innermost
             rhs[i, s] = rhs_tn[s, i]
-    e = np.zeros((t_n, t_n), dtype=np.float32)
     for t in range(t_n):
         row = e[t]
+        for s in range(t_n):
+            row[s] = 0.0
         for i in range(n):
             av = lhs[t, i]
             for s in range(t_n):
@@ -249,7 +259,6 @@ def _temporal(x, rhs_tn, u_n, u_fn, b_e, v_e, e_t):
         for s in range(t_n):
             v = row[s] + b_e[t, s]
             row[s] = v_e[t, s] * (np.float32(1.0) / (np.float32(1.0) + np.exp(-v)))
-    col = np.empty(t_n, dtype=np.float32)
     for s in range(t_n):                                                   # softmax over sources
         top = e[0, s]
         for t in range(1, t_n):
@@ -257,37 +266,40 @@ def _temporal(x, rhs_tn, u_n, u_fn, b_e, v_e, e_t):
                 top = e[t, s]
         total = np.float32(0.0)
         for t in range(t_n):
-            col[t] = np.exp(e[t, s] - top)
-            total += col[t]
+            e[t, s] = np.exp(e[t, s] - top)
+            total += e[t, s]
         for t in range(t_n):
-            e_t[s, t] = col[t] / total
+            e_t[s, t] = e[t, s] / total
 
 
 @numba.njit(cache=True)
 def _graph(xa, rhs_tn, y_steps, nbr, n_valid, w_t, w_ft, v_s, b_s, has_s, coef, weight,  # noqa: C901 (one kernel, not two: each costs ~0.2 s of compile on a first run)
-           y, g, x, steps, picked):
+           y, g, x, steps, picked, fold, lhs, logit):
     """The attended graph convolution, Eq. spatial_graph_conv_rewrite, into g (N, T C):
     S on the balls (Eqs. spatial_att, spatial_att_softmax) of X~ (T, N, F) into ``weight``
     (N, D) where ``has_s`` (else its ones: the same bits as T_k alone), times T_k's entries,
     applied to y = X~ theta_k (T, N, K, C) per bus over its ball, ReLU; rhs_tn (T, N) is X~
     folded by W_F, ``y`` (K, N, T C) the work array y is laid out in per order and bus, so
     each ball's sum runs over rows of T C values. Also the residual's input: the block input
-    x's time ``steps`` (T, N, F) into ``picked`` (T' N, F)."""
+    x's time ``steps`` (T, N, F) into ``picked`` (T' N, F). ``fold`` (N, F), ``lhs`` (N, T)
+    and ``logit`` (D,) are work arrays."""
     t_n, n, f = xa.shape
     if has_s:
-        fold = np.zeros((n, f), dtype=np.float32)                          # X~ w_1
+        for i in range(n):                                                 # X~ w_1
+            for q in range(f):
+                fold[i, q] = 0.0
         for t in range(t_n):
             wv = w_t[t]
             for i in range(n):
                 for q in range(f):
                     fold[i, q] += wv * xa[t, i, q]
-        lhs = np.zeros((n, t_n), dtype=np.float32)                         # (X~ w_1) W_2
-        for i in range(n):
+        for i in range(n):                                                 # (X~ w_1) W_2
+            for t in range(t_n):
+                lhs[i, t] = 0.0
             for q in range(f):
                 av = fold[i, q]
                 for t in range(t_n):
                     lhs[i, t] += av * w_ft[q, t]
-        logit = np.empty(weight.shape[1], dtype=np.float32)
         for i in range(n):
             m = n_valid[i]
             for d in range(m):
@@ -358,15 +370,15 @@ def _finish(tc, res, ln_w, ln_b, eps, h):
 
 
 @numba.njit(cache=True)
-def _head(x, hs, fold_w, fold_b, fc_w, fc_b, actor):
-    """Each grain's last output (T', N, C_t) folded per bus and the folds side by side
-    (N, 3 n_d), the output layer with ReLU (Eq. output_ASTGCN), then the actor on [x, y]:
-    the tanh action (1, 2 n_gen). Each fold is a sum over T' of per-step sums over C_t."""
+def _head(x, hs, fold_w, fold_b, fc_w, fc_b, actor, fused, part, step, v, action):
+    """Each grain's last output (T', N, C_t) folded per bus and the folds side by side into
+    ``fused`` (N 3 n_d,), the output layer with ReLU (Eq. output_ASTGCN), then the actor on
+    [x, y] (``v``): the tanh action into ``action`` (1, 2 n_gen). Each fold is a sum over T'
+    of per-step sums over C_t (``part``, ``step``: (n_d,)); each layer's products are rows
+    of its weights added, into the layer's own output array (``actor``: (W, b, out) each),
+    the inner loop over the outputs (vectorised, every sum's order kept)."""
     n = hs[0].shape[1]
     nd = fold_b[0].size
-    fused = np.empty(n * 3 * nd, dtype=np.float32)                         # (N, 3 n_d) flat
-    part = np.empty(nd, dtype=np.float32)
-    step = np.empty(nd, dtype=np.float32)
     for grain in range(3):
         h, w, b = hs[grain], fold_w[grain], fold_b[grain]
         t_out, _, co = h.shape
@@ -384,19 +396,19 @@ def _head(x, hs, fold_w, fold_b, fc_w, fc_b, actor):
                     part[c] += step[c]
             for c in range(nd):
                 fused[i * 3 * nd + grain * nd + c] = part[c] + b[c]
-    v = np.empty(x.size + fc_b.size, dtype=np.float32)                     # [x, y]
-    for q in range(x.size):
-        v[q] = x[q]
-    out = np.zeros(fc_b.size, dtype=np.float32)            # y, as rows of fc_w added
+    k = x.size
+    for q in range(v.size):                                                # [x, y]
+        v[q] = x[q] if q < k else 0.0
     for q in range(fused.size):
         av = fused[q]
-        for j in range(out.size):
-            out[j] += av * fc_w[q, j]
-    for j in range(out.size):
-        v[x.size + j] = max(out[j] + fc_b[j], np.float32(0.0))
+        for j in range(fc_b.size):
+            v[k + j] += av * fc_w[q, j]
+    for j in range(fc_b.size):
+        v[k + j] = max(v[k + j] + fc_b[j], np.float32(0.0))
     last = len(actor) - 1
-    for layer, (w, b) in enumerate(actor):
-        out = np.zeros(b.size, dtype=np.float32)
+    for layer, (w, b, out) in enumerate(actor):
+        for j in range(out.size):
+            out[j] = 0.0
         for q in range(v.size):
             av = v[q]
             for j in range(out.size):
@@ -404,10 +416,8 @@ def _head(x, hs, fold_w, fold_b, fc_w, fc_b, actor):
         for j in range(out.size):
             out[j] = out[j] + b[j] if layer == last else max(out[j] + b[j], np.float32(0.0))
         v = out
-    action = np.empty((1, v.size), dtype=np.float32)
     for j in range(v.size):
         action[0, j] = np.tanh(v[j])
-    return action
 
 
 def window_runs(keep: np.ndarray) -> np.ndarray:
