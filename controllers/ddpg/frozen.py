@@ -178,7 +178,7 @@ class FrozenPolicy:
             tuple((_f32(m.weight.T), _f32(m.bias), np.empty(m.out_features, _F32))
                   for m in linears),
             np.empty(n * 3 * nd, _F32), np.empty(nd, _F32), np.empty(nd, _F32),
-            np.empty(linears[0].in_features, _F32))
+            np.empty(enc.fc.out_features, _F32), np.empty(linears[0].in_features, _F32))
         self.n_actions = linears[-1].out_features
         self._inputs: tuple[torch.Tensor, ...] = ()
         self.head_args: tuple = ()
@@ -233,18 +233,19 @@ def _temporal(x, rhs_tn, u_n, u_fn, b_e, v_e, e_t, a, lhs, rhs, e):
     (T, N, F) and its features folded by U_F, rhs_tn (T, N); ``a`` (T, F), ``lhs`` (T, N),
     ``rhs`` (N, T) and ``e`` (T, T) are work arrays."""
     t_n, n, f = x.shape
-    for t in range(t_n):
+    for t in range(t_n):                 # rows as views in the inner loops: they vectorise
+        a_t, lhs_t = a[t], lhs[t]
         for q in range(f):
-            a[t, q] = 0.0
+            a_t[q] = 0.0
         for i in range(n):                                                 # U_1 X
-            u = u_n[i]
+            u, x_ti = u_n[i], x[t, i]
             for q in range(f):
-                a[t, q] += u * x[t, i, q]
-            lhs[t, i] = 0.0
+                a_t[q] += u * x_ti[q]
+            lhs_t[i] = 0.0
         for q in range(f):                                                 # (U_1 X) U_2
-            av = a[t, q]
+            av, u_q = a_t[q], u_fn[q]
             for i in range(n):
-                lhs[t, i] += av * u_fn[q, i]
+                lhs_t[i] += av * u_q[i]
     for s in range(t_n):                 # rhs_tn's transpose: the sums below run along its
         for i in range(n):               # rows, s innermost
             rhs[i, s] = rhs_tn[s, i]
@@ -253,9 +254,9 @@ def _temporal(x, rhs_tn, u_n, u_fn, b_e, v_e, e_t, a, lhs, rhs, e):
         for s in range(t_n):
             row[s] = 0.0
         for i in range(n):
-            av = lhs[t, i]
+            av, rhs_i = lhs[t, i], rhs[i]
             for s in range(t_n):
-                row[s] += av * rhs[i, s]
+                row[s] += av * rhs_i[s]
         for s in range(t_n):
             v = row[s] + b_e[t, s]
             row[s] = v_e[t, s] * (np.float32(1.0) / (np.float32(1.0) + np.exp(-v)))
@@ -291,15 +292,17 @@ def _graph(xa, rhs_tn, y_steps, nbr, n_valid, w_t, w_ft, v_s, b_s, has_s, coef, 
         for t in range(t_n):
             wv = w_t[t]
             for i in range(n):
+                fold_i, xa_ti = fold[i], xa[t, i]
                 for q in range(f):
-                    fold[i, q] += wv * xa[t, i, q]
+                    fold_i[q] += wv * xa_ti[q]
         for i in range(n):                                                 # (X~ w_1) W_2
+            lhs_i = lhs[i]
             for t in range(t_n):
-                lhs[i, t] = 0.0
+                lhs_i[t] = 0.0
             for q in range(f):
-                av = fold[i, q]
+                av, w_q = fold[i, q], w_ft[q]
                 for t in range(t_n):
-                    lhs[i, t] += av * w_ft[q, t]
+                    lhs_i[t] += av * w_q[t]
         for i in range(n):
             m = n_valid[i]
             for d in range(m):
@@ -370,13 +373,13 @@ def _finish(tc, res, ln_w, ln_b, eps, h):
 
 
 @numba.njit(cache=True)
-def _head(x, hs, fold_w, fold_b, fc_w, fc_b, actor, fused, part, step, v, action):
+def _head(x, hs, fold_w, fold_b, fc_w, fc_b, actor, fused, part, step, y, v, action):
     """Each grain's last output (T', N, C_t) folded per bus and the folds side by side into
     ``fused`` (N 3 n_d,), the output layer with ReLU (Eq. output_ASTGCN), then the actor on
     [x, y] (``v``): the tanh action into ``action`` (1, 2 n_gen). Each fold is a sum over T'
-    of per-step sums over C_t (``part``, ``step``: (n_d,)); each layer's products are rows
-    of its weights added, into the layer's own output array (``actor``: (W, b, out) each),
-    the inner loop over the outputs (vectorised, every sum's order kept)."""
+    of per-step sums over C_t (``part``, ``step``: (n_d,)); each product is rows of the
+    weights added into its own output array (``y``; ``actor``: (W, b, out) each), the inner
+    loop along a row (vectorised, every sum's order kept)."""
     n = hs[0].shape[1]
     nd = fold_b[0].size
     for grain in range(3):
@@ -390,29 +393,32 @@ def _head(x, hs, fold_w, fold_b, fc_w, fc_b, actor, fused, part, step, v, action
                     step[c] = 0.0
                 for q in range(co):
                     hv = h[s, i, q]
+                    row = w[s * co + q]
                     for c in range(nd):
-                        step[c] += hv * w[s * co + q, c]
+                        step[c] += hv * row[c]
                 for c in range(nd):
                     part[c] += step[c]
             for c in range(nd):
                 fused[i * 3 * nd + grain * nd + c] = part[c] + b[c]
     k = x.size
-    for q in range(v.size):                                                # [x, y]
-        v[q] = x[q] if q < k else 0.0
+    for j in range(y.size):
+        y[j] = 0.0
     for q in range(fused.size):
         av = fused[q]
-        for j in range(fc_b.size):
-            v[k + j] += av * fc_w[q, j]
-    for j in range(fc_b.size):
-        v[k + j] = max(v[k + j] + fc_b[j], np.float32(0.0))
+        row = fc_w[q]
+        for j in range(y.size):
+            y[j] += av * row[j]
+    for q in range(v.size):                                                # [x, y]
+        v[q] = x[q] if q < k else max(y[q - k] + fc_b[q - k], np.float32(0.0))
     last = len(actor) - 1
     for layer, (w, b, out) in enumerate(actor):
         for j in range(out.size):
             out[j] = 0.0
         for q in range(v.size):
             av = v[q]
+            row = w[q]
             for j in range(out.size):
-                out[j] += av * w[q, j]
+                out[j] += av * row[j]
         for j in range(out.size):
             out[j] = out[j] + b[j] if layer == last else max(out[j] + b[j], np.float32(0.0))
         v = out
