@@ -119,6 +119,67 @@ def test_engine_reads_the_weights_once():
     np.testing.assert_array_equal(engine(x, *_time_major(wins)), before)
 
 
+def test_engine_reads_its_inputs_in_place_and_returns_a_new_action():
+    """Called again with the same tensors (the controller's work arrays), the engine reads
+    their new values through the views it made on the first call; other tensors are taken up
+    as they come; each call returns an array of its own."""
+    net = load_case("ieee33")
+    policy = _policy(net, seed=2)
+    engine = FrozenPolicy.of(policy)
+    assert engine is not None
+    xa, wins_a = _windows(policy, 0)
+    xb, wins_b = _windows(policy, 1)
+    a, b = _time_major(wins_a), _time_major(wins_b)
+    want_a = engine(xa.clone(), *(w.clone() for w in a))
+    want_b = engine(xb.clone(), *(w.clone() for w in b))
+    assert not np.array_equal(want_a, want_b)
+    x, work = xa.clone(), [w.clone() for w in a]
+    got_a = engine(x, *work)
+    x.copy_(xb)
+    for w, new in zip(work, b):
+        w.copy_(new)
+    got_b = engine(x, *work)                                  # the same tensors, new values
+    np.testing.assert_array_equal(got_a, want_a)              # not overwritten by the next call
+    np.testing.assert_array_equal(got_b, want_b)
+    np.testing.assert_array_equal(engine(xa, *a), want_a)     # and other tensors again
+
+
+def test_engine_refuses_a_strided_window_naming_its_shape():
+    net = load_case("ieee33")
+    policy = _policy(net, seed=0)
+    engine = FrozenPolicy.of(policy)
+    assert engine is not None
+    x, wins = _windows(policy, 0)
+    recent, daily, weekly = _time_major(wins)
+    t, n, f = recent.shape[1:]
+    with pytest.raises(ValueError, match=rf"contiguous float32 tensor of \(1, {t}, {n}, {f}\), "
+                                         r"got torch.float32 .*\(strided\)"):
+        engine(x, wins[0].transpose(1, 2), daily, weekly)
+    with pytest.raises(ValueError, match=r"the state must be a contiguous float32 tensor"):
+        engine(x.double(), recent, daily, weekly)
+
+
+def test_each_kernel_compiles_once():
+    """Every kernel of the engine has one compiled signature after engines of two networks
+    and the block variants have run (a second one would be a second compile on a machine's
+    first run: a literal constant argument, a read-only or strided array)."""
+    from numba.core.dispatcher import Dispatcher
+
+    from twin.controllers.ddpg import frozen
+
+    for case, overrides in [("ieee33", {"attention": False}), ("ieee33", {"n_blocks": 2}),
+                            ("ieee118", {})]:
+        policy = _policy(load_case(case), seed=4, **overrides)
+        engine = FrozenPolicy.of(policy)
+        assert engine is not None
+        x, wins = _windows(policy, 0)
+        engine(x, *_time_major(wins))
+    kernels = {name: len(obj.signatures) for name, obj in vars(frozen).items()
+               if isinstance(obj, Dispatcher) and name != "fill_window"}
+    assert set(kernels) == {"_temporal", "_graph", "_finish", "_head"}
+    assert kernels == dict.fromkeys(kernels, 1)
+
+
 def _run(hours: int, seeds, **params):
     scenario = load_scenario(SCENARIOS / "year_118.yaml", hours=hours)
     tw = build(scenario, seeds=seeds, controller="ddpg", controller_params=params)

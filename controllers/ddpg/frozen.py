@@ -180,6 +180,7 @@ class FrozenPolicy:
             np.empty(n * 3 * nd, _F32), np.empty(nd, _F32), np.empty(nd, _F32),
             np.empty(enc.fc.out_features, _F32), np.empty(linears[0].in_features, _F32))
         self.n_actions = linears[-1].out_features
+        self.n_state = linears[0].in_features - enc.fc.out_features
         self._inputs: tuple[torch.Tensor, ...] = ()
         self.head_args: tuple = ()
 
@@ -198,10 +199,14 @@ class FrozenPolicy:
         return cls(policy)
 
     def _bind(self, inputs: tuple[torch.Tensor, ...]) -> None:
+        """Views of ``inputs`` (x and the three windows) for the kernels, checked: they read
+        without bounds checks."""
+        self._inputs = ()                    # until every block holds the new views
         x = inputs[0]
-        if x.dim() != 2 or x.shape[0] != 1 or x.dtype != torch.float32 or not x.is_contiguous():
+        if (x.shape != (1, self.n_state) or x.dtype != torch.float32
+                or not x.is_contiguous()):
             raise ValueError(f"FrozenPolicy: the state must be a contiguous float32 tensor of "
-                             f"(1, K), got {x.dtype} {tuple(x.shape)}")
+                             f"(1, {self.n_state}), got {x.dtype} {tuple(x.shape)}")
         for blocks, window in zip(self.grains, inputs[1:]):
             blocks[0].bind(window[0])
         self.head_args = (x[0].numpy(), *self._head_params)
