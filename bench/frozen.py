@@ -1,14 +1,17 @@
 """The ``ddpg`` frozen engine's compile on a machine's first run and its warm forward.
 
-Two figures for :class:`~twin.controllers.ddpg.frozen.FrozenPolicy` on the shipped ieee118
+Three figures for :class:`~twin.controllers.ddpg.frozen.FrozenPolicy` on the shipped ieee118
 policy (year_118), beside the earlier ones (issue 17):
 
 - ``compile``: in a subprocess whose ``NUMBA_CACHE_DIR`` is a fresh temporary folder, the
   engine built and called once on zeros as ``DDPGController.prepare_kernels`` does (and
-  ``fill_window`` on its work arrays), each kernel's exclusive compile seconds (the time in
-  ``Dispatcher.compile`` less the kernels it compiled inside), with its signature count.
-  A small kernel compiles first, outside the figures, so numba's own start-up is not charged
-  to the engine's first kernel (in a run the power flow's kernels come before it).
+  ``fill_window`` on its work arrays), each kernel's exclusive compile seconds (the compiling
+  thread's CPU time in ``Dispatcher.compile`` less the functions it compiled inside; wall
+  beside). A small kernel compiles first, outside the figures, so numba's own start-up is
+  not charged to the engine's first kernel; numba's own functions the kernels need (``np.empty``, ``max``) are listed apart.
+- ``run``: the same seconds inside 24 hours of ``twin.run year_118`` (no evaluation, no
+  plots), fresh cache: the power flow's kernels come first and share numba's functions with
+  the engine's, as in the main job (how the earlier figures were taken).
 - ``warm``: the median time of one ``engine(x, recent, daily, weekly)`` over the windows the
   controller built in ``--hours`` hours of year_118 (the twin run under ``ddpg``), each
   window set called ``--repeats`` times in turn (``time.perf_counter``).
@@ -21,8 +24,8 @@ before and after) and fails only where ``--check`` finds a difference.
 
 Run from the repository root::
 
-    python bench/frozen.py                      # both figures
-    python bench/frozen.py --only compile
+    python bench/frozen.py                      # all three figures
+    python bench/frozen.py --only run
     python bench/frozen.py --only warm --hours 200 --save /tmp/windows.npz
     python bench/frozen.py --only warm --check /tmp/windows.npz
 """
@@ -53,7 +56,7 @@ cache, inside the main job (issue 17, 5.6 s in all)."""
 EARLIER_WARM_MS = 0.87
 """The warm forward before the rewrite, in a tight loop (ms, issue 17)."""
 
-PROBE = """
+HOOK = """
 import json, sys, time
 import numba
 from numba.core.dispatcher import Dispatcher
@@ -62,20 +65,25 @@ spent, stack = {}, []
 plain = Dispatcher.compile
 
 def timed(self, sig):
-    stack.append(0.0)
-    t0 = time.perf_counter()
+    stack.append([0.0, 0.0])
+    t0, c0 = time.perf_counter(), time.thread_time()
     try:
         return plain(self, sig)
     finally:
-        took = time.perf_counter() - t0
+        took = [time.perf_counter() - t0, time.thread_time() - c0]
         inner = stack.pop()
         if stack:
-            stack[-1] += took
+            stack[-1] = [a + b for a, b in zip(stack[-1], took)]
         name = self.py_func.__module__ + ":" + self.py_func.__qualname__
-        spent[name] = spent.get(name, 0.0) + took - inner
+        was = spent.get(name, [0.0, 0.0])
+        spent[name] = [w + t - i for w, t, i in zip(was, took, inner)]
 
 Dispatcher.compile = timed
+import numpy as np
+"""
+"""A hook on numba's compile: exclusive seconds per function, into ``spent``."""
 
+ENGINE = HOOK + """
 @numba.njit
 def _start(a):
     total = 0.0
@@ -83,18 +91,14 @@ def _start(a):
         total += v
     return total
 
-import numpy as np
 _start(np.zeros(3))
-spent.clear()
-
 from twin.grid import load_case
 from twin.controllers.ddpg.controller import DDPGController
 from twin.controllers.ddpg import frozen as fz
+import torch
 ctrl = DDPGController(load_case("ieee118"))
 engine = fz.FrozenPolicy(ctrl.policy)
-counts_before = {n: spent.get(n, 0.0) for n in spent}
 spent.clear()
-import torch
 torch.set_num_threads(1)
 n, f = ctrl.policy.keep.shape
 k = ctrl.flat_keep.size
@@ -105,37 +109,48 @@ t0 = time.perf_counter()
 for t, w in zip(ctrl._grain_sizes, windows):
     fz.fill_window(hist, np.zeros(t, dtype=np.int64), ctrl._runs, w.numpy().reshape(t, -1))
 engine(torch.zeros((1, k + k_h)), *windows)
-wall = time.perf_counter() - t0
-sigs = {name: len(obj.signatures) for name, obj in vars(fz).items()
-        if isinstance(obj, Dispatcher)}
-print(json.dumps({"spent": spent, "signatures": sigs, "wall": wall}))
+print(json.dumps({"spent": spent, "wall": time.perf_counter() - t0}))
 """
+"""The engine alone: built, then called once on zeros (a small kernel first, outside)."""
+
+RUN = HOOK + """
+import tempfile
+from twin.run import main
+with tempfile.TemporaryDirectory(prefix="twin-frozen-run-") as out:
+    t0 = time.perf_counter()
+    main(["year_118", "--hours", "24", "--no-eval", "--no-plots", "--quiet",
+          "--out", out + "/year_118"])
+print(json.dumps({"spent": spent, "wall": time.perf_counter() - t0}))
+"""
+"""The whole path: 24 hours of year_118 under ddpg (twin.run, no evaluation, no plots)."""
+
+ENGINE_MODULE = "twin.controllers.ddpg.frozen:"
 
 
-def compile_figures() -> None:
+def compile_figures(probe: str, what: str) -> None:
     with tempfile.TemporaryDirectory(prefix="twin-frozen-cache-") as cache:
         env = {**os.environ, "NUMBA_CACHE_DIR": cache}
-        done = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True,
+        done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
                               env=env, cwd=ROOT, timeout=900)
     if done.returncode != 0:
         raise SystemExit(f"bench/frozen.py: the compile probe failed:\n{done.stderr[-3000:]}")
     got = json.loads(done.stdout.strip().splitlines()[-1])
-    spent = {name.split(":", 1)[1]: s for name, s in got["spent"].items()
-             if name.startswith("twin.controllers.ddpg.frozen:")}
-    other = {name: s for name, s in got["spent"].items()
-             if not name.startswith("twin.controllers.ddpg.frozen:")}
-    others = sum(other.values())
-    print("compile, cold cache (exclusive seconds per kernel; signatures; earlier in the main job)")
-    for name in sorted(set(spent) | set(EARLIER_COMPILE_S), key=lambda k: -spent.get(k, 0.0)):
+    cpu = {name.split(":", 1)[1]: s[1] for name, s in got["spent"].items()
+           if name.startswith(ENGINE_MODULE)}
+    wall = sum(s[0] for name, s in got["spent"].items() if name.startswith(ENGINE_MODULE))
+    other = {name: s[1] for name, s in got["spent"].items() if not name.startswith(ENGINE_MODULE)}
+    print(f"compile, cold cache, {what}: the engine's kernels, exclusive CPU seconds of the "
+          "compiling thread (a busy machine stretches wall time, not these); earlier: wall "
+          "seconds in the main job, issue 17")
+    for name in sorted(set(cpu) | set(EARLIER_COMPILE_S), key=lambda k: -cpu.get(k, 0.0)):
         earlier = EARLIER_COMPILE_S.get(name)
-        print(f"  {name:<14} {spent.get(name, 0.0):6.2f} s  "
-              f"{got['signatures'].get(name, 0):2d} sig  "
+        print(f"  {name:<14} {cpu.get(name, 0.0):6.2f} s  "
               f"{'' if earlier is None else f'(earlier {earlier:.2f} s)'}")
-    print(f"  {'engine total':<14} {sum(spent.values()):6.2f} s          "
-          f"(earlier {sum(EARLIER_COMPILE_S.values()):.2f} s); other kernels {others:.2f} s; "
-          f"first call's wall {got['wall']:.2f} s")
+    print(f"  {'engine total':<14} {sum(cpu.values()):6.2f} s  "
+          f"(earlier {sum(EARLIER_COMPILE_S.values()):.2f} s), wall {wall:.2f} s; every other "
+          f"function compiled {sum(other.values()):.2f} s CPU; whole probe {got['wall']:.2f} s wall")
     top = sorted(other.items(), key=lambda kv: -kv[1])[:3]
-    print("  other kernels (numba's own, compiled for the engine's): "
+    print("  the other functions' largest: "
           + ", ".join(f"{name} {s:.2f} s" for name, s in top))
 
 
@@ -209,17 +224,21 @@ def warm_figures(hours: int, repeats: int, save: str | None, check: str | None) 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--only", choices=("compile", "warm"))
+    parser.add_argument("--only", choices=("compile", "run", "warm"),
+                        help="compile: the engine alone; run: the compile inside 24 h of "
+                             "twin.run (slower); warm: the warm forward (default: all three)")
     parser.add_argument("--hours", type=int, default=200)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--save")
     parser.add_argument("--check")
     args = parser.parse_args()
     print(yardstick_line("before"))
-    if args.only != "warm":
-        compile_figures()
+    if args.only in (None, "compile"):
+        compile_figures(ENGINE, "the engine alone")
+    if args.only in (None, "run"):
+        compile_figures(RUN, "24 h of twin.run year_118")
     rc = 0
-    if args.only != "compile":
+    if args.only in (None, "warm"):
         rc = warm_figures(args.hours, args.repeats, args.save, args.check)
     print(yardstick_line("after"))
     return rc

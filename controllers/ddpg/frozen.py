@@ -8,7 +8,9 @@ model (Eqs. temporal_att to output_ASTGCN, the actor of Eq. action) time-major: 
 component the attention and the graph convolution on each bus's ball only
 (:class:`~twin.controllers.ddpg.stblock.Graph`) in numba kernels, X E, X~ theta and the
 temporal convolution as three products on torch's BLAS, then one kernel for the fold, the
-output layer and the actor. The arithmetic is the model's but not torch's summation order, so
+output layer and the actor. Four kernels in all, explicit loops of one compiled signature
+each (a machine's first run compiles them: see the note above them), fed argument tuples
+made once. The arithmetic is the model's but not torch's summation order, so
 the action is not bit for bit the torch path's: within a few 1e-6 (tests/test_ddpg_frozen.py
 pins it; the closed-loop figures are in docs/ddpg.md, "Cost").
 
