@@ -223,7 +223,7 @@ class FrozenPolicy:
         for block in self.blocks:
             block()
         action = np.empty((1, self.n_actions), _F32)
-        _head(*self.head_args, action)
+        _head(*self.head_args + (action,))
         return action
 
 
