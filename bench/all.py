@@ -60,7 +60,7 @@ class Figure:
 
 BEFORE = {  # the figures, measured on this machine near the reference speed
     "main job (warm cache)": (20.0, 58.5),       # 56-61 s
-    "main job (cold cache)": (35.0, None),
+    "main job (cold cache)": (35.0, 46.0),       # 76.5 s at 0.59 (2026-12-18, before this change)
     "nominal year: run": (3.0, 6.9),             # 6.6-7.2 s
     "nominal year: whole command": (6.0, None),
     "100 weather-years": (20.0, 51.9),

@@ -178,21 +178,28 @@ class _Share:
         self.mine: list[int] = []
         self.claims: Any = None
         self.proc: Any = None
+        self.tried = False
         self.helped = 0
 
     def start(self) -> None:
-        if self.proc is not None:
+        if self.tried:
             return
+        self.tried = True
         ctx = multiprocessing.get_context("spawn")
         self.claims = ctx.Array("b", self.n)
         for i in self.mine:
             self.claims[i] = _MINE
-        self.proc = ctx.Process(target=_helper_main, args=(self.helper, self.claims),
-                                name="twin-kernels", daemon=True)
-        self.proc.start()
+        proc = ctx.Process(target=_helper_main, args=(self.helper, self.claims),
+                           name="twin-kernels", daemon=True)
+        try:
+            proc.start()
+        except Exception:                        # noqa: BLE001 (e.g. a recipe that does not
+            self.claims = None                   # pickle): this process does it all, as before
+            return
+        self.proc = proc
 
     def claim(self, i: int) -> bool:
-        if self.claims is None:
+        if self.proc is None:
             self.mine.append(i)
             return True
         with self.claims.get_lock():
