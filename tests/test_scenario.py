@@ -106,7 +106,16 @@ def _cli(*args, cwd):
                           text=True, cwd=cwd)
 
 
-def test_cli_bad_scenario_exits_2_and_writes_nothing(tmp_path):
+def test_cli_bad_scenario_exits_2_and_writes_nothing(tmp_path, monkeypatch, capsys):
+    """The command's exit status once in a process of its own; the other cases call its
+    ``main`` here (the status the command exits with), in the same directory."""
+    from twin.run import main
+
+    def in_process(*args):
+        capsys.readouterr()
+        code = main(list(args))
+        return code, capsys.readouterr().err
+
     bad = tmp_path / "bad.yaml"
     bad.write_text("network: ieee33\nhours: 24\ncontroller: nominl\nfaults:\n"
                    "  - {generator: X1, start_h: 1}\nspeed: fast\n")
@@ -114,16 +123,18 @@ def test_cli_bad_scenario_exits_2_and_writes_nothing(tmp_path):
     assert res.returncode == 2
     assert "speed: unknown key" in res.stderr
     assert not (tmp_path / "out").exists() and not (tmp_path / "results").exists()
+    monkeypatch.chdir(tmp_path)
     bad.write_text("network: ieee33\nhours: 24\ncontroller: nominl\nfaults:\n"
                    "  - {generator: X1, start_h: 1}\n")
-    res = _cli(str(bad), "--out", str(tmp_path / "out"), cwd=tmp_path)
-    assert res.returncode == 2
-    assert "2 problems" in res.stderr and "nominl" in res.stderr and "X1" in res.stderr
+    code, err = in_process(str(bad), "--out", str(tmp_path / "out"))
+    assert code == 2
+    assert "2 problems" in err and "nominl" in err and "X1" in err
     assert not (tmp_path / "out").exists()
-    res = _cli(str(tmp_path / "absent.yaml"), cwd=tmp_path)
-    assert res.returncode == 2 and "scenario file not found" in res.stderr
-    res = _cli(str(bad), "--controller", "no.such:Thing", cwd=tmp_path)
-    assert res.returncode == 2 and "cannot import" in res.stderr
+    code, err = in_process(str(tmp_path / "absent.yaml"))
+    assert code == 2 and "scenario file not found" in err
+    code, err = in_process(str(bad), "--controller", "no.such:Thing")
+    assert code == 2 and "cannot import" in err
+    assert not (tmp_path / "out").exists() and not (tmp_path / "results").exists()
 
 
 def test_cli_short_run_writes_the_results_folder(tmp_path):
