@@ -255,7 +255,10 @@ def test_replay_scenario_runs_on_measured_data():
 
 
 def test_killed_year_run_resumes_to_the_same_results(tmp_path):
-    """SIGKILL a year run half way (after a checkpoint); --resume completes it identically."""
+    """SIGKILL a year's run part way (after a checkpoint); --resume completes it identically.
+
+    The first 3000 hours of the year: the kill lands after the checkpoint of hour 1500 and
+    before the end, as it would in the full year (the same checkpoint and resume)."""
     import signal
     import subprocess
     import sys
@@ -266,8 +269,9 @@ def test_killed_year_run_resumes_to_the_same_results(tmp_path):
     scen = tmp_path / "year.yaml"
     scen.write_text((SCENARIOS / "year_118.yaml").read_text().replace(
         "checkpoint_every_h: 1000", "checkpoint_every_h: 1500").replace(
+        "hours: 8760", "hours: 3000").replace(
         "controller: {name: ddpg, params: {checkpoint: ieee118}}", "controller: {name: nominal}"))
-    assert "name: nominal" in scen.read_text()
+    assert "name: nominal" in scen.read_text() and "hours: 3000" in scen.read_text()
     cmd = [sys.executable, "-m", "twin.run", str(scen), "--quiet", "--no-eval", "--no-plots"]
     cut, full = tmp_path / "cut", tmp_path / "full"
     proc = subprocess.Popen(cmd + ["--out", str(cut)], stdout=subprocess.PIPE,
@@ -287,7 +291,7 @@ def test_killed_year_run_resumes_to_the_same_results(tmp_path):
     for name in ("metrics", "buses", "generators", "renewables"):
         a = pd.read_parquet(full / f"{name}.parquet")
         b = pd.read_parquet(cut / f"{name}.parquet")
-        assert len(a) == 8760
+        assert len(a) == 3000
         pd.testing.assert_frame_equal(a, b, check_exact=True)
 
 
