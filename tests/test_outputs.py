@@ -256,25 +256,13 @@ def test_device_columns_carry_their_ports_units(tmp_path):
     assert (df.filter(like="battery_").dtypes == np.float64).all()
 
 
-def test_figures_drawn_beside_the_year_are_the_ones_drawn_here(short33, tmp_path, monkeypatch):
+def test_figures_drawn_beside_the_year_are_the_ones_drawn_here(short33, short_cli_runs,
+                                                               tmp_path, monkeypatch):
     """With the protocol in a second process, that process draws a share of the figures: the
     same files, byte for byte, as a serial run draws (both as a user starts them: fresh
-    processes, whose plotting state no earlier test has touched); and where it fails, this
-    process draws its share itself."""
-    text = (SCENARIOS / "short_33.yaml").read_text()
-    old = "evaluation: {episodes: 8, episode_hours: 24, seed: 1}"
-    assert old in text
-    scenario = tmp_path / "short.yaml"
-    scenario.write_text(text.replace(old, "evaluation: {episodes: 2, episode_hours: 4, seed: 1}"))
-    runs = {}
-    for how, flags in (("serial", ["--serial"]), ("beside", [])):
-        runs[how] = tmp_path / how
-        done = subprocess.run([sys.executable, "-m", "twin.run", str(scenario), "--hours", "30",
-                               "--quiet", "--out", str(runs[how]), *flags],
-                              capture_output=True, text=True, timeout=600)
-        assert done.returncode == 0, done.stderr
-        summary = json.loads((runs[how] / "summary.json").read_text())
-        assert summary["evaluation"]["n_episodes"] == 2
+    processes, whose plotting state no earlier test has touched: ``short_cli_runs``); and where
+    it fails, this process draws its share itself."""
+    runs = short_cli_runs
     pngs = sorted(p.name for p in runs["serial"].glob("*.png"))
     assert len(pngs) == 5 and set(twin_run.BESIDE_FIGURES) < {p[:-4] for p in pngs}
     for name in pngs:

@@ -137,11 +137,10 @@ def test_cli_bad_scenario_exits_2_and_writes_nothing(tmp_path, monkeypatch, caps
     assert not (tmp_path / "out").exists() and not (tmp_path / "results").exists()
 
 
-def test_cli_short_run_writes_the_results_folder(tmp_path):
-    out = tmp_path / "r"
-    res = _cli(str(SCENARIOS / "short_33.yaml"), "--out", str(out), "--hours", "30", "--quiet",
-               cwd=tmp_path)
-    assert res.returncode == 0, res.stderr
+def test_cli_short_run_writes_the_results_folder(short_cli_runs):
+    """30 hours of short_33 by ``python -m twin.run`` in a fresh process, from an empty
+    directory (the run of ``short_cli_runs`` as a user starts it, no flags)."""
+    out = short_cli_runs["beside"]
     import json
 
     import pandas as pd
