@@ -100,11 +100,15 @@ def test_cli_prints_summary_and_writes_csv(tmp_path):
     assert branch.p_loss_mw.sum() == pytest.approx(1.29809, abs=1e-5)
 
 
-def test_cli_exit_codes_for_divergence_and_bad_input():
-    diverged = run_cli("case118zh", "--load-scale", "4")
-    assert diverged.returncode == 1 and "DID NOT CONVERGE" in diverged.stdout
-    bad = run_cli("case999")
-    assert bad.returncode == 2 and "unknown case 'case999'" in bad.stderr
+def test_cli_exit_codes_for_divergence_and_bad_input(capsys):
+    """The statuses its ``main`` returns, which the command exits with (the process itself is
+    started by the test above)."""
+    from twin.grid.__main__ import main
+
+    assert main(["case118zh", "--load-scale", "4"]) == 1
+    assert "DID NOT CONVERGE" in capsys.readouterr().out
+    assert main(["case999"]) == 2
+    assert "unknown case 'case999'" in capsys.readouterr().err
 
 
 def test_a_system_loaded_again_is_its_own_copy_of_the_same_network(tmp_path, monkeypatch):
