@@ -351,17 +351,21 @@ def test_comparison_controllers_are_checked_by_compare_only(tmp_path, capsys):
 
 
 def test_a_base_install_without_torch_runs_year_33_under_nominal(tmp_path):
+    """One process without torch: the nominal run, then the ddpg one refused (each main's
+    status printed in turn)."""
     script = ("import sys; sys.modules['torch'] = None; sys.modules['safetensors'] = None\n"
               "from twin.run import main\n"
-              "sys.exit(main(sys.argv[1:]))\n")
-    base = [sys.executable, "-c", script, str(SCENARIOS / "year_33.yaml"), "--hours", "3",
-            "--quiet", "--no-eval", "--no-plots", "--out"]
+              "*base, out_a, out_b = sys.argv[1:]\n"
+              "print(main([*base, out_a]))\n"
+              "print(main([*base, out_b, '--controller', 'ddpg']))\n")
+    args = [str(SCENARIOS / "year_33.yaml"), "--hours", "3", "--quiet", "--no-eval",
+            "--no-plots", "--out"]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    res = subprocess.run(base + [str(tmp_path / "a")], capture_output=True, text=True, env=env)
+    res = subprocess.run([sys.executable, "-c", script, *args, str(tmp_path / "a"),
+                          str(tmp_path / "b")], capture_output=True, text=True, env=env)
     assert res.returncode == 0, res.stderr
-    res = subprocess.run(base + [str(tmp_path / "b"), "--controller", "ddpg"],
-                         capture_output=True, text=True, env=env)
-    assert res.returncode == 2
+    assert res.stdout.splitlines()[-2:] == ["0", "2"], res.stdout + res.stderr
+    assert (tmp_path / "a" / "summary.json").is_file() and not (tmp_path / "b").exists()
     assert "--controller: controller 'ddpg' needs the package 'torch'" in res.stderr
     assert "pip install" in res.stderr and "Traceback" not in res.stderr
 
