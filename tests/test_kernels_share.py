@@ -16,6 +16,7 @@ import pytest
 
 import twin.kernels as kernels
 from twin.grid import load_case
+from twin import machine
 from twin.machine import cpus
 
 N_TASKS = 10
@@ -60,7 +61,7 @@ def _runs(log: Path) -> list[tuple[int, int]]:
 def free_cpu(monkeypatch):
     if cpus() < 2:
         pytest.skip("the helper needs a second CPU")
-    monkeypatch.setattr(os, "getloadavg", lambda: (0.0, 0.0, 0.0))     # a free second CPU
+    monkeypatch.setattr(kernels, "idle_cpus", lambda: 2.0)             # a free second CPU
     calls = iter(range(1, 10 ** 6))
     monkeypatch.setattr(kernels, "_misses", lambda: next(calls))      # "compiling": the helper starts
     monkeypatch.delenv("TWIN_KERNEL_HELPER", raising=False)
@@ -83,6 +84,11 @@ def test_helper_takes_a_share_from_the_back_and_the_run_readies_every_task(tmp_p
     assert all(pid == os.getpid() for pid, _ in runs[first_theirs + len(theirs):])
 
 
+def test_idle_cpus_reads_the_machine():
+    idle = machine.idle_cpus(0.05)
+    assert idle is None or 0.0 <= idle <= cpus() + 1e-9
+
+
 def test_no_helper_when_switched_off_or_busy(tmp_path, free_cpu, monkeypatch):
     for setting in ("env", "busy"):
         log = tmp_path / f"{setting}.log"
@@ -91,7 +97,7 @@ def test_no_helper_when_switched_off_or_busy(tmp_path, free_cpu, monkeypatch):
             if setting == "env":
                 m.setenv("TWIN_KERNEL_HELPER", "0")
             else:
-                m.setattr(os, "getloadavg", lambda: (float(cpus()), 0.0, 0.0))
+                m.setattr(kernels, "idle_cpus", lambda: 1.0)
             prep = kernels.prepare(load_case("ieee33"), _parts(log), notice=False,
                                    helper=partial(build_again, str(log)))
         assert {pid for pid, _ in _runs(log)} == {os.getpid()}

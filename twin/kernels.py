@@ -47,7 +47,7 @@ from twin.grid import kernels as grid_kernels
 from twin.grid.kernels import NOTICE_AFTER_S, KernelPrep
 from twin.grid.network import Network
 from twin.grid.powerflow import PARALLEL_ROWS
-from twin.machine import cpus
+from twin.machine import cpus, idle_cpus
 
 __all__ = ["prepare", "tasks", "dispatchers", "signature_counts"]
 
@@ -133,7 +133,7 @@ def prepare(net: Network, parts: Iterable[object] = (), *, batch: int = 1, metho
         timer.daemon = True
         timer.start()
     t0 = time.perf_counter()
-    share = _Share(len(todo), helper) if helper is not None and _can_help() else None
+    share = _Share(len(todo), helper) if helper is not None else None
     first, _PREPARED[0] = not _PREPARED[0], True
     try:
         if share is not None and first and misses > 0:
@@ -160,14 +160,19 @@ def prepare(net: Network, parts: Iterable[object] = (), *, batch: int = 1, metho
 
 
 def _can_help() -> bool:
-    """A second CPU that is free (the load average under the CPUs less one half: on a busy
-    machine a helper only takes time from this process), a process that may start one (a
-    pool's worker, e.g. the protocol's beside the year, may not), and no
-    ``TWIN_KERNEL_HELPER=0`` in the environment."""
+    """No ``TWIN_KERNEL_HELPER=0`` in the environment, a process that may start one (a pool's
+    worker, e.g. the protocol's beside the year, may not), and a second CPU that is free: at
+    least 1.5 CPUs idle over a tenth of a second (this one's included), or where that cannot
+    be read, a load average under the CPUs less one half. On a busy machine a helper only
+    takes time from this process."""
     n = cpus()
-    return (os.environ.get("TWIN_KERNEL_HELPER", "1") != "0" and n >= 2
-            and not multiprocessing.current_process().daemon
-            and (not hasattr(os, "getloadavg") or os.getloadavg()[0] < n - 0.5))
+    if (os.environ.get("TWIN_KERNEL_HELPER", "1") == "0" or n < 2
+            or multiprocessing.current_process().daemon):
+        return False
+    idle = idle_cpus()
+    if idle is not None:
+        return idle >= 1.5
+    return not hasattr(os, "getloadavg") or os.getloadavg()[0] < n - 0.5
 
 
 class _Share:
@@ -185,6 +190,8 @@ class _Share:
         if self.tried:
             return
         self.tried = True
+        if not _can_help():                      # asked once, when a compile is under way
+            return
         ctx = multiprocessing.get_context("spawn")
         self.claims = ctx.Array("b", self.n)
         for i in self.mine:
