@@ -159,10 +159,25 @@ def test_engine_refuses_a_strided_window_naming_its_shape():
         engine(x.double(), recent, daily, weekly)
 
 
+def _structure(t):
+    """A numba argument type with what would make a second compile of the same structure
+    taken out: an array's layout and read-only flag, a literal's value."""
+    from numba.core import types
+
+    t = types.unliteral(t)
+    if isinstance(t, types.Array):
+        return ("array", str(t.dtype), t.ndim)
+    if isinstance(t, types.BaseTuple):
+        return tuple(_structure(e) for e in t.types)
+    return str(t)
+
+
 def test_each_kernel_compiles_once():
-    """Every kernel of the engine has one compiled signature after engines of two networks
-    and the block variants have run (a second one would be a second compile on a machine's
-    first run: a literal constant argument, a read-only or strided array)."""
+    """Every kernel of the engine has one compiled signature per structure of its arguments
+    after engines of two networks and the block variants have run (a second one would be a
+    second compile on a machine's first run: a literal constant argument, a read-only or
+    strided array). Other tests in this process may have compiled other structures (an actor
+    of another depth is another tuple type); those are one signature each too."""
     from numba.core.dispatcher import Dispatcher
 
     from twin.controllers.ddpg import frozen
@@ -174,10 +189,12 @@ def test_each_kernel_compiles_once():
         assert engine is not None
         x, wins = _windows(policy, 0)
         engine(x, *_time_major(wins))
-    kernels = {name: len(obj.signatures) for name, obj in vars(frozen).items()
+    kernels = {name: obj.signatures for name, obj in vars(frozen).items()
                if isinstance(obj, Dispatcher) and name != "fill_window"}
     assert set(kernels) == {"_temporal", "_graph", "_finish", "_head"}
-    assert kernels == dict.fromkeys(kernels, 1)
+    for name, sigs in kernels.items():
+        shapes = [tuple(_structure(t) for t in sig) for sig in sigs]
+        assert sigs and len(set(shapes)) == len(shapes), f"{name}: {sigs}"
 
 
 def _run(hours: int, seeds, **params):
