@@ -181,9 +181,13 @@ def metaheuristic_steps(steps: int) -> list[Figure]:
 
 
 def kernel_prep() -> list[Figure]:
-    code = ("from twin.grid import load_case; from twin.grid.kernels import prepare; "
-            "import json; p = prepare(load_case('ieee118'), notice=False); "
-            "print(json.dumps([p.seconds, p.compiled]))")
+    # the case's ratings come from a power flow, so reading it readies the kernels first (the
+    # figure includes reading the case, about 0.25 s here):
+    # timed together, and "compiled" by numba's own count of cache misses
+    code = ("import json, time; from twin.grid import kernels as k; "
+            "from twin.grid import load_case; t0 = time.perf_counter(); m = k._misses(); "
+            "p = k.prepare(load_case('ieee118'), notice=False); "
+            "print(json.dumps([time.perf_counter() - t0, k._misses() > m or p.compiled]))")
     figs = []
     with tempfile.TemporaryDirectory(prefix="twin-numba-") as cache:
         env = {**os.environ, "NUMBA_CACHE_DIR": cache}
