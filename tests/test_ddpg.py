@@ -409,13 +409,14 @@ def test_controller_windows_and_mapping_are_the_plain_constructions_bit_for_bit(
     between hours, X_t's constants gathered once, Z_t standardised in place, the commitment
     alone) decides exactly as the plain construction: zeroed (B, T, N F') windows permuted
     to (B, N, F', T) through Policy.act_normalised, and ExternalController.act. Both a v
-    policy trained here and the shipped q policy (Z_t, the correction step)."""
+    policy trained here and the shipped q policy (Z_t, the correction step). The torch path
+    (``engine: torch``; the engine's windows: tests/test_ddpg_frozen.py)."""
     from twin.controllers.ddpg.networks import NormalisedPolicy
 
     path = str(trained[1]) if policy == "trained" else policy
     scenario = load_scenario(SCENARIOS / "short_33.yaml")
     twin = build(scenario, seeds=[5, 6, 7], controller=CONTROLLER,
-                 controller_params={"checkpoint": path})
+                 controller_params={"checkpoint": path, "engine": "torch"})
     twin.setup()
     twin.run(20)
     ctrl, stage = twin.controller, twin.components["controller"]
@@ -629,7 +630,8 @@ def test_traced_policy_decides_exactly_as_the_eager_one(trained):
     actions = {}
     for trace in (True, False):
         tw = build(scenario, seeds=[1, 2], controller=CONTROLLER,
-                   controller_params={"checkpoint": str(path), "trace": trace})
+                   controller_params={"checkpoint": str(path), "trace": trace,
+                                      "engine": "torch"})
         tw.setup()
         seen = []
         tw.run(6, [lambda t, out, seen=seen: seen.append(np.array(tw.controller.last_action))])

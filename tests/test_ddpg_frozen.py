@@ -152,7 +152,7 @@ def test_engine_refuses_a_strided_window_naming_its_shape():
     x, wins = _windows(policy, 0)
     recent, daily, weekly = _time_major(wins)
     t, n, f = recent.shape[1:]
-    with pytest.raises(ValueError, match=rf"contiguous float32 tensor of \(1, {t}, {n}, {f}\), "
+    with pytest.raises(ValueError, match=rf"contiguous float32 tensor of \(B, {t}, {n}, {f}\), "
                                          r"got torch.float32 .*\(strided\)"):
         engine(x, wins[0].transpose(1, 2), daily, weekly)
     with pytest.raises(ValueError, match=r"the state must be a contiguous float32 tensor"):
@@ -229,14 +229,18 @@ def test_shipped_policy_on_year_118_hours_within_rounding():
     assert worst[0] <= TOL
 
 
-def test_torch_engine_and_batches_keep_the_torch_path_bit_for_bit():
-    """``engine: torch`` never builds the engine; a batch of two takes the torch path even
-    with the engine on, and decides exactly as ``engine: torch``."""
-    ctrl_t, a_t = _run(3, [118, 119], engine="torch")
+def test_a_batch_acts_on_each_scenario_as_alone_bit_for_bit():
+    """With the engine on, a batch of two scenarios decides for each as that scenario alone
+    does, bit for bit (the twin's batched-equals-lone rule: the engine runs row by row);
+    ``engine: torch`` never builds the engine and keeps the channels-last torch path."""
     ctrl_f, a_f = _run(3, [118, 119])
-    assert ctrl_t._frozen is None and ctrl_f._frozen is not None
-    assert ctrl_f._work is not None and ctrl_f._work.layout == "bus"
-    np.testing.assert_array_equal(a_f, a_t)
+    alone = [_run(3, [seed])[1] for seed in (118, 119)]
+    assert ctrl_f._frozen is not None and ctrl_f._work is not None
+    assert ctrl_f._work.layout == "time" and a_f.shape[1] == 2
+    np.testing.assert_array_equal(a_f, np.concatenate(alone, axis=1))
+    ctrl_t, a_t = _run(3, [118, 119], engine="torch")
+    assert ctrl_t._frozen is None and ctrl_t._work is not None and ctrl_t._work.layout == "bus"
+    assert not np.array_equal(a_t, a_f)                   # another summation order
 
 
 def test_bad_engine_is_refused_naming_the_choices():

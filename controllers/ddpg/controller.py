@@ -39,11 +39,12 @@ SNAP = 0.2
 or 1 are set to it (measured, README "The learning controller")."""
 
 ENGINES = ("frozen", "torch")
-"""Values of the ``ddpg`` parameter ``engine``: ``"frozen"`` (default) acts for one scenario
-with :class:`~twin.controllers.ddpg.frozen.FrozenPolicy`, the policy's weights in compiled
-kernels (about 2x faster, actions within ~1e-6 of torch's: docs/ddpg.md, "Cost"); ``"torch"``
-keeps the traced torch forward, the arithmetic training sees. Batches of more than one
-scenario always take the torch path."""
+"""Values of the ``ddpg`` parameter ``engine``: ``"frozen"`` (default) acts with
+:class:`~twin.controllers.ddpg.frozen.FrozenPolicy`, the policy's weights in compiled kernels,
+scenario by scenario (about 2x faster than torch at B = 1 and at B = 100, actions within
+~1e-6 of torch's: docs/ddpg.md, "Cost"; a batch's rows are bit for bit the scenarios alone);
+``"torch"`` keeps the traced torch forward on all B scenarios at once, the arithmetic training
+sees."""
 
 
 def snap_bounds(a: np.ndarray, units: np.ndarray, snap: float) -> np.ndarray:
@@ -76,9 +77,10 @@ class DDPGController(Controller):
     scenario, normalised as they come in; assembles the recent, daily and
     weekly windows (before enough hours exist, the missing ones are the oldest
     X available: a run starting cold has no history); runs encoder and actor
-    on all B scenarios at once (traced, on one torch thread unless ``threads`` says
-    otherwise: ``threads``, ``trace``; for one scenario the frozen engine of ``engine``,
-    :data:`ENGINES`); and maps the tanh action onto the hour's bounds with
+    scenario by scenario in the frozen engine (``engine``, :data:`ENGINES`), or with
+    ``engine: torch`` on all B scenarios at once (traced, on one torch thread unless
+    ``threads`` says otherwise: ``threads``, ``trace``); and maps the tanh action onto the
+    hour's bounds with
     :class:`twin.env.ExternalController` (the environment's mapping itself).
     At the first hour there is no last observation: its own load stands in.
 
@@ -200,7 +202,7 @@ class DDPGController(Controller):
         k_h = 0 if self.policy.hour is None else self.policy.hour.size
         work = _HourBuffers(1, n, f, self._grain_sizes, self.flat_keep.size, k_h, "time")
         hist = np.zeros((self.span + 1, self.flat_keep.size), dtype=np.float32)
-        for size, rows in zip(self._grain_sizes, work.window_rows):
+        for size, rows in zip(self._grain_sizes, work.window_rows[0]):
             fill_window(hist, np.zeros(size, dtype=np.int64), self._runs, rows)
         self._set_threads(1)
         self._frozen(work.state, *work.windows)
@@ -210,7 +212,7 @@ class DDPGController(Controller):
         if self._work is None or self._work.batch != b:
             n, f = self.policy.keep.shape
             k_h = 0 if self.policy.hour is None else self.policy.hour.size
-            layout = "time" if self._frozen is not None and b == 1 else "bus"
+            layout = "time" if self._frozen is not None else "bus"
             self._work = _HourBuffers(b, n, f, self._grain_sizes, self.flat_keep.size, k_h,
                                       layout)
         return self._work
@@ -229,10 +231,11 @@ class DDPGController(Controller):
         pos = np.maximum(now - self._offsets_all, 0) % self.span            # oldest X pads the start
         start = 0
         if work.layout == "time":
-            hist = self._hist_rows.numpy()[0]                                # (span + 1, K)
-            for size, window in zip(self._grain_sizes, work.window_rows):
-                fill_window(hist, pos[start:start + size], self._runs, window)
-                start += size
+            for hist, grains in zip(self._hist_rows.numpy(), work.window_rows):  # (span + 1, K)
+                start = 0
+                for size, window in zip(self._grain_sizes, grains):
+                    fill_window(hist, pos[start:start + size], self._runs, window)
+                    start += size
         else:
             zero = np.array([self.span])                                     # the zero row
             for i, size in enumerate(self._grain_sizes):
@@ -276,7 +279,7 @@ class DDPGController(Controller):
             hour.packed_into(torch.from_numpy(z_t.astype(np.float32)), work.hour)
         if work.layout == "time":
             assert self._frozen is not None
-            self._set_threads(b)                       # the engine's products run in torch
+            self._set_threads(1)         # the engine's products (one row each) run in torch
             a = self._frozen(*windows).astype(np.float64)
         else:
             a = self._forward(windows).numpy().astype(np.float64)
@@ -404,9 +407,9 @@ class _HourBuffers:
                         for t in grain_sizes]
         self.state = torch.empty((batch, k + k_h))
         self.hour = self.state[:, k:]
-        # the time-major windows of one scenario as (T, N F') numpy views, for fill_window
-        self.window_rows = ([w.numpy().reshape(w.shape[1], -1) for w in self.windows]
-                            if layout == "time" and batch == 1 else [])
+        # the time-major windows as (T, N F') numpy views, per scenario, for fill_window
+        self.window_rows = ([[w.numpy()[i].reshape(w.shape[1], -1) for w in self.windows]
+                             for i in range(batch)] if layout == "time" else [])
 
 
 class _Acting(nn.Module):

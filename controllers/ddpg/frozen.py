@@ -14,8 +14,12 @@ made once. The arithmetic is the model's but not torch's summation order, so
 the action is not bit for bit the torch path's: within a few 1e-6 (tests/test_ddpg_frozen.py
 pins it; the closed-loop figures are in docs/ddpg.md, "Cost").
 
-It serves acting only: training, batches of more than one scenario and encoder variants keep
-the torch path (:meth:`FrozenPolicy.of` returns None for what it does not cover).
+It serves acting only, one scenario at a time: a batch of B scenarios goes through the same
+kernels row by row, so each row's action is the one that scenario gets alone (the twin's
+batched-equals-lone rule) and a batch costs B single forwards (on ieee118 about half of the
+torch path's batched forward at B = 100: 0.11 against 0.25 s an hour of the evaluation
+protocol). Training and encoder variants keep the torch path (:meth:`FrozenPolicy.of` returns
+None for what it does not cover).
 """
 
 from __future__ import annotations
@@ -121,16 +125,24 @@ class _Block:
     def bind(self, x: torch.Tensor) -> None:
         """Take ``x`` (T, N, F), float32 contiguous, as the input of every later call (its
         values are read at each call: the views share its memory)."""
+        self.use(self.binding(x))
+
+    def binding(self, x: torch.Tensor) -> tuple:
+        """The views and argument tuples of ``x`` as input (checked), for :meth:`use`."""
         if x.shape != self.shape or x.dtype != torch.float32 or not x.is_contiguous():
             raise ValueError(f"FrozenPolicy: a window must be a contiguous float32 tensor of "
-                             f"(1, {', '.join(map(str, self.shape))}), got {x.dtype} "
+                             f"(B, {', '.join(map(str, self.shape))}), got {x.dtype} "
                              f"{tuple(x.shape)}{'' if x.is_contiguous() else ' (strided)'}")
         t, n, f = self.shape
         xn = x.numpy()
-        self.x_rows, self.x_tn = x.view(t * n, f), x.view(t, n * f)
-        self.t_args = (xn, *self._t_params)
-        self.rows = self.xa_rows if self.has_t else self.x_rows
-        self.g_args = (self.xa.numpy() if self.has_t else xn, *self._g_params, xn, *self.g_tail)
+        x_rows = x.view(t * n, f)
+        return (x_rows, x.view(t, n * f), (xn, *self._t_params),
+                self.xa_rows if self.has_t else x_rows,
+                (self.xa.numpy() if self.has_t else xn, *self._g_params, xn, *self.g_tail))
+
+    def use(self, binding: tuple) -> None:
+        """Read the input of ``binding`` (:meth:`binding`) from the next call on."""
+        self.x_rows, self.x_tn, self.t_args, self.rows, self.g_args = binding
 
     def __call__(self) -> None:
         """STBlock.forward on the bound input, time-major: (T, N, F) -> ``h`` (T', N, C_t)."""
@@ -151,11 +163,12 @@ class FrozenPolicy:
     """A :class:`Policy`'s action for one scenario, ``policy(x, recent, daily, weekly)``, on
     weights taken out once (later changes to the policy's weights are not seen).
 
-    ``x`` is the state's node part (1, K [+ K_h]) and the windows time-major
-    (1, T, N, F'), float32 contiguous torch tensors (what ``DDPGController`` builds for it);
-    returns the tanh action (1, 2 n_gen) float32 as a new numpy array. The engine keeps
-    views of the last tensors it was given: called again with the same ones (the
-    controller's work arrays), it reads their new values without making any view again.
+    ``x`` is the state's node part (B, K [+ K_h]) and the windows time-major
+    (B, T, N, F'), float32 contiguous torch tensors (what ``DDPGController`` builds for it);
+    returns the tanh action (B, 2 n_gen) float32 as a new numpy array, row by row (each row
+    the bits it has alone). The engine keeps views of the last tensors it was given, per row:
+    called again with the same ones (the controller's work arrays), it reads their new values
+    without making any view again.
     """
 
     def __init__(self, policy: Policy) -> None:
@@ -184,6 +197,7 @@ class FrozenPolicy:
         self.n_actions = linears[-1].out_features
         self.n_state = linears[0].in_features - enc.fc.out_features
         self._inputs: tuple[torch.Tensor, ...] = ()
+        self._rows: list[tuple] = []
         self.head_args: tuple = ()
 
     @classmethod
@@ -201,18 +215,29 @@ class FrozenPolicy:
         return cls(policy)
 
     def _bind(self, inputs: tuple[torch.Tensor, ...]) -> None:
-        """Views of ``inputs`` (x and the three windows) for the kernels, checked: they read
-        without bounds checks."""
-        self._inputs = ()                    # until every block holds the new views
+        """Views of ``inputs`` (x and the three windows) for the kernels, row by row, checked:
+        they read without bounds checks."""
+        self._inputs = ()                    # until every row's views are made
         x = inputs[0]
-        if (x.shape != (1, self.n_state) or x.dtype != torch.float32
+        if (x.ndim != 2 or x.shape[1] != self.n_state or x.dtype != torch.float32
                 or not x.is_contiguous()):
             raise ValueError(f"FrozenPolicy: the state must be a contiguous float32 tensor of "
-                             f"(1, {self.n_state}), got {x.dtype} {tuple(x.shape)}")
-        for blocks, window in zip(self.grains, inputs[1:]):
-            blocks[0].bind(window[0])
-        self.head_args = (x[0].numpy(), *self._head_params)
+                             f"(B, {self.n_state}), got {x.dtype} {tuple(x.shape)}")
+        n_rows = x.shape[0]
+        for window in inputs[1:]:
+            if window.shape[0] != n_rows:
+                raise ValueError(f"FrozenPolicy: every window must have the state's {n_rows} "
+                                 f"row(s), got {tuple(window.shape)}")
+        self._rows = [([blocks[0].binding(window[i]) for blocks, window in
+                        zip(self.grains, inputs[1:])], (x[i].numpy(), *self._head_params))
+                      for i in range(n_rows)]
+        self._use(self._rows[0])
         self._inputs = inputs
+
+    def _use(self, row: tuple) -> None:
+        bindings, self.head_args = row
+        for blocks, binding in zip(self.grains, bindings):
+            blocks[0].use(binding)
 
     def __call__(self, x: torch.Tensor, recent: torch.Tensor, daily: torch.Tensor,
                  weekly: torch.Tensor) -> np.ndarray:
@@ -220,10 +245,14 @@ class FrozenPolicy:
         if not bound or (x is not bound[0] or recent is not bound[1] or daily is not bound[2]
                          or weekly is not bound[3]):
             self._bind((x, recent, daily, weekly))
-        for block in self.blocks:
-            block()
-        action = np.empty((1, self.n_actions), _F32)
-        _head(*self.head_args + (action,))
+        rows = self._rows
+        action = np.empty((len(rows), self.n_actions), _F32)
+        for i, row in enumerate(rows):
+            if len(rows) > 1:                # one row's views are in place from the binding
+                self._use(row)
+            for block in self.blocks:
+                block()
+            _head(*self.head_args + (action[i:i + 1],))
         return action
 
 
@@ -380,13 +409,14 @@ def _finish(tc, res, ln_w, ln_b, eps, h):
 
 
 @numba.njit(cache=True)
-def _head(x, hs, fold_w, fold_b, fc_w, fc_b, actor, fused, part, step, y, v, action):
+def _head(x, hs, fold_w, fold_b, fc_w, fc_b, actor, fused, part, step, y, v, action):  # noqa: C901
     """Each grain's last output (T', N, C_t) folded per bus and the folds side by side into
     ``fused`` (N 3 n_d,), the output layer with ReLU (Eq. output_ASTGCN), then the actor on
     [x, y] (``v``): the tanh action into ``action`` (1, 2 n_gen). Each fold is a sum over T'
     of per-step sums over C_t (``part``, ``step``: (n_d,)); each product is rows of the
     weights added into its own output array (``y``; ``actor``: (W, b, out) each), the inner
-    loop along a row (vectorised, every sum's order kept)."""
+    loop along a row (vectorised, every sum's order kept). One kernel, not three: each
+    compiled function costs about 0.2 s on a machine's first run."""
     n = hs[0].shape[1]
     nd = fold_b[0].size
     for grain in range(3):
@@ -423,6 +453,8 @@ def _head(x, hs, fold_w, fold_b, fc_w, fc_b, actor, fused, part, step, y, v, act
             out[j] = 0.0
         for q in range(v.size):
             av = v[q]
+            if av == 0.0:           # a ReLU's zero: adding its products would add +-0, so
+                continue            # every sum is the same bits without reading its row
             row = w[q]
             for j in range(out.size):
                 out[j] += av * row[j]
