@@ -12,15 +12,18 @@ What each figure is (medians where it says repeats; wall time, ``time.perf_count
 - ``nominal year``: ``python -m twin.run year_118 --controller nominal --no-eval --no-plots``:
   its run time (``times_s.wall`` of its summary: build, kernels, 8760 hours) and the whole
   command (Python's start, imports, writing the tables).
-- ``100 weather-years``: B = 100 scenarios of ieee118 under ``nominal`` stepped together for
-  8760 hours in this process, recording the metrics table (``--quick``: B = 10, time x 10).
+- ``100 weather-years``: B = 100 scenarios of ieee118 under ``nominal`` for 8760 hours,
+  recording the metrics table, in two processes of B = 50 (as ``python -m twin.study
+  montecarlo`` runs them: the faster way, the one the target is for) and, for comparison, in
+  this process as one batch whose power flow runs on both cores (``--quick``: B = 10, time x 10).
 - ``hho`` / ``gwo`` per step: the controller's time per decision on ieee118 with its default
   budget (30 agents x 50 iterations), the median over the steps of a short run.
 - ``kernels``: making the power-flow kernels ready in a fresh process: from an empty numba
   cache (compile) and from the cache it filled (load).
 
 Every figure is printed as measured and read at the reference speed (scaled by the
-yardstick measured in the same run, ``bench/yardstick.py``), beside the target and the figure
+yardstick measured just before and just after its part, ``bench/yardstick.py``: the host's
+speed drifts within minutes), beside the target and the figure
 the project measured before (issue "Speed to the floor"), with the ratio of the two. This is
 a benchmark, not a test: it prints numbers and never fails on them.
 """
@@ -56,6 +59,9 @@ class Figure:
     target_s: float | None
     before_s: float | None
     note: str = ""
+    yardstick_ms: float | None = None
+    """The yardstick around this figure's part (the median of the readings before and after
+    it): the host's speed drifts within minutes, so each part is read at its own."""
 
 
 BEFORE = {  # the issue's figures, measured on this machine near the reference speed
@@ -120,8 +126,10 @@ def weather_years(quick: bool) -> list[Figure]:
     tw.setup()
     tw.run(sc.hours, [Recorder(tw, ["metrics"], sc.hours)])
     wall = (time.perf_counter() - t0) * (100 / b)
-    return [Figure("100 weather-years", wall, *BEFORE["100 weather-years"],
-                   f"B = {b}, time x {100 // b}" if quick else "B = 100")]
+    # python -m twin.study montecarlo runs the years in two processes (the faster way, below):
+    # this one-process figure is the comparison, the target is the kept way's
+    return [Figure("100 weather-years, one process", wall, None, BEFORE["100 weather-years"][1],
+                   (f"B = {b}, time x {100 // b}" if quick else "B = 100") + "; not the kept way")]
 
 
 def _years_part(b: int, seed: int) -> float:
@@ -158,7 +166,8 @@ def weather_years_split(quick: bool) -> list[Figure]:
         walls = list(pool.map(_years_part, [b // 2, b - b // 2], [seed, seed + b // 2]))
     return [Figure("100 weather-years, 2 processes", max(walls) * (100 / b),
                    *BEFORE["100 weather-years"],
-                   f"2 x B = {b // 2}" + (f", time x {100 // b}" if quick else ""))]
+                   f"2 x B = {b // 2}" + (f", time x {100 // b}" if quick else "")
+                   + "; as twin.study montecarlo runs them")]
 
 
 def metaheuristic_steps(steps: int) -> list[Figure]:
@@ -204,17 +213,19 @@ PARTS = {"main": "main job", "year": "nominal year", "years": "100 weather-years
          "steps": "hho and gwo per step", "kernels": "kernel preparation"}
 
 
-def table(figs: list[Figure], scale: float) -> str:
-    rows = ["| figure | measured | at reference | target | before | before / now | |",
-            "|---|---|---|---|---|---|---|"]
+def table(figs: list[Figure]) -> str:
+    rows = ["| figure | measured | yardstick | at reference | target | before | before / now | |",
+            "|---|---|---|---|---|---|---|---|"]
     for f in figs:
+        scale = 1.0 if f.yardstick_ms is None else REFERENCE_MS / f.yardstick_ms
         ref = f.seconds * scale
         target = "" if f.target_s is None else (f"{f.target_s:g} s: "
                                                  + ("met" if ref <= f.target_s else "missed"))
         before = "" if f.before_s is None else f"{f.before_s:g} s"
         ratio = "" if f.before_s is None else f"{f.before_s / ref:.2f}x"
-        rows.append(f"| {f.name} | {f.seconds:.3f} s | {ref:.3f} s | {target} | {before} | "
-                    f"{ratio} | {f.note} |")
+        ms = "" if f.yardstick_ms is None else f"{f.yardstick_ms:.1f} ms"
+        rows.append(f"| {f.name} | {f.seconds:.3f} s | {ms} | {ref:.3f} s | {target} | {before} "
+                    f"| {ratio} | {f.note} |")
     return "\n".join(rows)
 
 
@@ -232,34 +243,37 @@ def main(argv=None) -> int:
     if unknown:
         p.error(f"--only: unknown parts {', '.join(unknown)}; known: {', '.join(PARTS)}")
     repeats = 1 if args.quick else args.repeats
-    before_ms = yardstick_ms()
     figs: list[Figure] = []
+    readings: list[float | None] = [yardstick_ms()]
     for part in parts:
         print(f"measuring: {PARTS[part]} ...", file=sys.stderr, flush=True)
         if part == "main":
-            figs += main_job(repeats, args.cold)
+            got = main_job(repeats, args.cold)
         elif part == "year":
-            figs += nominal_year(repeats)
+            got = nominal_year(repeats)
         elif part == "years":
-            figs += weather_years(args.quick) + weather_years_split(args.quick)
+            got = weather_years(args.quick) + weather_years_split(args.quick)
         elif part == "steps":
-            figs += metaheuristic_steps(3 if args.quick else 10)
-        elif part == "kernels":
-            figs += kernel_prep()
-    after_ms = yardstick_ms()
-    if before_ms is None or after_ms is None:
+            got = metaheuristic_steps(3 if args.quick else 10)
+        else:
+            got = kernel_prep()
+        readings.append(yardstick_ms())               # after this part, before the next
+        around = readings[-2:]
+        for f in got:
+            f.yardstick_ms = (None if None in around
+                              else statistics.median(r for r in around if r is not None))
+        figs += got
+    if None in readings:
         print("yardstick: pandapower not installed; figures are not scaled")
-        scale = 1.0
     else:
-        ms = statistics.median([before_ms, after_ms])
-        scale = REFERENCE_MS / ms
-        print(f"yardstick: pandapower runpp on case118zh {before_ms:.1f} ms before, "
-              f"{after_ms:.1f} ms after (reference {REFERENCE_MS:g} ms): figures x {scale:.2f} "
-              "read at the reference speed")
-    print(table(figs, scale))
+        print(f"yardstick: pandapower runpp on case118zh, ms, before and after each part: "
+              f"{', '.join(f'{r:.1f}' for r in readings if r is not None)} (reference "
+              f"{REFERENCE_MS:g} ms); each figure is read at the reference speed by the median "
+              "of the readings around its part")
+    print(table(figs))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"yardstick_ms": [before_ms, after_ms], "scale": scale,
+        args.json.write_text(json.dumps({"yardstick_ms": readings, "reference_ms": REFERENCE_MS,
                                          "figures": [asdict(f) for f in figs]}, indent=2))
     return 0
 
