@@ -1,5 +1,6 @@
-"""Harris hawks optimisation and the grey wolf optimizer, batched, in numpy (GWO's move in one
-compiled pass, :func:`_gwo_move`, numpy's arithmetic in its order).
+"""Harris hawks optimisation and the grey wolf optimizer, batched, in numpy (each pack's move in
+one compiled pass, :func:`_hho_move` and :func:`_gwo_move`, numpy's arithmetic in its order;
+GWO's new leaders by :func:`_gwo_lead`, a stable sort's first three).
 
 Both minimise a ``fitness`` over a box ``lower <= x <= upper``. ``fitness``
 takes a whole population, an array (P, D), and returns (P,) values: in twin one
@@ -203,10 +204,18 @@ def search_together(fitness: Callable[[np.ndarray, np.ndarray], np.ndarray],
     """
     results: list[OptimizeResult | None] = [None] * len(searches)
     asked = {k: next(s) for k, s in enumerate(searches)}
+    owners: dict[tuple, np.ndarray] = {}
+    """The owner of each row, by the searches asking and their rows (a few arrangements:
+    read-only, made once)."""
     while asked:
         keys = list(asked)
         sizes = [asked[k].shape[0] for k in keys]
-        owner = np.repeat(np.asarray(keys, dtype=np.intp), sizes)
+        arrangement = (tuple(keys), tuple(sizes))
+        owner = owners.get(arrangement)
+        if owner is None:
+            owner = np.repeat(np.asarray(keys, dtype=np.intp), sizes)
+            owner.setflags(write=False)
+            owners[arrangement] = owner
         f = _graded(fitness(owner, np.concatenate([asked[k] for k in keys])), owner.size)
         start = 0
         for k, n in zip(keys, sizes):
@@ -299,22 +308,9 @@ def _hho(lo: np.ndarray, hi: np.ndarray, n_pop: int, n_iter: int, rng: np.random
         dive = ~explore & (r < 0.5)
         besiege = ~explore & ~dive
 
-        # exploitation, one expression for all four strategies:
-        # base - E |J' X_rabbit - ref|, with base = X_rabbit - X for the soft
-        # besiege, Eqs. (4)-(5), else X_rabbit (Eqs. (6), (7), (12)); J' = 1
-        # for the hard besiege, Eq. (6), else J; ref = X_m for the hard besiege
-        # with dives, Eq. (12), else X. For a diving hawk this is Y.
-        base = rabbit - np.where((besiege & soft)[:, None], x, 0.0)
-        jj = np.where(besiege & ~soft, 1.0, jump)[:, None]
-        ref = np.where((dive & ~soft)[:, None], x_m, x)
-        cand = base - e[:, None] * np.abs(jj * rabbit - ref)
-        if explore.any():       # |E| < 1 for every hawk from t = T/2 on: nothing to explore
-            # exploration, Eq. (1)
-            xr = x[pick]
-            perch = xr - r1[:, None] * np.abs(xr - 2.0 * r2[:, None] * x)      # q >= 0.5
-            tree = (rabbit - x_m) - r3[:, None] * (lo + r4[:, None] * span)    # q < 0.5
-            cand = np.where(explore[:, None], np.where((q >= 0.5)[:, None], perch, tree), cand)
-        _clip(cand, lo, hi)
+        # every hawk's move, Eqs. (1), (4)-(7), (12), clipped (one compiled pass)
+        cand = _hho_move(e, jump, q, r1, r2, r3, r4, pick, explore, soft, dive, besiege, x,
+                         x_m, rabbit, lo, hi, span, np.empty((n_pop, dim)))
 
         # one call: every hawk's move, and the Y candidate of every diving hawk
         f_c = yield cand
@@ -342,6 +338,44 @@ def _hho(lo: np.ndarray, hi: np.ndarray, n_pop: int, n_iter: int, rng: np.random
         history[t + 1] = rabbit_f
 
     return OptimizeResult(x=rabbit, f=rabbit_f, n_evals=n_evals, history=history)
+
+
+@numba.njit(cache=True, nogil=True)
+def _hho_move(e, jump, q, r1, r2, r3, r4, pick, explore, soft, dive, besiege, x, x_m, rabbit,
+              lo, hi, span, out):  # pragma: no cover (compiled)
+    """Every hawk's move before the dives' Z, clipped into the box, into ``out`` (returned):
+    hawk i's row from its energy ``e[i]``, jump ``jump[i]``, draws ``q[i]``, ``r1[i]`` ...
+    ``r4[i]``, perch ``pick[i]`` and strategy flags, with the pack ``x``, its mean ``x_m``
+    (Eq. 2) and the rabbit.
+
+    - exploitation, one expression for all four strategies: base - E |J' X_rabbit - ref|,
+      with base = X_rabbit - X for the soft besiege, Eqs. (4)-(5), else X_rabbit (Eqs. (6),
+      (7), (12)); J' = 1 for the hard besiege, Eq. (6), else J; ref = X_m for the hard
+      besiege with dives, Eq. (12), else X. For a diving hawk this is Y.
+    - exploration, Eq. (1): ``X_rand - r1 |X_rand - 2 r2 X|`` where q >= 0.5, else
+      ``(X_rabbit - X_m) - r3 (LB + r4 (UB - LB))``.
+
+    numpy's whole-array expressions of them, element by element in their order of operations
+    (the same bits: a value numpy computes and ``np.where`` drops is not computed here)."""
+    for i in range(x.shape[0]):
+        keep_x = besiege[i] and soft[i]
+        hard = besiege[i] and not soft[i]
+        to_mean = dive[i] and not soft[i]
+        jj = 1.0 if hard else jump[i]
+        r2_2, xr = 2.0 * r2[i], x[pick[i]]
+        for j in range(x.shape[1]):
+            if explore[i]:
+                if q[i] >= 0.5:
+                    c = xr[j] - r1[i] * abs(xr[j] - r2_2 * x[i, j])
+                else:
+                    c = (rabbit[j] - x_m[j]) - r3[i] * (lo[j] + r4[i] * span[j])
+            else:
+                base = rabbit[j] - (x[i, j] if keep_x else 0.0)
+                ref = x_m[j] if to_mean else x[i, j]
+                c = base - e[i] * abs(jj * rabbit[j] - ref)
+            c = c if c > lo[j] or c != c else lo[j]                  # np.maximum(c, lo)
+            out[i, j] = c if c < hi[j] or c != c else hi[j]          # np.minimum(c, hi)
+    return out
 
 
 def grey_wolf(fitness: Fitness, lower, upper, *, n_pop: int = 30, n_iter: int = 50,
@@ -404,6 +438,34 @@ def _gwo_move(r, a, leaders, x, lo, hi, out):  # pragma: no cover (compiled)
     return out
 
 
+@numba.njit(cache=True, nogil=True)
+def _gwo_lead(leaders, leaders_f, x, fit):  # pragma: no cover (compiled)
+    """The new leaders and their fitness, ``(3, D)`` and ``(3,)``: the best three of the pool
+    of the old leaders (first) and the new pack ``x`` with fitness ``fit``, the rows
+    ``np.argsort(pool_f, kind="stable")[:3]`` picks (a tie keeps the pool's order, a NaN sorts
+    last), without the pool's copies."""
+    n_old = leaders_f.size
+    top = np.empty(3, np.int64)
+    top_f = np.empty(3)
+    kept = 0
+    for k in range(n_old + fit.size):
+        f = leaders_f[k] if k < n_old else fit[k - n_old]
+        at = kept                                # after every kept value not above f
+        while at > 0 and (f < top_f[at - 1] or (top_f[at - 1] != top_f[at - 1] and f == f)):
+            at -= 1
+        if at >= 3:
+            continue
+        for s in range(min(kept, 2), at, -1):
+            top[s], top_f[s] = top[s - 1], top_f[s - 1]
+        top[at], top_f[at] = k, f
+        kept = min(kept + 1, 3)
+    out = np.empty((3, x.shape[1]))
+    for s in range(3):
+        k = top[s]
+        out[s] = leaders[k] if k < n_old else x[k - n_old]
+    return out, top_f
+
+
 def _gwo(lo: np.ndarray, hi: np.ndarray, n_pop: int, n_iter: int, rng: np.random.Generator,
          init) -> Search:
     dim = lo.size
@@ -416,17 +478,16 @@ def _gwo(lo: np.ndarray, hi: np.ndarray, n_pop: int, n_iter: int, rng: np.random
     history = np.empty(n_iter + 1)
     history[0] = leaders_f[0]
 
+    r = np.empty((2, 3, n_pop, dim))                           # r1, r2 per leader, wolf, dim
     for t in range(n_iter):
         a = 2.0 * (1.0 - t / n_iter)                           # linearly from 2 towards 0
-        r = rng.random((2, 3, n_pop, dim))                    # r1, r2 per leader, wolf, dim
+        rng.random(out=r)                                      # (the draws of rng.random(shape))
         x = _gwo_move(r, a, leaders, x, lo, hi, np.empty((n_pop, dim)))
         fit = yield x
         n_evals += n_pop
         # leaders: the best three of the old leaders and the new pack (old ones win ties)
-        pool_f = np.concatenate((leaders_f, fit))
-        top = np.argsort(pool_f, kind="stable")[:3]
-        leaders = np.concatenate((leaders, x))[top]
-        leaders_f = pool_f[top]
+        leaders, leaders_f = _gwo_lead(leaders, leaders_f, x,
+                                       np.ascontiguousarray(fit, dtype=np.float64))
         history[t + 1] = leaders_f[0]
 
     return OptimizeResult(x=leaders[0].copy(), f=float(leaders_f[0]), n_evals=n_evals,

@@ -7,21 +7,27 @@ A population-based optimizer calls it a hundred times an hour for the same obser
 needs two numbers per candidate: the reward and whether its power flow converged.
 :class:`HourScreen` takes the hour's observation once (every scenario row the optimizers search
 in, their commitment and the power-flow options), and each call then runs only what depends
-on the candidates, through the same functions ``evaluate`` calls, in the same order:
+on the candidates, with the same arithmetic as ``evaluate``, in the same order, in compiled
+passes around the power flow and numpy's exp:
 
-1. :func:`twin.plant.bound_setpoints`, :func:`twin.plant.thermal_request`, the unit rules
-   (:func:`twin.components.thermal.thermal_response`), the fuel cost and
-   :func:`twin.plant.dispatch`;
+1. :func:`_units`: :func:`twin.plant.bound_setpoints`, :func:`twin.plant.thermal_request`,
+   the unit rules (:func:`twin.components.thermal.thermal_response`), the fuel cost and
+   :func:`twin.plant.dispatch`, element by element;
 2. the power flow of :class:`twin.grid.screen.PreparedBatch` (the rows of ``solve_batch``,
    laid out once), and of its result only the flags and voltages the grading reads
    (:meth:`~twin.grid.screen.PreparedBatch.screen`);
-3. the reward of :meth:`twin.components.reward.HourlyMetrics.grade` alone: the violation
-   classes from the result's own flags, :func:`twin.metrics.mismatch_costs` and
-   :func:`twin.metrics.hourly_metrics`.
+3. the reward of :meth:`twin.components.reward.HourlyMetrics.grade` alone
+   (:func:`twin.arrays.reward_args`, numpy's exp, :func:`twin.arrays.reward_from_exp`): the
+   violation classes from the result's own flags, the renewables' mismatch costs and the
+   reward's terms, read straight from the screened arrays.
+
+Whatever depends on the hour alone (the observation's rows each arrangement of candidates
+asks, the units' limits and costs, the grading's columns and weights) is laid out once, in
+the types the passes take.
 
 Candidates of several scenarios go in one call (one power flow for all), each with its row.
 The reward is the one ``evaluate`` gives, bit for bit (``tests/test_swarm.py`` checks it on
-random candidates of three systems). A plant with devices (a battery), whose hour the model
+random candidates of three systems, and :func:`_units` against the plant's functions). A plant with devices (a battery), whose hour the model
 runs per candidate, is scored by ``evaluate`` itself: :func:`screen_for` returns None there.
 """
 
@@ -29,19 +35,70 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+import numba
 import numpy as np
 
-from twin import metrics
-from twin.arrays import columns
-from twin.components.thermal import thermal_response
+from twin.arrays import owned, reward_args, reward_from_exp
 from twin.grid.screen import PreparedBatch, Screened
-from twin.plant import bound_setpoints, dispatch, thermal_request
 
 if TYPE_CHECKING:
     from twin.control import Observation
     from twin.hour import HourModel
 
 __all__ = ["HourScreen", "screen_for"]
+
+
+@numba.njit(cache=True)
+def _max(a, b):  # pragma: no cover (compiled)
+    """``np.maximum(a, b)`` of two floats: a NaN, either one, is the result; a tie gives b."""
+    return a if a > b or a != a else b
+
+
+@numba.njit(cache=True)
+def _min(a, b):  # pragma: no cover (compiled)
+    """``np.minimum(a, b)`` of two floats, as :func:`_max`."""
+    return a if a < b or a != a else b
+
+
+@numba.njit(cache=True, nogil=True)
+def _units(p_mw, vm_pu, p_lo, p_hi, vm_min, vm_max, available, th, keep, th_available, on,
+           th_lo, th_hi, p_min, p_max, may_shut_down, may_start_up, cost_a, cost_b, cost_c,
+           gen_p, gen_v, in_service, c_th):  # pragma: no cover (compiled)
+    """Candidate setpoints to what the power flow takes, in one pass over the candidates, into
+    ``gen_p``, ``gen_v``, ``in_service`` (P, n_gen) and the thermal fuel cost ``c_th`` (P, N_T).
+
+    Element by element what numpy computes for :func:`twin.plant.bound_setpoints`,
+    :func:`twin.plant.thermal_request`, the unit rules
+    (:func:`twin.components.thermal.thermal_response`), :func:`twin.metrics.thermal_cost` and
+    :func:`twin.plant.dispatch`, in their order of operations (the same bits): ``p_mw``,
+    ``vm_pu`` the candidates; ``p_lo``, ``p_hi``, ``available`` their rows of the hour's
+    bounds and availability; ``th`` the thermal units' columns; ``keep`` ... ``may_start_up``
+    the thermal units' rows (P, N_T) as ``thermal_response`` takes them; ``p_min``,
+    ``p_max``, ``cost_a``, ``cost_b``, ``cost_c`` (N_T,) the units'."""
+    n_p, n_g = p_mw.shape
+    for i in range(n_p):
+        for g in range(n_g):
+            gen_p[i, g] = _min(_max(p_mw[i, g], p_lo[i, g]), p_hi[i, g])
+            gen_v[i, g] = _min(_max(vm_pu[i, g], vm_min[g]), vm_max[g])
+            in_service[i, g] = available[i, g]
+        for k in range(th.size):
+            g = th[k]
+            c, o = keep[i, k], on[i, k]
+            # thermal_request: 0 MW asked of a unit asked to shut down, inside [0, p_max]
+            req = gen_p[i, g] if c else 0.0
+            req = _min(_max(req, 0.0), p_max[k])
+            # thermal_response: the unit rules
+            shut = o and not c and may_shut_down[i, k]
+            start = not o and c and may_start_up[i, k] and th_available[i, k]
+            on1 = ((o and not shut) or start) and th_available[i, k]
+            p1 = _min(_max(req, th_lo[i, k]), th_hi[i, k]) if c else th_lo[i, k]
+            if start:
+                p1 = p_min[k]
+            p_th = p1 if on1 else 0.0
+            cost = (cost_a[k] * p_th + cost_b[k]) * p_th + cost_c[k]     # Eq. thermal_gen_cost
+            c_th[i, k] = cost if on1 else 0.0
+            gen_p[i, g] = p_th
+            in_service[i, g] = in_service[i, g] and on1
 
 
 def screen_for(model: "HourModel", obs: "Observation", commit: np.ndarray | None, *,
@@ -99,37 +156,41 @@ class HourScreen:
                         "may_shut_down": self.may_shut_down, "may_start_up": self.may_start_up,
                         "a_ren": self.p_avail[:, self.ren], "quant": self.quant}
         self._gathered: dict[bytes, dict[str, np.ndarray]] = {}
+        # the arrays the compiled passes take, C-ordered and of one type every hour
+        as_c = np.ascontiguousarray
+        self.th, self.ren = as_c(th, np.int64), as_c(self.ren, np.int64)
+        gens = net.gens
+        self.vm_min, self.vm_max = as_c(gens.vm_min_pu, float), as_c(gens.vm_max_pu, float)
+        self.p_min_th, self.p_max_th = as_c(self.p_min_th, float), as_c(self.p_max_th, float)
+        self.cost_a, self.cost_b, self.cost_c = (as_c(c, float) for c in (
+            model.cost_a, model.cost_b, model.cost_c))
         self.grader = grader = model.metrics
-        self.load_bus = grader.load_bus
-        # the columns the grading reads, as a slice where they are a run (a view, not a copy;
-        # the grading's sums copy to C order first, twin.arrays.row_sum: the same bits)
-        self._lb_cols = columns(self.load_bus)
-        self._ren_cols = columns(self.ren)
-        self._th_cols = columns(self.th)
+        self.load_bus = as_c(grader.load_bus, np.int64)
+        w = grader.weights
+        c_reserve, c_penalty = grader.c_mismatch
+        self._c_mismatch = (float(c_reserve), float(c_penalty))
+        self._weights = (float(w["w_vol"]), float(w["w_rer"]), float(w["w_gen"]),
+                         float(w["penalty"]))
+        nl, nr, nt = self.load_bus.size, self.ren.size, self.th.size
+        self._sizes = (nl, nr, nt)
+        self._width = nl + 2 * nr + nt
 
     def __call__(self, rows: np.ndarray, p_mw: np.ndarray, vm_pu: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
         """``(reward, converged)``, each (P,), of candidate setpoints ``p_mw``, ``vm_pu``
         (P, n_gen), candidate k of scenario row ``rows[k]``."""
-        model = self.model
-        th = self.th
         r = self._rows(rows)
-        p, v = bound_setpoints(self.net, r["p_lo"], r["p_hi"], p_mw, vm_pu)
-        if th.size:
-            request = thermal_request(p[:, self._th_cols], r["keep"], self.p_max_th)
-            p_th, on_th = thermal_response(request, r["keep"], r["th_available"], on=r["on"],
-                                           p_lo_mw=r["th_lo"], p_hi_mw=r["th_hi"],
-                                           p_min_mw=self.p_min_th,
-                                           may_shut_down=r["may_shut_down"],
-                                           may_start_up=r["may_start_up"])
-            c_th = metrics.thermal_cost(p_th, model.cost_a, model.cost_b, model.cost_c,
-                                        on=on_th)
-            gen_p, in_service = dispatch(p, p_th, on_th, r["available"], th)
-        else:
-            c_th = np.zeros((p.shape[0], 0))
-            gen_p, in_service = dispatch(p, None, None, r["available"], th)
-        res = self.flow.screen(rows, gen_p, v, in_service)
-        model.n_evaluations += p.shape[0]
+        shape = (rows.size, self.net.n_gen)
+        gen_p, gen_v = np.empty(shape), np.empty(shape)
+        in_service = np.empty(shape, bool)
+        c_th = np.empty((rows.size, self.th.size))
+        _units(owned(p_mw, np.float64), owned(vm_pu, np.float64), r["p_lo"], r["p_hi"],
+               self.vm_min, self.vm_max, r["available"], self.th, r["keep"],
+               r["th_available"], r["on"], r["th_lo"], r["th_hi"], self.p_min_th,
+               self.p_max_th, r["may_shut_down"], r["may_start_up"], self.cost_a, self.cost_b,
+               self.cost_c, gen_p, gen_v, in_service, c_th)
+        res = self.flow.screen(rows, gen_p, gen_v, in_service)
+        self.model.n_evaluations += rows.size
         return self._reward(res, r, c_th)
 
     def _rows(self, rows: np.ndarray) -> dict[str, np.ndarray]:
@@ -144,13 +205,17 @@ class HourScreen:
             self._gathered[key] = got
         return got
 
-    def _reward(self, res: Screened, r: dict[str, np.ndarray], c_th
+    def _reward(self, res: Screened, r: dict[str, np.ndarray], c_th: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray]:
-        """The reward of :meth:`twin.components.reward.HourlyMetrics.grade`, nothing else."""
+        """The reward of :meth:`twin.components.reward.HourlyMetrics.grade`, nothing else:
+        :func:`twin.arrays.reward_args`, numpy's exp, :func:`twin.arrays.reward_from_exp`."""
         ok = res.converged
-        lb, ren = self._lb_cols, self._ren_cols
-        m, _, _, _ = self.grader.terms(ok, res.gen_p_mw[:, ren], r["a_ren"], r["quant"],
-                                       c_th, res.vm_violation[:, lb], res.gen_q_violation,
-                                       res.branch_overload, res.vm_pu[:, lb])
-        return m["reward"], ok
-
+        n_p = ok.size
+        args = np.empty((n_p, self._width))
+        n_violated = np.empty(n_p, np.int64)
+        reward_args(ok, res.vm_pu, self.load_bus, res.gen_p_mw, self.ren, r["a_ren"],
+                    r["quant"], c_th, res.vm_violation, res.gen_q_violation,
+                    res.branch_overload, *self._c_mismatch, args, n_violated)
+        reward = np.empty(n_p)
+        reward_from_exp(np.exp(args), n_violated, ok, *self._sizes, *self._weights, reward)
+        return reward, ok

@@ -275,3 +275,60 @@ def test_the_pack_move_is_numpys_arithmetic_bit_for_bit():
             want = np.clip((xk[0] + xk[1] + xk[2]) / 3.0, lo, hi)
             got = _gwo_move(r, a, leaders, x, lo, hi, np.empty((n_pop, dim)))
             assert got.tobytes() == want.tobytes()
+
+
+def test_the_new_leaders_are_those_of_a_stable_sort_of_the_pool():
+    """GWO's compiled choice of leaders picks the rows ``np.argsort(kind="stable")[:3]`` of
+    the pool (old leaders first) picks: ties to the earlier row, +inf and NaN last."""
+    from twin.controllers.metaheuristics import _gwo_lead
+    rng = np.random.default_rng(5)
+    for trial in range(200):
+        n_pop, dim = int(rng.integers(3, 12)), int(rng.integers(1, 5))
+        leaders, x = rng.normal(size=(3, dim)), rng.normal(size=(n_pop, dim))
+        # few distinct values: many ties, between old and new and among the new
+        pool_f = rng.choice([-1.0, 0.0, 0.5, 2.0, np.inf, np.nan], 3 + n_pop,
+                            p=[0.2, 0.25, 0.2, 0.15, 0.1, 0.1])
+        if trial % 4 == 0:
+            pool_f = rng.normal(size=3 + n_pop)
+        top = np.argsort(pool_f, kind="stable")[:3]
+        got, got_f = _gwo_lead(leaders, pool_f[:3].copy(), x, pool_f[3:].copy())
+        assert got.tobytes() == np.concatenate((leaders, x))[top].tobytes()
+        assert got_f.tobytes() == pool_f[top].tobytes()
+
+
+def test_the_hawks_move_is_numpys_arithmetic_bit_for_bit():
+    """HHO's compiled move gives what numpy's whole-array expressions of Eqs. (1), (4)-(7)
+    and (12) give, clipped, bit for bit: every strategy, fixed dimensions (a box of -0.0 to
+    0.0, as the controllers' box coordinates make them) and points of many magnitudes."""
+    from twin.controllers.metaheuristics import _clip, _hho_move
+    rng = np.random.default_rng(23)
+    for n_pop, dim in ((30, 68), (4, 1), (9, 7)):
+        scale = 10.0 ** rng.integers(-200, 200, dim)
+        lo, hi = -scale, scale * rng.uniform(0.5, 2.0, dim)
+        lo[::3], hi[::3] = -0.0, 0.0                                   # fixed dimensions
+        span = hi - lo
+        for t in (0, 10, 30, 49):
+            x = np.clip(rng.uniform(-2, 2, (n_pop, dim)) * scale, lo, hi)
+            rabbit = x[int(rng.integers(n_pop))].copy()
+            u = rng.random((9, n_pop))
+            e = 2.0 * (2.0 * u[0] - 1.0) * (1.0 - t / 50)
+            jump = 2.0 * (1.0 - u[1])
+            q, r, r1, r2, r3, r4 = u[2:8]
+            pick = np.minimum((u[8] * n_pop).astype(np.intp), n_pop - 1)
+            x_m = x.sum(axis=0) / n_pop
+            abs_e = np.abs(e)
+            explore, soft = abs_e >= 1.0, abs_e >= 0.5
+            dive = ~explore & (r < 0.5)
+            besiege = ~explore & ~dive
+            base = rabbit - np.where((besiege & soft)[:, None], x, 0.0)
+            jj = np.where(besiege & ~soft, 1.0, jump)[:, None]
+            ref = np.where((dive & ~soft)[:, None], x_m, x)
+            want = base - e[:, None] * np.abs(jj * rabbit - ref)
+            xr = x[pick]
+            perch = xr - r1[:, None] * np.abs(xr - 2.0 * r2[:, None] * x)
+            tree = (rabbit - x_m) - r3[:, None] * (lo + r4[:, None] * span)
+            want = _clip(np.where(explore[:, None], np.where((q >= 0.5)[:, None], perch, tree),
+                                  want), lo, hi)
+            got = _hho_move(e, jump, q, r1, r2, r3, r4, pick, explore, soft, dive, besiege, x,
+                            x_m, rabbit, lo, hi, span, np.empty((n_pop, dim)))
+            assert got.tobytes() == want.tobytes()

@@ -125,3 +125,38 @@ def test_bad_shapes_are_refused_by_name():
     inp["wind_p_quantiles_mw"] = inp["wind_p_quantiles_mw"][:, :-1]
     with pytest.raises(ValueError, match="quant"):
         m.grade(inp)
+
+
+@pytest.mark.parametrize("system", ["ieee33", "ieee118"])
+@pytest.mark.parametrize("n_q", [1, 5, 8, 13, 32, 200])
+def test_the_screens_reward_passes_give_the_components_reward_bit_for_bit(system, n_q):
+    """:func:`twin.arrays.reward_args` and :func:`~twin.arrays.reward_from_exp` (the
+    metaheuristics' screen) read the whole rows the grid gives and compute the reward alone:
+    the component's own reward, bit for bit, for quantile counts on every path of the sum
+    (under 8, one block with and without a tail, several blocks), unconverged rows and a NaN."""
+    from twin.arrays import reward_args, reward_from_exp
+    m = HourlyMetrics("metrics", load_case(system), w_gen=0.02, penalty=-7.0)
+    b = 9
+    for seed in range(3):
+        inp = _inputs(m, b, seed)
+        rng = np.random.default_rng(seed)
+        quant = np.sort(rng.uniform(0, 5, (b, m.renewable.size, n_q)), axis=-1)
+        inp["wind_p_quantiles_mw"] = quant[:, :m.wind.size]
+        inp["solar_p_quantiles_mw"] = quant[:, m.wind.size:]
+        inp["gen_p_mw"][1, m.renewable[:4]] = quant[1, :4, min(2, n_q - 1)]   # ties
+        want = m.grade(inp)["reward"]
+        nl, nr, nt = m.load_bus.size, m.renewable.size, m.thermal.size
+        args = np.empty((b, nl + 2 * nr + nt))
+        n_violated = np.empty(b, np.int64)
+        ok = np.asarray(inp["converged"], bool)
+        reward_args(ok, inp["vm_pu"], m.load_bus.astype(np.int64), inp["gen_p_mw"],
+                    m.renewable.astype(np.int64),
+                    np.ascontiguousarray(inp["p_avail_mw"][:, m.renewable]), quant,
+                    inp["thermal_cost_per_h"], inp["vm_violation"], inp["gen_q_violation"],
+                    inp["branch_overload"], *m.c_mismatch, args, n_violated)
+        got = np.empty(b)
+        w = m.weights
+        reward_from_exp(np.exp(args), n_violated, ok, nl, nr, nt, w["w_vol"], w["w_rer"],
+                        w["w_gen"], w["penalty"], got)
+        assert got.tobytes() == want.tobytes(), (got, want)
+        assert not np.array_equal(n_violated, np.ones(b))       # the classes differ by row

@@ -325,3 +325,54 @@ def test_flags_at_their_limits_are_those_of_the_result_bit_for_bit(monkeypatch):
     for name in ("vm_violation", "gen_q_violation", "branch_overload"):
         np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
     assert got.branch_overload[0].all() and got.gen_q_violation[0].all()
+
+
+def test_the_screens_unit_pass_is_the_plants_numpy_bit_for_bit():
+    """The screen's compiled pass over the candidates' units (:func:`_units`) gives what
+    :func:`twin.plant.bound_setpoints`, :func:`~twin.plant.thermal_request`,
+    :func:`twin.components.thermal.thermal_response`, :func:`twin.metrics.thermal_cost` and
+    :func:`twin.plant.dispatch` give: every combination of commitment asked, unit state,
+    shut-down and start-up permission and availability, setpoints beyond every bound."""
+    from twin import metrics
+    from twin.components.thermal import thermal_response
+    from twin.controllers.screen import _units
+    from twin.grid import load_case
+    from twin.plant import bound_setpoints, dispatch, thermal_request
+    net = load_case("ieee118")
+    gens = net.gens
+    th = np.flatnonzero(np.array(gens.kind) == "thermal").astype(np.int64)
+    rng = np.random.default_rng(8)
+    n_p, n_g, n_t = 64, net.n_gen, th.size
+    p_max = gens.p_max_mw
+    p_lo = p_max * rng.uniform(0, 0.5, (n_p, n_g))
+    p_hi = np.maximum(p_lo, p_max * rng.uniform(0.3, 1.0, (n_p, n_g)))
+    p_hi[::5] = p_lo[::5]                                     # fixed windows
+    p = p_lo + rng.uniform(-0.3, 1.3, (n_p, n_g)) * (p_hi - p_lo)
+    p[3, :] = p_lo[3, :]                                      # at the bounds
+    v = rng.uniform(0.9, 1.1, (n_p, n_g))
+    flags = [rng.random((n_p, n_t)) < 0.5 for _ in range(5)]
+    keep, on, may_shut, may_start, th_avail = flags
+    available = rng.random((n_p, n_g)) < 0.9
+    available[:, th] = th_avail
+    cost = [rng.uniform(0, 2, n_t) for _ in range(3)]
+    th_lo, th_hi = p_lo[:, th], p_hi[:, th]
+    p_min = gens.p_min_mw[th]
+    # numpy's
+    pb, vb = bound_setpoints(net, p_lo, p_hi, p, v)
+    request = thermal_request(pb[:, th], keep, p_max[th])
+    p_th, on_th = thermal_response(request, keep, th_avail, on=on, p_lo_mw=th_lo, p_hi_mw=th_hi,
+                                   p_min_mw=p_min, may_shut_down=may_shut,
+                                   may_start_up=may_start)
+    c_th = metrics.thermal_cost(p_th, *cost, on=on_th)
+    gen_p, in_service = dispatch(pb, p_th, on_th, available, th)
+    # compiled
+    shape = (n_p, n_g)
+    got_p, got_v, got_on = np.empty(shape), np.empty(shape), np.empty(shape, bool)
+    got_c = np.empty((n_p, n_t))
+    c = np.ascontiguousarray
+    _units(p, v, p_lo, p_hi, c(gens.vm_min_pu), c(gens.vm_max_pu), available, th, keep,
+           th_avail, on, c(th_lo), c(th_hi), c(p_min), c(p_max[th]), may_shut, may_start,
+           *cost, got_p, got_v, got_on, got_c)
+    for got, want in ((got_p, gen_p), (got_v, vb), (got_on, in_service), (got_c, c_th)):
+        assert got.tobytes() == want.tobytes()
+    assert 0 < on_th.sum() < on_th.size and (on_th != on).any()    # the rules changed states

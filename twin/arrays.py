@@ -234,6 +234,8 @@ def metric_rows(ok, p_ren, a_ren, q_w, q_s, c_th, vm_load, vm_bad, q_bad, br_bad
         for n in range(nl):
             v = vm_load[i, n]
             d = 1.0 - v
+            # stored, then negated, as metric_rows does: -(d * d) in one expression compiles
+            # to other instructions, which give a NaN voltage's term the other sign bit
             dev2[n] = d * d
             args[i, n] = -dev2[n]
             # np.minimum.reduce, np.maximum.reduce: a NaN, once met, is the result
@@ -301,3 +303,125 @@ def metric_exp_terms(floats, counts, ok, e, nl, nr, nt, w_vol, w_rer, w_gen,
         floats[_OBJECTIVE, i] = (w_vol / max(nl, 1) * floats[_J_VOL, i]
                                  - w_rer / max(nr, 1) * floats[_J_RER, i]
                                  + w_gen / max(nt + nr, 1) * floats[_J_GEN, i])
+
+
+# -- the reward alone, of an optimizer's candidates ------------------------------------------------
+# What the metaheuristics' screen (``controllers/screen.py``) reads of the hour's metrics: the
+# reward, no other term. The same two passes as :func:`metric_rows` and
+# :func:`metric_exp_terms` with numpy's exp between them, of the reward's numbers alone, taken
+# straight from the screened power flow's arrays (no column copies).
+
+
+@numba.njit(cache=True)
+def _gaps(p, w):  # pragma: no cover (compiled)
+    """``np.maximum(p - w, 0.0)`` and ``np.maximum(w - p, 0.0)`` of two floats (as
+    :func:`_mismatch_one` computes them). The conditions are combined with ``|``, not
+    ``or``: no branch to mispredict (a unit's points lie on both sides of its output), which
+    more than halves the costs' time."""
+    gap = p - w
+    nan = gap != gap
+    return (gap if (gap > 0.0) | nan else 0.0,
+            -gap if (-gap > 0.0) | nan else 0.0)
+
+
+@numba.njit(cache=True)
+def _mismatch_block(p, w, c_reserve, c_penalty):  # pragma: no cover (compiled)
+    """:func:`_mismatch_one`'s two costs, for Q of 8 to :data:`_PW_BLOCK` points (the caller
+    sees to it: a call of :func:`_mismatch_one` in here, for the other Q, slows this one
+    down by half) in one pass over ``w`` with no scratch: both sums in :func:`_block_sum`'s
+    order (8 accumulators each, combined as it combines them, then the tail), the same bits."""
+    q = w.shape[0]
+    o0, u0 = _gaps(p, w[0])
+    o1, u1 = _gaps(p, w[1])
+    o2, u2 = _gaps(p, w[2])
+    o3, u3 = _gaps(p, w[3])
+    o4, u4 = _gaps(p, w[4])
+    o5, u5 = _gaps(p, w[5])
+    o6, u6 = _gaps(p, w[6])
+    o7, u7 = _gaps(p, w[7])
+    i = 8
+    while i < q - q % 8:
+        a, b = _gaps(p, w[i])
+        o0, u0 = o0 + a, u0 + b
+        a, b = _gaps(p, w[i + 1])
+        o1, u1 = o1 + a, u1 + b
+        a, b = _gaps(p, w[i + 2])
+        o2, u2 = o2 + a, u2 + b
+        a, b = _gaps(p, w[i + 3])
+        o3, u3 = o3 + a, u3 + b
+        a, b = _gaps(p, w[i + 4])
+        o4, u4 = o4 + a, u4 + b
+        a, b = _gaps(p, w[i + 5])
+        o5, u5 = o5 + a, u5 + b
+        a, b = _gaps(p, w[i + 6])
+        o6, u6 = o6 + a, u6 + b
+        a, b = _gaps(p, w[i + 7])
+        o7, u7 = o7 + a, u7 + b
+        i += 8
+    s_over = ((o0 + o1) + (o2 + o3)) + ((o4 + o5) + (o6 + o7))
+    s_under = ((u0 + u1) + (u2 + u3)) + ((u4 + u5) + (u6 + u7))
+    while i < q:
+        a, b = _gaps(p, w[i])
+        s_over, s_under = s_over + a, s_under + b
+        i += 1
+    return c_reserve * (s_over / q), c_penalty * (s_under / q)
+
+
+@numba.njit(cache=True)
+def reward_args(ok, vm, load_bus, gen_p, ren, a_ren, quant, c_th, vm_bad, q_bad, br_bad,
+                c_reserve, c_penalty, args, n_violated):  # pragma: no cover (compiled)
+    """The first pass of the reward: the exp arguments of :func:`metric_rows` into ``args``
+    (P, N_L + 2 N_R + N_T) and the violated classes' count into ``n_violated`` (P,).
+
+    Rows i of: ``ok`` (P,) converged; every bus's voltage ``vm`` and flag ``vm_bad``
+    (P, n_bus), read at the columns ``load_bus``; every unit's output ``gen_p`` (P, n_gen),
+    read at the renewables' columns ``ren`` (wind's first); the renewables' available power
+    ``a_ren`` (P, N_R) and quantile points ``quant`` (P, N_R, Q); the thermal costs ``c_th``
+    (P, N_T); the units' and branches' flags ``q_bad``, ``br_bad``. Each number is the one
+    :func:`metric_rows` gives for those columns (the same operations in the same order)."""
+    nl, nr, nt = load_bus.size, ren.size, c_th.shape[1]
+    over = np.empty(max(quant.shape[2], 1))
+    under = np.empty(over.size)
+    dev2 = np.empty(max(nl, 1))
+    block = 8 <= quant.shape[2] <= _PW_BLOCK
+    for i in range(ok.size):
+        for n in range(nl):
+            d = 1.0 - vm[i, load_bus[n]]
+            dev2[n] = d * d
+            args[i, n] = -dev2[n]
+        for j in range(nr):
+            p, a = gen_p[i, ren[j]], a_ren[i, j]
+            if block:
+                r, c = _mismatch_block(p, quant[i, j], c_reserve, c_penalty)
+            else:
+                r, c = _mismatch_one(p, quant[i, j], c_reserve, c_penalty, over, under)
+            act = p if p < a or p != p else a                       # np.minimum(p, a)
+            args[i, nl + j] = act / a if a > 0.0 else 1.0
+            args[i, nl + nr + nt + j] = -(r + c)
+        for k in range(nt):
+            args[i, nl + nr + k] = -c_th[i, k]
+        good = ok[i]
+        n = 0
+        if good:
+            for m in range(nl):
+                if vm_bad[i, load_bus[m]]:
+                    n += 1
+                    break
+            n += _count(q_bad, i, True) > 0
+            n += _count(br_bad, i, True) > 0
+        else:
+            n = 1
+        n_violated[i] = n
+
+
+@numba.njit(cache=True)
+def reward_from_exp(e, n_violated, ok, nl, nr, nt, w_vol, w_rer, w_gen, penalty,
+                    reward):  # pragma: no cover (compiled)
+    """The second pass of the reward, into ``reward`` (P,): from ``e``, the exp of
+    :func:`reward_args`' arguments, the reward :func:`metric_exp_terms` gives."""
+    for i in range(e.shape[0]):
+        r_vol = w_vol * np.sqrt(pairwise_sum(e[i], np.int64(0), nl))
+        r_rer = w_rer * pairwise_sum(e[i], nl, nr)
+        r_gen = w_gen * (pairwise_sum(e[i], nl + nr, nt) + pairwise_sum(e[i], nl + nr + nt, nr))
+        total = r_vol + r_rer + r_gen + penalty * n_violated[i]
+        reward[i] = total if ok[i] else total - r_vol

@@ -97,8 +97,9 @@ class HourlyMetrics(Component):
         renewables' dispatched and available power and quantile points; the thermal units'
         cost; the load buses', units' and branches' violation flags; the load buses' voltages.
         ``quant`` (B, N_R, Q), or a tuple of its parts along the units (wind's, then PV's:
-        the costs of each part's rows are those of the whole). What :meth:`grade` and the
-        metaheuristics' screen (``controllers/screen.py``) share."""
+        the costs of each part's rows are those of the whole). :meth:`grade`'s passes; the
+        metaheuristics' screen (``controllers/screen.py``) computes the reward alone, with
+        the same arithmetic (:func:`twin.arrays.reward_args`)."""
         b = np.shape(ok)[0]
         table, counts, flags, reserve, pen = self._rows(
             ok, p_ren, a_ren, quant, c_th, vm_bad, q_bad, br_bad, vm_load,

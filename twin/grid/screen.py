@@ -24,11 +24,14 @@ arithmetic instead (:meth:`PreparedBatch._flags`), so each flag is the result's,
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
+from typing import Any
 
 import numba
 import numpy as np
 
+from twin.arrays import owned
 from twin.grid import _radial, powerflow
 from twin.grid.network import Network
 from twin.grid.results import PowerFlowResult
@@ -63,9 +66,12 @@ class Screened:
 @numba.njit(cache=True, nogil=True)
 def _flag_rows(v, vm, vm_low, vm_high, slack, f_bus, t_bus, yff, yft, ytf, ytt, y_band,
                rate, rate_band, base_mva, y_ptr, y_col, y_val, gen_bus, q_load, q_fixed, q_min,
-               q_set, pv_1, q_low, q_high, on, vm_bad, overload, q_bad):  # pragma: no cover
+               q_set, pv_1, gen_p_in, s_max_sq, q_min_mvar, q_max_mvar, on, vm_bad, overload,
+               q_bad, gen_p):  # pragma: no cover
     """The screen's flags of every candidate row of ``v`` in one pass, into ``vm_bad``,
-    ``overload`` and ``q_bad``; returns how many flags it could not decide (left False).
+    ``overload`` and ``q_bad``, and the units' active output ``gen_p`` (``gen_p_in`` times
+    ``on``, as numpy multiplies by a bool); returns how many flags it could not decide (left
+    False).
 
     - ``vm_bad``: ``vm`` (numpy's ``|v|``) outside ``[vm_low, vm_high]``, the slack False:
       comparisons of the given numbers, exact.
@@ -73,7 +79,9 @@ def _flag_rows(v, vm, vm_low, vm_high, slack, f_bus, t_bus, yff, yft, ytf, ytt, 
       in per unit of ``base_mva``, above ``rate`` (per unit too).
     - ``q_bad``: the reactive output of a unit in service (``PowerFlowResult._gen_q``: its
       bus's injection from ``y_val``, the unit's row of the admittance matrix, and the terms
-      the solved state does not change) below ``q_low - 1e-6`` or above ``q_high + 1e-6``.
+      the solved state does not change) below ``q_low - 1e-6`` or above ``q_high + 1e-6``,
+      its limits at its output (:meth:`~twin.grid.network.Generators.q_limits_mvar` from
+      ``s_max_sq``, ``q_min_mvar``, ``q_max_mvar``: numpy's operations in their order).
 
     The last two are computed here in another order than numpy's (|S| as |V| |I|, compared
     squared); a flag whose quantity lies within a band of its limit is counted as undecided:
@@ -108,8 +116,16 @@ def _flag_rows(v, vm, vm_low, vm_high, slack, f_bus, t_bus, yff, yft, ytf, ytt, 
                     undecided += 1
         for g in range(n_gen):
             q_bad[k, g] = False
+            p_g = gen_p_in[k, g] * (1.0 if on[k, g] else 0.0)
+            gen_p[k, g] = p_g
             if not on[k, g]:
                 continue
+            # q_limits_mvar: np.maximum, np.minimum (a NaN is the result, a tie the second)
+            room = s_max_sq[g] - p_g * p_g                 # numpy squares p ** 2 as p * p
+            circle = np.sqrt(room if room > 0.0 or room != room else 0.0)
+            q_top, q_bot = q_max_mvar[g], q_min_mvar[g]
+            q_high = q_top if q_top < circle or q_top != q_top else circle
+            q_low = q_bot if q_bot > -circle or q_bot != q_bot else -circle
             current = 0j
             size = 0.0
             for j in range(y_ptr[g], y_ptr[g + 1]):
@@ -120,7 +136,7 @@ def _flag_rows(v, vm, vm_low, vm_high, slack, f_bus, t_bus, yff, yft, ytf, ytt, 
             q_inj = (vb * np.conj(current)).imag * base_mva
             q = q_set[k, g] + pv_1[k, g] * ((q_inj + q_load[k, g]) - q_fixed[k, g]
                                             - q_min[k, g])
-            lo, hi = q_low[k, g] - 1e-6, q_high[k, g] + 1e-6
+            lo, hi = q_low - 1e-6, q_high + 1e-6
             band = UNDECIDED_REL * (base_mva * (abs(vb.real) + abs(vb.imag)) * size
                                     + abs(q_load[k, g]) + abs(q_fixed[k, g])
                                     + abs(q_min[k, g]) + abs(q_set[k, g]) + abs(lo) + abs(hi))
@@ -129,6 +145,75 @@ def _flag_rows(v, vm, vm_low, vm_high, slack, f_bus, t_bus, yff, yft, ytf, ytt, 
             elif not lo + band < q < hi - band:
                 undecided += 1
     return undecided
+
+
+@dataclass(frozen=True)
+class _NetworkArrays:
+    """What :meth:`PreparedBatch.screen` compares against and the compiled pass takes of a
+    network: the same every hour, laid out once per network (:func:`_network_arrays`)."""
+
+    vm_low: np.ndarray
+    """The buses' voltage limits as :class:`~twin.grid.PowerFlowResult` widens them."""
+    vm_high: np.ndarray
+    rate: np.ndarray
+    """The branch ratings (MVA) as the result widens them."""
+    gen_bus: np.ndarray
+    ybus_gen: Any
+    """The units' buses' rows of the admittance matrix: their injections alone, each the
+    sum of the full product's row, in its order."""
+    q_min: np.ndarray | float
+    """The PV units' lower reactive limits as the result's reactive output adds them."""
+    f_bus: np.ndarray
+    t_bus: np.ndarray
+    y_branch: tuple[np.ndarray, ...]
+    y_branch_band: np.ndarray
+    rate_pu: np.ndarray
+    """The ratings and their band in per unit of the base power, as _flag_rows compares them."""
+    rate_band: np.ndarray
+    y_gen_ptr: np.ndarray
+    y_gen_col: np.ndarray
+    y_gen_val: np.ndarray
+    gen_bus_i: np.ndarray
+    q_caps: tuple[np.ndarray, np.ndarray, np.ndarray]
+    """What :meth:`~twin.grid.network.Generators.q_limits_mvar` takes of the units."""
+
+
+_NETWORK_ARRAYS: "weakref.WeakKeyDictionary[Network, _NetworkArrays]" = \
+    weakref.WeakKeyDictionary()
+
+
+def _network_arrays(net: Network) -> _NetworkArrays:
+    """The network's :class:`_NetworkArrays`, made on its first hour (a network is frozen:
+    they never change; the admittance rows' gathering alone costs a millisecond an hour)."""
+    got = _NETWORK_ARRAYS.get(net)
+    if got is not None:
+        return got
+    gens = net.gens
+    rate = net.rate_mva * (1 + 1e-9)
+    gen_bus = np.asarray(gens.bus)
+    ybus_gen = net.ybus[gen_bus]
+    span = gens.q_max_mvar - gens.q_min_mvar
+    # the compiled pass's arrays (_flag_rows), contiguous as it takes them
+    y_branch = tuple(np.ascontiguousarray(y, complex) for y in net.branch_admittance)
+    rate_pu = rate / net.base_mva
+    y_gen = ybus_gen.tocsr()
+    got = _NetworkArrays(
+        vm_low=net.vm_min_pu - 1e-9, vm_high=net.vm_max_pu + 1e-9, rate=rate, gen_bus=gen_bus,
+        ybus_gen=ybus_gen,
+        q_min=gens.q_min_mvar if bool(np.all(np.isfinite(span))) else 0.0,
+        f_bus=np.ascontiguousarray(net.f_bus, np.int64),
+        t_bus=np.ascontiguousarray(net.t_bus, np.int64), y_branch=y_branch,
+        y_branch_band=UNDECIDED_REL * sum(np.abs(y) for y in y_branch), rate_pu=rate_pu,
+        rate_band=np.where(np.isfinite(rate_pu), UNDECIDED_REL * rate_pu, 0.0),
+        y_gen_ptr=np.ascontiguousarray(y_gen.indptr, np.int64),
+        y_gen_col=np.ascontiguousarray(y_gen.indices, np.int64),
+        y_gen_val=np.ascontiguousarray(y_gen.data, complex),
+        gen_bus_i=np.ascontiguousarray(gen_bus, np.int64),
+        q_caps=(np.ascontiguousarray(gens._s_max_sq, float),
+                np.ascontiguousarray(gens.q_min_mvar, float),
+                np.ascontiguousarray(gens.q_max_mvar, float)))
+    _NETWORK_ARRAYS[net] = got
+    return got
 
 
 class PreparedBatch:
@@ -173,30 +258,15 @@ class PreparedBatch:
         self._gathered: dict[bytes, tuple[np.ndarray, ...]] = {}
         """Each arrangement of rows asked so far: its rows of the fixed arrays, gathered once."""
         # what :meth:`screen` compares against, as PowerFlowResult computes it on every access
-        self._vm_low = net.vm_min_pu - 1e-9
-        self._vm_high = net.vm_max_pu + 1e-9
-        self._rate = net.rate_mva * (1 + 1e-9)
-        self._gen_bus = np.asarray(gens.bus)
-        self._ybus_gen = net.ybus[self._gen_bus]
-        """The units' buses' rows of the admittance matrix: their injections alone, each the
-        sum of the full product's row, in its order."""
+        fx = _network_arrays(net)
+        self._vm_low, self._vm_high, self._rate = fx.vm_low, fx.vm_high, fx.rate
+        self._gen_bus, self._ybus_gen, self._q_min = fx.gen_bus, fx.ybus_gen, fx.q_min
         self._q_kept: dict[bytes, tuple[np.ndarray, ...]] = {}
-        span = gens.q_max_mvar - gens.q_min_mvar
-        self._q_min = gens.q_min_mvar if bool(np.all(np.isfinite(span))) else 0.0
-        # the compiled pass's arrays (_flag_rows), contiguous as it takes them
-        self._f_bus = np.ascontiguousarray(net.f_bus, np.int64)
-        self._t_bus = np.ascontiguousarray(net.t_bus, np.int64)
-        self._y_branch = tuple(np.ascontiguousarray(y, complex) for y in net.branch_admittance)
-        self._y_branch_band = UNDECIDED_REL * sum(np.abs(y) for y in self._y_branch)
-        # ratings and their band in per unit of the base power, as _flag_rows compares them
-        self._rate_pu = self._rate / net.base_mva
-        self._rate_band = np.where(np.isfinite(self._rate_pu), UNDECIDED_REL * self._rate_pu,
-                                   0.0)
-        y_gen = self._ybus_gen.tocsr()
-        self._y_gen_ptr = np.ascontiguousarray(y_gen.indptr, np.int64)
-        self._y_gen_col = np.ascontiguousarray(y_gen.indices, np.int64)
-        self._y_gen_val = np.ascontiguousarray(y_gen.data, complex)
-        self._gen_bus_i = np.ascontiguousarray(self._gen_bus, np.int64)
+        self._f_bus, self._t_bus = fx.f_bus, fx.t_bus
+        self._y_branch, self._y_branch_band = fx.y_branch, fx.y_branch_band
+        self._rate_pu, self._rate_band = fx.rate_pu, fx.rate_band
+        self._y_gen_ptr, self._y_gen_col, self._y_gen_val = fx.y_gen_ptr, fx.y_gen_col, fx.y_gen_val
+        self._gen_bus_i, self._q_caps = fx.gen_bus_i, fx.q_caps
 
     def _fixed(self, rows: np.ndarray) -> tuple[np.ndarray, ...]:
         """The fixed arrays' rows ``rows``, gathered once for each arrangement of rows."""
@@ -265,28 +335,29 @@ class PreparedBatch:
         if net._shared_gen_buses:
             # units sharing a bus share its reactive power by the general rule of the result
             res = self.solve(rows, gen_p_mw, gen_vm_pu, gen_in_service)
-            return Screened(res.converged, res.vm_pu, res.vm_violation, res.gen_q_violation,
-                            res.branch_overload, res.gen_p_mw)
+            return Screened(*(owned(a, a.dtype) for a in (
+                res.converged, res.vm_pu, res.vm_violation, res.gen_q_violation,
+                res.branch_overload, res.gen_p_mw)))
         rows_in, (v, status, _, _, gq, vctl, _) = self._solved(rows, gen_p_mw, gen_vm_pu,
                                                                gen_in_service)
         vm = np.abs(v)
-        gen_p = gen_p_mw * gen_in_service
-        on = np.ascontiguousarray(gen_in_service, bool)
+        on = owned(gen_in_service, np.bool_)
         q_terms = self._q_terms(rows, rows_in[1], gq, vctl, on)
-        q_low, q_high = net.gens.q_limits_mvar(gen_p)
         vm_bad = np.empty(vm.shape, bool)
         overload = np.empty((vm.shape[0], net.f_bus.size), bool)
-        q_bad = np.empty(gen_p.shape, bool)
+        q_bad = np.empty(on.shape, bool)
+        gen_p = np.empty(on.shape)
         yff, yft, ytf, ytt = self._y_branch
         q_load, q_fixed, q_min, q_set, pv_1 = q_terms
         undecided = _flag_rows(v, vm, self._vm_low, self._vm_high, net.slack, self._f_bus,
                                self._t_bus, yff, yft, ytf, ytt, self._y_branch_band,
                                self._rate_pu, self._rate_band, net.base_mva, self._y_gen_ptr,
                                self._y_gen_col, self._y_gen_val, self._gen_bus_i, q_load,
-                               q_fixed, q_min, q_set, pv_1, np.ascontiguousarray(q_low),
-                               np.ascontiguousarray(q_high), on, vm_bad, overload, q_bad)
+                               q_fixed, q_min, q_set, pv_1, owned(gen_p_mw, np.float64),
+                               *self._q_caps, on, vm_bad, overload, q_bad, gen_p)
         if undecided:
             # a quantity too near its limit for the compiled pass's rounding: numpy's own
+            q_low, q_high = net.gens.q_limits_mvar(gen_p)
             overload, q_bad = self._flags(v, q_terms, q_low, q_high, on)
         return Screened(status == _radial.CONVERGED, vm, vm_bad, q_bad, overload, gen_p)
 
@@ -308,4 +379,5 @@ class PreparedBatch:
         rest = (q_inj + q_load) - q_fixed - q_min
         q = q_set + pv_1 * rest
         q_bad = ((q < q_low - 1e-6) | (q > q_high + 1e-6)) & on
-        return overload, q_bad
+        # C order, as the compiled pass's flags come (the grading's kernels take one layout)
+        return np.ascontiguousarray(overload), np.ascontiguousarray(q_bad)
