@@ -263,7 +263,7 @@ class FrozenPolicy:
 # same bits: a sum runs from 0 in its index's order, sigmoid(v) is 1 / (1 + exp(-v)).
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _temporal(x, rhs_tn, u_n, u_fn, b_e, v_e, e_t, a, lhs, rhs, e):
     """E^T (T, T) of Eqs. temporal_att, temporal_att_softmax, into ``e_t``, for x time-major
     (T, N, F) and its features folded by U_F, rhs_tn (T, N); ``a`` (T, F), ``lhs`` (T, N),
@@ -309,7 +309,7 @@ def _temporal(x, rhs_tn, u_n, u_fn, b_e, v_e, e_t, a, lhs, rhs, e):
             e_t[s, t] = e[t, s] / total
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _graph(xa, rhs_tn, y_steps, nbr, n_valid, w_t, w_ft, v_s, b_s, has_s, coef, weight,  # noqa: C901 (one kernel, not two: each costs ~0.2 s of compile on a first run)
            y, g, x, steps, picked, fold, lhs, logit):
     """The attended graph convolution, Eq. spatial_graph_conv_rewrite, into g (N, T C):
@@ -386,7 +386,7 @@ def _graph(xa, rhs_tn, y_steps, nbr, n_valid, w_t, w_ft, v_s, b_s, has_s, coef, 
                 picked[s * n + i, q] = src[i, q]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _finish(tc, res, ln_w, ln_b, eps, h):
     """The temporal convolution's output tc (N, T' C_t) plus the strided 1 x 1 residual
     res (T' N, C_t), biases in, ReLU, layer norm over the channels, into h (T', N, C_t)."""
@@ -408,7 +408,7 @@ def _finish(tc, res, ln_w, ln_b, eps, h):
                 h[s, i, o] = (h[s, i, o] - mean) * inv * ln_w[o] + ln_b[o]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _head(x, hs, fold_w, fold_b, fc_w, fc_b, actor, fused, part, step, y, v, action):  # noqa: C901
     """Each grain's last output (T', N, C_t) folded per bus and the folds side by side into
     ``fused`` (N 3 n_d,), the output layer with ReLU (Eq. output_ASTGCN), then the actor on
@@ -477,7 +477,7 @@ def window_runs(keep: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.stack([start, flat[start], length], axis=1), dtype=np.int64)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def fill_window(hist, rows, runs, out):
     """A time-major window (T, N F') of one scenario's normalised hours ``hist`` (R, K): hour
     ``rows[t]``'s kept entries copied run by run (:func:`window_runs`) into ``out[t]``; the
