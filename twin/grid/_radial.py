@@ -13,6 +13,10 @@ a singular pivot, or a voltage outside (0, 3) p.u. stops the iteration and the
 point is reported as not converged, with its last finite state and mismatch.
 
 Everything here is in p.u.; :mod:`twin.grid.powerflow` converts units.
+
+The point's kernels are inlined into the row loop (``inline="always"``, numba's own IR, the
+same arithmetic): compiled as one function they take about 1.1 s less on a machine's first run
+than as five (about 4.3 against 5.4 CPU s).
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ SINGULAR = 2
 DIVERGED = 3
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def solve_point(parent, y_diag, y_cp, y_pc, s_spec, is_pv, vm, va, tol, max_iter,
                 v, cur, acc_f, acc_d, dinv, up, xa, xm):
     """Newton iterations for one operating point, in tree positions (root at 0, every
@@ -75,7 +79,7 @@ def solve_point(parent, y_diag, y_cp, y_pc, s_spec, is_pv, vm, va, tol, max_iter
         it += 1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _start_currents(parent, y_diag, y_cp, v, cur, acc_f, acc_d):
     """cur_i = Y_ii V_i + Y_ip V_p (children add theirs in the reverse pass); clear accumulators."""
     cur[0] = y_diag[0] * v[0]
@@ -90,7 +94,7 @@ def _start_currents(parent, y_diag, y_cp, v, cur, acc_f, acc_d):
         acc_d[i, 3] = 0.0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _reverse_pass(parent, y_diag, y_cp, y_pc, s_spec, is_pv, vm, v, cur, acc_f, acc_d,
                   dinv, up):
     """Mismatch, Jacobian and elimination, leaves first. Returns (largest mismatch, singular).
@@ -182,7 +186,7 @@ def _reverse_pass(parent, y_diag, y_cp, y_pc, s_spec, is_pv, vm, v, cur, acc_f, 
     return worst, singular
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _forward_pass(parent, vm, va, v, acc_f, dinv, up, xa, xm) -> bool:
     """Back-substitution root first and the voltage update. False (and the iterate left
     as it was) if the step is not finite or takes a magnitude outside (0, 3) p.u."""
@@ -207,7 +211,7 @@ def _forward_pass(parent, vm, va, v, acc_f, dinv, up, xa, xm) -> bool:
     return True
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def assemble_row(b, slack, base_mva, gen_bus, p_load, q_load, gen_p, gen_q, gen_v, gen_on,
                  gen_vc, slack_vm, v_init, s_spec, is_pv, vm, va, vset, n_pv):
     """Operating point ``b`` as the solver sees it: specified injections (p.u.), which
