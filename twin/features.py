@@ -32,6 +32,7 @@ from __future__ import annotations
 import functools
 from typing import TYPE_CHECKING
 
+import numba
 import numpy as np
 
 from twin.grid import Network
@@ -111,39 +112,98 @@ def hour_features(net: Network, obs: "Observation", n_quantiles: int = HOUR_QUAN
     ``n_quantiles`` of the observation's forecast quantiles are kept, evenly spaced
     (first and last included).
     """
-    base = net.base_mva
+    base = float(net.base_mva)
     gens = net.gens
-    b = np.shape(obs.p_load_mw)[0]
+    p_load = _read_only(obs.p_load_mw)
+    b = p_load.shape[0]
     n_q = int(n_quantiles)
-    z = np.zeros((b, net.n_bus, hour_feature_size(n_q)))
-    z[:, :, 0] = np.asarray(obs.p_load_mw, float) / base
-    z[:, :, 1] = np.asarray(obs.q_load_mvar, float) / base
-    if gens.name:
-        p_hi = np.asarray(obs.p_hi_mw, float)
-        quant = np.asarray(obs.p_quantiles_mw, float)                  # (B, n_gen, Q)
-        pick = _quantile_pick(quant.shape[-1], n_q)
-        q_lo, q_hi = gens.q_limits_mvar(p_hi)
-        # the units' columns 2 .. 8 + n_q, (B, n_gen, 7 + n_q), then summed per bus
-        per_unit = np.empty((b, net.n_gen, 7 + n_q))
-        for j, a in enumerate((obs.p_avail_mw, obs.p_lo_mw, p_hi)):
-            per_unit[:, :, j] = np.asarray(a, float) / base
-        per_unit[:, :, 3:3 + n_q] = quant[:, :, pick] / base
-        per_unit[:, :, 3 + n_q] = q_lo / base
-        per_unit[:, :, 4 + n_q] = q_hi / base
-        seen_q = obs.gen_q_mvar is not None
-        if seen_q:
-            q = np.asarray(obs.gen_q_mvar, float)
-            per_unit[:, :, 5 + n_q] = q / base
-            width = np.maximum(q_hi - q_lo, 1e-9)
-            per_unit[:, :, 6 + n_q] = np.clip(2.0 * (q - q_lo) / width - 1.0, -3.0, 3.0)
-        cols = slice(2, 9 + n_q) if seen_q else slice(2, 7 + n_q)
-        _sum_at_buses(net, per_unit[:, :, :cols.stop - 2], z[:, :, cols])
-        if seen_q:
-            z[:, :, 8 + n_q] /= _units_at_bus(net)[1]                   # the bus's mean place
+    z = np.empty((b, net.n_bus, hour_feature_size(n_q)))
     hour = np.asarray(obs.hour_of_year, float) % 24.0
-    z[:, :, 9 + n_q] = np.sin(2 * np.pi * hour / 24.0)[:, None]
-    z[:, :, 10 + n_q] = np.cos(2 * np.pi * hour / 24.0)[:, None]
+    angle = 2 * np.pi * hour / 24.0
+    units, buses, count = _bus_order(net)
+    if gens.name:
+        p_hi = _read_only(obs.p_hi_mw)
+        quant = _read_only(obs.p_quantiles_mw)                         # (B, n_gen, Q)
+        pick = _quantile_pick(quant.shape[-1], n_q)
+        q_lo, q_hi = (_read_only(a) for a in gens.q_limits_mvar(p_hi))
+        seen_q = obs.gen_q_mvar is not None
+        q = _read_only(obs.gen_q_mvar) if seen_q else q_lo
+        unit_rows = (_read_only(obs.p_avail_mw), _read_only(obs.p_lo_mw), p_hi, quant, pick,
+                     q_lo, q_hi, q, seen_q)
+    else:
+        empty = _read_only(np.zeros((b, 0)))
+        unit_rows = (empty, empty, empty, _read_only(np.zeros((b, 0, 1))),
+                     _quantile_pick(1, n_q), empty, empty, empty, False)
+    _hour_rows(z, p_load, _read_only(obs.q_load_mvar), *unit_rows, base, units, buses, count,
+               np.sin(angle), np.cos(angle))
     return z
+
+
+def _read_only(a) -> np.ndarray:
+    """``a`` as a read-only, C-ordered float view (a copy only where it is not float64 or
+    not C-ordered): the kernel below then has one compiled signature whatever the caller's
+    arrays are (numba compiles read-only and writable arrays apart)."""
+    v = np.ascontiguousarray(a, dtype=float).view()
+    v.flags.writeable = False
+    return v
+
+
+def _bus_order(net: Network) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The units and their buses in the order their values are added to a bus's
+    (:func:`_units_at_bus`' rounds one after the other), and each bus's number of units (at
+    least 1), read-only."""
+    cached = net.__dict__.get("_bus_order")            # networks are frozen; derived once
+    if cached is None:
+        rounds, count = _units_at_bus(net)
+        units = np.concatenate([u for u, _ in rounds] + [np.zeros(0, np.int64)])
+        buses = np.concatenate([b for _, b in rounds] + [np.zeros(0, np.int64)])
+        for x in (units, buses):
+            x.setflags(write=False)
+        cached = net.__dict__["_bus_order"] = (units, buses, count)
+    return cached
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _hour_rows(z, p_load, q_load, avail, p_lo, p_hi, quant, pick, q_lo, q_hi, q, seen_q,
+               base, units, buses, count, sin_h, cos_h):  # pragma: no cover (compiled)
+    """Z_t into ``z`` (B, N, F_h): numpy's expressions of the version before, element by
+    element in their order (each unit's column divided by the base, then added to its bus's,
+    0 first, in :func:`_bus_order`; the place clipped as ``np.clip`` does, NaN
+    kept; the width at least 1e-9 as ``np.maximum`` gives it, NaN kept)."""
+    n_b, n, f = z.shape
+    n_q = pick.size
+    for b in range(n_b):
+        for i in range(n):
+            row = z[b, i]
+            for c in range(f):
+                row[c] = 0.0
+            row[0] = p_load[b, i] / base
+            row[1] = q_load[b, i] / base
+        for k in range(units.size):
+            g, row = units[k], z[b, buses[k]]
+            row[2] += avail[b, g] / base
+            row[3] += p_lo[b, g] / base
+            row[4] += p_hi[b, g] / base
+            for j in range(n_q):
+                row[5 + j] += quant[b, g, pick[j]] / base
+            row[5 + n_q] += q_lo[b, g] / base
+            row[6 + n_q] += q_hi[b, g] / base
+            if seen_q:
+                row[7 + n_q] += q[b, g] / base
+                d = q_hi[b, g] - q_lo[b, g]
+                width = d if (d >= 1e-9 or d != d) else 1e-9
+                v = 2.0 * (q[b, g] - q_lo[b, g]) / width - 1.0
+                if v < -3.0:
+                    v = -3.0
+                elif v > 3.0:
+                    v = 3.0
+                row[8 + n_q] += v
+        for i in range(n):
+            row = z[b, i]
+            if seen_q and units.size:
+                row[8 + n_q] /= count[i]                                # the bus's mean place
+            row[9 + n_q] = sin_h[b]
+            row[10 + n_q] = cos_h[b]
 
 
 @functools.lru_cache(maxsize=16)
@@ -155,20 +215,12 @@ def _quantile_pick(n_have: int, n_keep: int) -> np.ndarray:
     return pick
 
 
-def _sum_at_buses(net: Network, per_unit: np.ndarray, out: np.ndarray) -> None:
-    """Add each unit's values (B, n_gen, C) to its bus's in ``out`` (B, N, C, zero).
-
-    The units are added in rounds, a bus's first unit in the first: a bus with one or two
-    units gets exactly what the product with the 0/1 unit-bus matrix gives (the other
-    units' terms are zeros, and two terms sum alike in either order), without the
-    product's n_gen x N multiplications."""
-    for units, buses in _units_at_bus(net)[0]:
-        out[:, buses] += per_unit[:, units]
-
-
 def _units_at_bus(net: Network) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray]:
-    """``(rounds, count)``: the units by round of :func:`_sum_at_buses` (round r: each bus's
-    r-th unit and that bus, no bus twice), and each bus's number of units, at least 1."""
+    """``(rounds, count)``: the units by round (round r: each bus's r-th unit and that bus,
+    no bus twice), and each bus's number of units, at least 1. A bus's values are added
+    round by round, its first unit first: a bus with one or two units gets exactly what the
+    product with the 0/1 unit-bus matrix gives (the other units' terms are zeros, and two
+    terms sum alike in either order), without the product's n_gen x N multiplications."""
     cached = net.__dict__.get("_units_at_bus")         # networks are frozen; derived once
     if cached is None:
         bus = np.asarray(net.gens.bus, dtype=np.int64)

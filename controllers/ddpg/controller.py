@@ -195,6 +195,8 @@ class DDPGController(Controller):
         obs = nominal_hour(self.net)
         copy.copy(self.mapping).from_normalised(obs, np.zeros((1, 2 * self.net.n_gen)),
                                                 self._commitment(obs))
+        if self.policy.hour is not None:                                  # Z_t's pass
+            hour_features(self.net, obs, self.policy.hour.n_quantiles)
 
     def _engine_kernels(self) -> None:
         assert self._frozen is not None
