@@ -203,3 +203,43 @@ def test_one_pass_at_the_capability_circle_an_unrated_branch_and_shared_inputs()
         assert same_bits(got[name], want[name]), name
     assert (got["loading_percent"][:, 3] == 0.0).all() and not got["branch_overload"][:, 3].any()
     assert got["gen_q_violation"].any() and not got["gen_q_violation"][:, -1].any()
+
+
+@pytest.mark.parametrize("name,bad", [("p_load_mw", np.nan), ("q_load_mvar", np.inf),
+                                      ("gen_p_mw", -np.inf), ("gen_vm_pu", np.nan),
+                                      ("v_init", complex(1.0, np.nan)),
+                                      ("v_init", complex(np.inf, 0.0))])
+def test_the_hours_rows_checked_in_one_call_name_the_first_bad_number(name, bad):
+    """PreparedRows checks the five arrays of numbers in one compiled call; a NaN or an
+    infinity anywhere (a complex start's either part) is named with its row and column, as the
+    one-by-one check names it, and the arguments before it (finite) are not blamed."""
+    net = load_case("ieee33")
+    b = 3
+    args = dict(p_load_mw=np.tile(net.p_load_mw, (b, 1)), q_load_mvar=np.tile(net.q_load_mvar, (b, 1)),
+                gen_p_mw=np.tile(net.gens.p_set_mw, (b, 1)),
+                gen_vm_pu=np.tile(net.gens.vm_set_pu, (b, 1)),
+                gen_in_service=np.ones((b, net.n_gen), bool),
+                v_init=np.ones((b, net.n_bus), complex))
+    flow = PreparedRows(net, b)
+    ok = flow.solve(**args)
+    assert ok.converged.all()
+    a = np.array(args[name])
+    a[2, 1] = bad
+    a[2, 3] = bad                                         # the first one is named
+    with pytest.raises(ValueError, match=rf"^{name}: not a finite number at row 2, column 1$"):
+        flow.solve(**dict(args, **{name: a}))
+
+
+def test_derive_keys_name_the_returned_entries():
+    """derive(names, keys): the same arrays under the keys given, in the names' order; a count
+    that does not match is refused."""
+    net = load_case("ieee33")
+    res = solve_batch(net, p_load_mw=np.tile(net.p_load_mw, (2, 1)))
+    names = ("p_from_mw", "vm_pu", "gen_q_mvar")
+    plain_got = res.derive(names)
+    keyed = res.derive(names, ("a", "b", "c"))
+    assert list(keyed) == ["a", "b", "c"]
+    for n, k in zip(names, ("a", "b", "c")):
+        assert same_bits(plain_got[n], keyed[k])
+    with pytest.raises(ValueError, match="2 keys for 3 names"):
+        res.derive(names, ("a", "b"))

@@ -80,3 +80,17 @@ def test_an_external_input_the_component_lacks_is_refused_when_built():
         _scheduler({"r": {"scal": [2.0]}})
     # one for a component the plant does not have is no input of it: left alone, as before
     _scheduler({"r": {"scale": [2.0]}, "thermal": {"available": [True]}})
+
+
+def test_hour_of_year_is_the_plain_formula_read_only():
+    """Component.hour_of_year (a day's table, rows handed out): ``(start_h + t) % 8760`` for
+    any hour, across day and year ends, backwards, and after the start hours change; rows
+    are read-only (no caller can change another hour's)."""
+    c = Component("probe")
+    for start in ([0], [8759], [5, 8000, 8759, 17], list(range(0, 8760, 97))):
+        c.start_h = np.array(start, np.int64)
+        for t in [*range(0, 60), 8750, 8759, 8760, 8761, 20000, 123456, 3.0, 47.5, 10, 0]:
+            got = c.hour_of_year(t)
+            want = (c.start_h + int(t)) % 8760
+            assert got.dtype == np.int64 and np.array_equal(got, want), (start, t)
+            assert not got.flags.writeable

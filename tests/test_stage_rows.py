@@ -9,6 +9,8 @@ zero and negative residuals and setpoints outside their bounds.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -16,7 +18,7 @@ from twin import control
 from twin.arrays import row_sum
 from twin.control import Observation
 from twin.grid import load_case
-from twin.nominal import NominalController, commitment
+from twin.nominal import NominalController, _dispatch_rows, commitment, residual_load
 from twin.plant import bound_setpoints, thermal_request
 
 
@@ -84,9 +86,67 @@ def test_nominal_commits_and_dispatches_as_numpy(system):
         assert act.p_mw[:, ren].tobytes() == obs.p_hi_mw[:, ren].tobytes()
 
 
+def _composed_act(ctrl, obs):
+    """The nominal action step by step, the public rules one after another (what act() ran
+    before its one-pass kernel): residual_load, commitment, the dispatch."""
+    p = np.array(obs.p_hi_mw, dtype=float)
+    th = ctrl._th_cols
+    residual = residual_load(obs, ctrl._ren_cols)
+    commit = commitment(obs, th, residual, ctrl.reserve_margin)
+    on = np.asarray(obs.thermal_on, bool) & commit
+    _dispatch_rows(p, ctrl._th_index, np.ascontiguousarray(on), ctrl.p_max_th,
+                   np.ascontiguousarray(residual, dtype=float),
+                   np.ascontiguousarray(obs.p_lo_mw[:, th], dtype=float),
+                   np.ascontiguousarray(obs.p_hi_mw[:, th], dtype=float))
+    return p, np.full(p.shape, ctrl.vm_pu), commit
+
+
+@pytest.mark.parametrize("system,b", [("ieee33", 1), ("ieee69", 4), ("ieee118", 1),
+                                      ("ieee118", 7)])
+def test_nominal_one_pass_gives_the_steps_bits(system, b):
+    """act()'s one compiled pass (residual, commitment, dispatch) against the public rules
+    run one after another, bit for bit, on random hours; and an observation whose arrays are
+    read-only or broadcast (made by hand) takes the same numbers (copies or the steps)."""
+    net = load_case(system)
+    ctrl = NominalController(net, reserve_margin=0.1)
+    rng = np.random.default_rng(17)
+    th = ctrl.thermal
+    seen_inside = 0
+    for k in range(30):
+        obs = _observation(net, b, rng)
+        # loads from below to above the renewables (residuals of both signs) and the units'
+        # windows wide enough for the shares to land inside them
+        lo, hi = np.array(obs.p_lo_mw), np.array(obs.p_hi_mw)
+        p_max = net.gens.p_max_mw[th]
+        lo[:, th] = rng.uniform(0.0, 0.3, (b, th.size)) * p_max
+        hi[:, th] = lo[:, th] + rng.uniform(0.3, 0.7, (b, th.size)) * p_max
+        ren_mw = obs.p_avail_mw[:, ctrl.renewable].sum(axis=1)
+        total = ren_mw + rng.uniform(-0.2, 0.8, b) * net.gens.p_max_mw[th].sum()
+        spread = rng.uniform(0.1, 1.0, (b, net.n_bus))
+        load = spread / spread.sum(axis=1, keepdims=True) * total[:, None]
+        obs = dataclasses.replace(obs, p_lo_mw=lo, p_hi_mw=hi, p_load_mw=load)
+        if k % 3 == 1:                                   # read-only arrays: copied for the pass
+            for a in (obs.p_load_mw, obs.p_avail_mw, obs.p_lo_mw, obs.thermal_on):
+                a.setflags(write=False)
+        if k % 3 == 2 and b == 1:                        # a load of one row, broadcast
+            obs = dataclasses.replace(obs, p_load_mw=obs.p_load_mw[0])
+        act = ctrl.act(obs)
+        p, vm, commit = _composed_act(ctrl, obs)
+        assert act.p_mw.tobytes() == p.tobytes() and act.vm_pu.tobytes() == vm.tobytes()
+        assert act.commit.dtype == commit.dtype and np.array_equal(act.commit, commit)
+        inside = (p[:, th] > obs.p_lo_mw[:, th]) & (p[:, th] < obs.p_hi_mw[:, th])
+        seen_inside += int(inside.sum())
+    assert seen_inside >= 5          # the shares themselves compared, not only the bounds
+
+
+def stage_limits(net):
+    return tuple(np.array(a, float) for a in (net.gens.vm_min_pu, net.gens.vm_max_pu))
+
+
 def test_stage_holds_and_requests_as_numpy():
-    """The count of held entries and the thermal requests: the numpy expressions' numbers,
-    with setpoints outside their bounds, -0.0, ties with the bounds and p_max."""
+    """The bounded setpoints (bound_setpoints' bits), the count of held entries and the
+    thermal requests: the numpy expressions' numbers, with setpoints outside their bounds,
+    -0.0, ties with the bounds and p_max, a NaN kept."""
     net = load_case("ieee118")
     th = np.flatnonzero(np.array(net.gens.kind) == "thermal")
     p_max = net.gens.p_max_mw[th]
@@ -101,15 +161,22 @@ def test_stage_holds_and_requests_as_numpy():
         p[3, :4] = hi[3, :4] * (1 + 1e-12)             # held by less than the tolerance
         v = rng.uniform(0.9, 1.1, (b, g))
         commit = rng.random((b, th.size)) < 0.6
+        v[4, :3] = net.gens.vm_max_pu[:3]                  # at a voltage limit: a tie
+        v[4, 3] = net.gens.vm_min_pu[3]
+        v[4, 4] = -0.0                                     # far below: held at the limit
         p_c, v_c = bound_setpoints(net, lo, hi, p, v)
-        clipped, finite, request = control._held(p, v, p_c, v_c, commit, th, p_max)
+        got = control._held(p, v, lo, hi, *stage_limits(net), commit, th, p_max)
+        assert got[0].tobytes() == p_c.tobytes() and got[1].tobytes() == v_c.tobytes()
+        clipped, finite, request = got[2:]
         tol = 1e-9
         want = ((np.abs(p_c - p) > tol * (1 + np.abs(p))).sum(axis=1)
                 + (np.abs(v_c - v) > tol).sum(axis=1))
         assert finite and np.array_equal(clipped, want)
         assert request.tobytes() == thermal_request(p[:, th], commit, p_max).tobytes()
     p[4, 7] = np.nan
-    assert not control._held(p, v, p_c, v_c, commit, th, p_max)[1]
+    got = control._held(p, v, lo, hi, *stage_limits(net), commit, th, p_max)
+    assert not got[3] and np.isnan(got[0][4, 7])
+    assert got[0].tobytes() == bound_setpoints(net, lo, hi, p, v)[0].tobytes()   # NaN kept
 
 
 def test_observed_bounds_as_numpy():

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
+from twin.components.base import ComponentError
 from twin.components.thermal import AT_MIN_TOL_MW, ThermalUnits
 from twin.metrics import thermal_cost
 
@@ -37,3 +39,37 @@ def test_published_outputs_equal_numpy_bit_for_bit():
             assert out[k].dtype == w.dtype and out[k].tobytes() == w.tobytes(), k
         assert u._window_now[0].tobytes() == lo.tobytes()
         assert u._window_now[1].tobytes() == hi.tobytes()
+
+
+def test_a_step_counts_hours_and_publishes_as_numpy_and_refuses_a_bad_request():
+    """A step's one pass after the unit rules: the hours in state (np.where(on != before, 1,
+    hours + 1)) and the outputs of the new state as _publish gives them, bit for bit, over
+    random requests and commitments; a NaN or infinite request is refused with the state
+    left as it was."""
+    rng = np.random.default_rng(9)
+    n, b = 4, 3
+    p_max = rng.uniform(20, 80, n)
+    u = ThermalUnits("thermal", 0.3 * p_max, p_max, min_up_h=[1, 2, 3, 1],
+                     min_down_h=[1, 3, 2, 1])
+    u.setup([0] * b, list(range(b)))
+    for t in range(40):
+        on0, h0 = u._on.copy(), u._hours_in_state.copy()
+        u.set_inputs({"p_request_mw": rng.uniform(-5, 90, (b, n)),
+                      "commit_request": rng.random((b, n)) < 0.7})
+        u.do_step(float(t), 1.0)
+        out = dict(u.outputs())
+        assert u._hours_in_state.dtype == np.int64
+        assert np.array_equal(u._hours_in_state, np.where(u._on != on0, 1, h0 + 1))
+        u._publish()                                        # the same state, published apart
+        for k, w in u.outputs().items():
+            assert out[k].dtype == w.dtype and out[k].tobytes() == w.tobytes(), k
+    before = {k: v.copy() for k, v in u.get_state().items() if isinstance(v, np.ndarray)}
+    for bad in (np.nan, np.inf):
+        req = np.full((b, n), 10.0)
+        req[1, 2] = bad
+        u.set_inputs({"p_request_mw": req})
+        with pytest.raises(ComponentError, match="p_request_mw contains NaN or inf"):
+            u.do_step(40.0, 1.0)
+        for k, v in u.get_state().items():
+            if k in before:
+                assert np.array_equal(v, before[k]), k

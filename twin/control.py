@@ -35,7 +35,7 @@ from twin.components.base import Component, Port, device_of
 from twin.errors import TwinError
 from twin.grid import Network
 from twin.hour import HourModel
-from twin.plant import bound_setpoints, join_start
+from twin.plant import join_start
 from twin.registry import resolve
 
 
@@ -269,6 +269,8 @@ class ControllerStage(Component):
         self.idx = {k: np.flatnonzero(kind == k) for k in ("thermal", "wind", "pv")}
         self._cols = {k: columns(v) for k, v in self.idx.items()}
         self._p_max_th = np.ascontiguousarray(net.gens.p_max_mw[self.idx["thermal"]], float)
+        self._vm_min = np.array(net.gens.vm_min_pu, float, order="C")
+        self._vm_max = np.array(net.gens.vm_max_pu, float, order="C")
         self._index = tuple(np.ascontiguousarray(self.idx[k], np.int64)
                             for k in ("thermal", "wind", "pv"))
         self.last_observation: Observation | None = None
@@ -290,7 +292,8 @@ class ControllerStage(Component):
         _observed_bounds(np.ones((1, g), bool), self._p_max_th, self._index,
                          np.zeros((1, n_t)), np.zeros((1, n_t)), np.zeros((1, n_w)),
                          np.zeros((1, n_w, 1)), np.zeros((1, n_s)), np.zeros((1, n_s, 1)))
-        _held(one, one, one, one, np.ones((1, n_t), bool), self._index[0], self._p_max_th)
+        _held(one, one, one, one, self._vm_min, self._vm_max, np.ones((1, n_t), bool),
+              self._index[0], self._p_max_th)
 
     @staticmethod
     def device_ports(devices: Mapping[str, type[Component]],
@@ -373,11 +376,12 @@ class ControllerStage(Component):
         if p.shape != (b, g) or v.shape != (b, g):
             raise ValueError(f"controller {type(self.controller).__name__} returned p {p.shape}"
                              f" and v {v.shape}; expected ({b}, {g}) each")
-        p_c, v_c = bound_setpoints(self.net, obs.p_lo_mw, obs.p_hi_mw, p, v)
         commit = np.array(shaped(obs.thermal_on if act.commit is None else act.commit,
                                  (b, self.idx["thermal"].size), bool))
-        clipped, finite, request = _held(p, v, p_c, v_c, commit, self.idx["thermal"],
-                                         self._p_max_th)
+        # bound_setpoints' numbers, with what the stage makes of them, in one pass
+        p_c, v_c, clipped, finite, request = _held(p, v, obs.p_lo_mw, obs.p_hi_mw,
+                                                   self._vm_min, self._vm_max, commit,
+                                                   self._index[0], self._p_max_th)
         if not finite:
             raise ValueError(f"controller {type(self.controller).__name__} returned a "
                              "non-finite setpoint")
@@ -456,14 +460,18 @@ def _observed_bounds(avail_gen, p_max_th, index, th_lo, th_hi, w_avail, q_w, s_a
 
 
 @numba.njit(cache=True)
-def _held(p, v, p_c, v_c, commit, th, p_max_th):  # pragma: no cover (compiled)
-    """What the stage makes of the controller's setpoints ``p``, ``v`` (B, n_gen) and their
-    bounded values ``p_c``, ``v_c``: each row's count of entries held (beyond 1e-9,
+def _held(p, v, p_lo, p_hi, vm_min, vm_max, commit, th, p_max_th):  # pragma: no cover
+    """What the stage makes of the controller's setpoints ``p``, ``v`` (B, n_gen): their
+    values held inside the hour's bounds ``p_lo`` .. ``p_hi`` and the units' voltage limits
+    (:func:`twin.plant.bound_setpoints`' numbers: np.maximum's, then np.minimum's choice, a
+    NaN kept, the bound taken at a tie), each row's count of entries held (beyond 1e-9,
     relative for p), whether every setpoint is finite, and the thermal requests (B, N_T),
     :func:`twin.plant.thermal_request`'s numbers (np.clip's rule: a NaN stays, a bound wins
     a tie)."""
     tol = 1e-9
     b, g = p.shape
+    p_c = np.empty((b, g))
+    v_c = np.empty((b, g))
     clipped = np.zeros(b, np.int64)
     request = np.empty((b, th.size))
     finite = True
@@ -471,6 +479,12 @@ def _held(p, v, p_c, v_c, commit, th, p_max_th):  # pragma: no cover (compiled)
         n = 0
         for j in range(g):
             x, y = p[i, j], v[i, j]
+            lo, hi = p_lo[i, j], p_hi[i, j]
+            a = x if x > lo or x != x else lo
+            p_c[i, j] = a if a < hi or a != a else hi
+            lo, hi = vm_min[j], vm_max[j]
+            a = y if y > lo or y != y else lo
+            v_c[i, j] = a if a < hi or a != a else hi
             finite = finite and np.isfinite(x) and np.isfinite(y)
             n += abs(p_c[i, j] - x) > tol * (1.0 + abs(x))
             n += abs(v_c[i, j] - y) > tol
@@ -481,4 +495,4 @@ def _held(p, v, p_c, v_c, commit, th, p_max_th):  # pragma: no cover (compiled)
                 x = x if x > 0.0 else 0.0
                 x = x if x < p_max_th[k] else p_max_th[k]
             request[i, k] = x
-    return clipped, finite, request
+    return p_c, v_c, clipped, finite, request

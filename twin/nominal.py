@@ -57,6 +57,10 @@ def prepare_kernels(net) -> None:
     _commit_rows(np.zeros((1, n_t)), np.ones((1, n_t), bool), np.zeros(1), 1.0)
     _dispatch_rows(np.zeros((1, net.n_gen)), th.astype(np.int64), np.ones((1, n_t), bool),
                    np.zeros(n_t), np.zeros(1), np.zeros((1, n_t)), np.zeros((1, n_t)))
+    g, ren = net.n_gen, np.flatnonzero(np.array(net.gens.kind) != "thermal")
+    _hour_rows(np.zeros((1, g)), th.astype(np.int64), ren.astype(np.int64),
+               np.ones((1, n_t), bool), np.ones((1, g), bool), np.zeros((1, net.n_bus)),
+               np.zeros((1, g)), np.zeros((1, g)), np.zeros(n_t), 1.0)
 
 
 @numba.njit(cache=True)
@@ -104,6 +108,53 @@ def _dispatch_rows(p, th, on, p_max_th, residual_mw, p_lo_mw, p_hi_mw):  # pragm
             p[i, th[k]] = x if x < hi or x != x else hi
 
 
+def _rows_laid_out(obs: Observation, shape: tuple[int, ...], n_thermal: int) -> bool:
+    """Whether ``obs`` has the (B, ·) arrays :func:`_hour_rows` reads (an observation the
+    controller stage made always has; one made by hand may broadcast)."""
+    return (len(shape) == 2 and np.shape(obs.p_avail_mw) == shape
+            and np.shape(obs.p_lo_mw) == shape and np.shape(obs.gen_available) == shape
+            and np.shape(obs.thermal_on) == (shape[0], n_thermal)
+            and np.ndim(obs.p_load_mw) == 2 and np.shape(obs.p_load_mw)[0] == shape[0])
+
+
+@numba.njit(cache=True)
+def _hour_rows(p, th, ren, thermal_on, gen_available, p_load, p_avail, p_lo, p_max_th,
+               factor):  # pragma: no cover (compiled)
+    """:meth:`NominalController.act`'s thermal part in one pass, the numbers of its steps
+    one by one: the residual load (:func:`residual_load`: the rows' sums in numpy's order,
+    :func:`twin.arrays.pairwise_sum`, of the load and of the renewables' available power),
+    the commitment (:func:`commitment`, :func:`_commit_rows`) and the dispatch into the
+    thermal columns ``th`` of ``p`` (:func:`_dispatch_rows`; the units' windows are the
+    bounds ``p_lo`` .. ``p``, whose thermal columns are still the upper bounds). Returns the
+    commitment (B, N_T)."""
+    b, n = p_load.shape
+    n_t, n_r = th.size, ren.size
+    residual = np.empty(b)
+    row = np.empty(n_r)
+    p_max = np.empty((b, n_t))
+    up = np.empty((b, n_t), np.bool_)
+    lo = np.empty((b, n_t))
+    hi = np.empty((b, n_t))
+    for i in range(b):
+        for k in range(n_r):
+            row[k] = p_avail[i, ren[k]]
+        residual[i] = (pairwise_sum(p_load[i], np.int64(0), n)
+                       - pairwise_sum(row, np.int64(0), n_r))
+        for k in range(n_t):
+            j = th[k]
+            p_max[i, k] = p_avail[i, j]
+            up[i, k] = gen_available[i, j]
+            lo[i, k] = p_lo[i, j]
+            hi[i, k] = p[i, j]
+    commit = _commit_rows(p_max, up, residual, factor)
+    on = np.empty((b, n_t), np.bool_)
+    for i in range(b):
+        for k in range(n_t):
+            on[i, k] = thermal_on[i, k] and commit[i, k]
+    _dispatch_rows(p, th, on, p_max_th, residual, lo, hi)
+    return commit
+
+
 class NominalController(Controller):
     """Renewables at their available power, thermal units on the residual load, all v = 1.0 p.u."""
 
@@ -125,12 +176,23 @@ class NominalController(Controller):
         self.renewable = np.flatnonzero(self.kind != "thermal")
         self._th_cols, self._ren_cols = columns(th), columns(self.renewable)
         self._th_index = np.ascontiguousarray(th, dtype=np.int64)
+        self._ren_index = np.ascontiguousarray(self.renewable, dtype=np.int64)
 
     def act(self, obs: Observation) -> Action:
         p = np.array(obs.p_hi_mw, dtype=float)            # renewables: all they have
-        vm = np.full(p.shape, self.vm_pu)
+        vm = np.empty(p.shape)                            # (np.full's numbers, without its cost)
+        vm.fill(self.vm_pu)
         if not self.thermal.size:
             return Action(p_mw=p, vm_pu=vm)
+        if not self.storage and _rows_laid_out(obs, p.shape, self._th_index.size):
+            # residual, commitment and dispatch in one compiled pass (_hour_rows)
+            f8, b1 = np.float64, np.bool_
+            commit = _hour_rows(p, self._th_index, self._ren_index,
+                                owned(obs.thermal_on, b1), owned(obs.gen_available, b1),
+                                owned(obs.p_load_mw, f8), owned(obs.p_avail_mw, f8),
+                                owned(obs.p_lo_mw, f8), self.p_max_th,
+                                1.0 + self.reserve_margin)
+            return Action(p_mw=p, vm_pu=vm, commit=commit)
         th = self._th_cols
         residual = residual_load(obs, self._ren_cols)
         commit = commitment(obs, th, residual, self.reserve_margin)

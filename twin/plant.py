@@ -99,7 +99,7 @@ def flat_start(n_rows: int, net: Network) -> np.ndarray:
     return np.ones((n_rows, net.n_bus), dtype=complex)
 
 
-def next_start(res: PowerFlowResult, warm: bool = True) -> np.ndarray:
+def next_start(res: PowerFlowResult, warm: bool = True, converged=None) -> np.ndarray:
     """(B, n_bus) where the next hour's power flow starts: the one warm-start rule.
 
     Each row's solution where it converged, a flat start where it did not (and everywhere
@@ -108,12 +108,14 @@ def next_start(res: PowerFlowResult, warm: bool = True) -> np.ndarray:
     carry the failure into the next hour, while a flat start reaches every hour the shipped
     systems can solve. It is also the rule the recorded results were computed with. The
     complex voltages themselves, not magnitudes and angles: rebuilding them from those
-    changes the last bits, and with them the power flow's.
+    changes the last bits, and with them the power flow's. ``converged``: ``res.converged``
+    where the caller has it already (the grid's outputs).
     """
     v = np.asarray(res.v)
     if not warm:
         return np.ones_like(v)
-    return np.where(np.asarray(res.converged, bool)[:, None], v, 1.0 + 0j)
+    ok = res.converged if converged is None else converged
+    return np.where(np.asarray(ok, bool)[:, None], v, 1.0 + 0j)
 
 
 def split_start(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -137,9 +139,10 @@ def grid_outputs(res: PowerFlowResult, names: Iterable[str] = GRID_RESULTS) -> d
     """The grid's solved outputs ``names`` (ports of :data:`GRID_RESULTS`) of ``res``, a
     batched result; only those asked for are derived, in one pass
     (:meth:`~twin.grid.PowerFlowResult.derive`: what two share is computed once)."""
-    ports = _ALL_PORTS if names is GRID_RESULTS else tuple(names)
-    got = res.derive(_ALL_ATTRS if names is GRID_RESULTS else [GRID_RESULTS[n] for n in ports])
-    return {n: got[GRID_RESULTS[n]] for n in ports}
+    if names is GRID_RESULTS:
+        return res.derive(_ALL_ATTRS, _ALL_PORTS)
+    ports = tuple(names)
+    return res.derive([GRID_RESULTS[n] for n in ports], ports)
 
 
 _ALL_PORTS = tuple(GRID_RESULTS)

@@ -41,6 +41,8 @@ from twin.errors import TwinError
 
 HOURS_PER_YEAR = 8760
 """A simulated year: 365 days of 24 hours (no leap day)."""
+_HOURS_KEPT = 24
+"""Hours of year :meth:`Component.hour_of_year` works out at once."""
 
 CAUSALITIES = ("parameter", "input", "output")
 
@@ -227,8 +229,17 @@ class Component:
         return frozenset(p.name for p in self.ports if p.causality == "output")
 
     def hour_of_year(self, t_h: float) -> np.ndarray:
-        """Hour of the year (0..8759) of each scenario at run time ``t_h``, shape (B,)."""
-        return (self.start_h + int(t_h)) % HOURS_PER_YEAR
+        """Hour of the year (0..8759) of each scenario at run time ``t_h``, shape (B,), read
+        only: ``(start_h + t) % 8760``, worked out for a day of hours at a time (two numpy
+        calls a day, not two an hour) and handed out as a row of that day's table."""
+        t = int(t_h)
+        kept = getattr(self, "_hours_kept", None)
+        if kept is not None and kept[0] is self.start_h and 0 <= t - kept[1] < _HOURS_KEPT:
+            return kept[2][t - kept[1]]
+        rows = (self.start_h + np.arange(t, t + _HOURS_KEPT)[:, None]) % HOURS_PER_YEAR
+        rows.setflags(write=False)
+        self._hours_kept = (self.start_h, t, rows)
+        return rows[0]
 
     # -- to implement ---------------------------------------------------------------------
     def _setup(self) -> None:

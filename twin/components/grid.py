@@ -26,6 +26,7 @@ import numpy as np
 from twin.arrays import columns
 from twin.components.base import Component, Port
 from twin.grid import Network
+from twin.grid.powerflow import prepare_kernels as prepare_solve_kernels
 from twin.grid.results import prepare_kernels as prepare_result_kernels
 from twin.plant import (GRID_RESULTS, POWER_FLOW_DEFAULTS, dispatch, flat_start, grid_outputs,
                         next_start, solve_hour, split_start)
@@ -85,8 +86,9 @@ class GridPowerFlow(Component):
 
     def prepare_kernels(self) -> None:
         """Load (or, once per machine, compile) the compiled parts of the grid's outputs
-        (:meth:`~twin.grid.PowerFlowResult.derive`) before the first hour
-        (:func:`twin.kernels.prepare`, at build)."""
+        (:meth:`~twin.grid.PowerFlowResult.derive`) and the check of its inputs before the
+        first hour (:func:`twin.kernels.prepare`, at build)."""
+        prepare_solve_kernels()
         prepare_result_kernels()
 
     def _setup(self) -> None:
@@ -130,9 +132,11 @@ class GridPowerFlow(Component):
         res = solve_hour(self.net, p_load_mw=p_load, q_load_mvar=q_load,
                          gen_p_mw=gen_p, gen_vm_pu=inp["gen_vm_pu"], gen_in_service=on,
                          v_start=self._v, options=self.options)
-        self._v = next_start(res, self.warm_start)
-        self._out = {**grid_outputs(res, GRID_RESULTS), "gen_in_service": on,
-                     **self._start_ports()}
+        out = grid_outputs(res, GRID_RESULTS)       # a new dict each hour: filled in place
+        self._v = next_start(res, self.warm_start, out["converged"])
+        out["gen_in_service"] = on
+        out["v_start_re_pu"], out["v_start_im_pu"] = split_start(self._v)
+        self._out = out
 
     def _get_state(self) -> dict:
         return {"v": self._v.copy()}

@@ -161,8 +161,6 @@ class ThermalUnits(Component):
         shape = (self.n_scenarios, self.n_unit)
         p0, on0, h0 = self._p, self._on, self._hours_in_state
         request = shaped(self._in.get("p_request_mw", p0), shape, float)
-        if not np.isfinite(request).all():
-            raise ValueError("p_request_mw contains NaN or inf")
         commit = shaped(self._in.get("commit_request", on0), shape, bool)
         available = shaped(self._in.get("available", True), shape, bool)
 
@@ -173,12 +171,18 @@ class ThermalUnits(Component):
         p1, on1 = thermal_response(request, commit, available, on=on0, p_lo_mw=lo, p_hi_mw=hi,
                                    p_min_mw=self.p_min_mw, may_shut_down=out["can_shut_down"],
                                    may_start_up=out["can_start_up"])
-
+        # the request checked, the hours in state counted and the new state's outputs, in
+        # one pass; nothing is kept before the check
+        c = np.ascontiguousarray
+        finite, h1, *published = _stepped(c(request), c(p1), c(on1), c(on0), c(h0),
+                                          self._limits, self._cost)
+        if not finite:
+            raise ValueError("p_request_mw contains NaN or inf")
         self._p = p1
         self._on = on1
-        self._hours_in_state = np.where(on1 != on0, 1, h0 + 1)
+        self._hours_in_state = h1
         self._available = available.copy()
-        self._publish()
+        self._put_out(*published)
 
     def _get_state(self) -> dict:
         return {"p_mw": self._p.copy(), "on": self._on.copy(),
@@ -196,19 +200,25 @@ class ThermalUnits(Component):
         """Load (or, once per machine, compile) the publishing pass on arguments of the hours'
         types (:func:`twin.kernels.prepare`, at build)."""
         n = self.p_max_mw.size
-        _published(np.zeros((1, n)), np.zeros((1, n), bool), np.zeros((1, n), np.int64),
-                   self._limits, self._cost)
+        f, b, i = np.zeros((1, n)), np.zeros((1, n), bool), np.zeros((1, n), np.int64)
+        _published(f, b, i, self._limits, self._cost)
+        _stepped(f, f, b, b, i, self._limits, self._cost)
 
     # -- helpers --------------------------------------------------------------------------
     def _publish(self) -> None:
-        p, on, h = self._p, self._on, self._hours_in_state
         c = np.ascontiguousarray
-        lo, hi, cost, p_lo, p_hi, can_shut_down, can_start_up = _published(
-            c(p), c(on), c(h), self._limits, self._cost)
+        self._put_out(*_published(c(self._p), c(self._on), c(self._hours_in_state),
+                                  self._limits, self._cost))
+
+    def _put_out(self, lo: np.ndarray, hi: np.ndarray, cost: np.ndarray, p_lo: np.ndarray,
+                 p_hi: np.ndarray, can_shut_down: np.ndarray, can_start_up: np.ndarray
+                 ) -> None:
+        """The outputs of the state ``_p``, ``_on``, ``_hours_in_state`` from what
+        :func:`_published` made of it."""
         self._window_now = lo, hi
-        self._out = {"p_mw": p, "on": on, "hours_in_state": h, "cost_per_h": cost,
-                     "p_lo_mw": p_lo, "p_hi_mw": p_hi, "can_shut_down": can_shut_down,
-                     "can_start_up": can_start_up}
+        self._out = {"p_mw": self._p, "on": self._on, "hours_in_state": self._hours_in_state,
+                     "cost_per_h": cost, "p_lo_mw": p_lo, "p_hi_mw": p_hi,
+                     "can_shut_down": can_shut_down, "can_start_up": can_start_up}
 
     @property
     def _limits(self) -> tuple[np.ndarray, ...]:
@@ -250,6 +260,26 @@ def _published(p, on, hours, limits, cost_abc):  # pragma: no cover (compiled)
             shut[i, j] = up and abs(x - p_min[j]) <= AT_MIN_TOL_MW and h >= min_up[j]
             start[i, j] = not up and h >= min_down[j]
     return lo, hi, cost, p_lo, p_hi, shut, start
+
+
+@numba.njit(cache=True)
+def _stepped(request, p, on, on_before, hours_before, limits, cost_abc):  # pragma: no cover
+    """A step's bookkeeping after the unit rules (:func:`thermal_response`) in one pass:
+    whether every request is finite (``abs(x) < inf``: a NaN is not), the hours in state
+    (1 where the commitment changed, one more than before where it did not: ``np.where(on
+    != on_before, 1, hours_before + 1)``) and what the new state ``p``, ``on`` publishes
+    (:func:`_published`). Returns ``(finite, hours, *published)``."""
+    rows, n = p.shape
+    n_bad = 0
+    for i in range(rows):
+        for j in range(n):
+            n_bad += not (abs(request[i, j]) < np.inf)
+    hours = np.empty((rows, n), np.int64)
+    for i in range(rows):
+        for j in range(n):
+            hours[i, j] = 1 if on[i, j] != on_before[i, j] else hours_before[i, j] + 1
+    lo, hi, cost, p_lo, p_hi, shut, start = _published(p, on, hours, limits, cost_abc)
+    return n_bad == 0, hours, lo, hi, cost, p_lo, p_hi, shut, start
 
 
 def check_schedule(p_mw, on, *, p_min_mw, p_max_mw, ramp_mw_per_h, min_up_h=4,

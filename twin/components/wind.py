@@ -118,7 +118,7 @@ def available_only(inputs: Mapping[str, np.ndarray], power: np.ndarray,
     if "available" not in inputs:
         return power, quantiles
     up = shaped(inputs["available"], power.shape, bool)
-    if up.all():
+    if np.count_nonzero(up) == up.size:                   # up.all(), without its wrapper
         return power, quantiles
     return np.where(up, power, 0.0), np.where(up[..., None], quantiles, 0.0)
 

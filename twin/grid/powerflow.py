@@ -146,24 +146,57 @@ def solve_batch(net: Network, *, p_load_mw=None, q_load_mvar=None, gen_p_mw=None
                            _gen_pv=active & vctl, _gen_limited=limited, method=method)
 
 
-def _laid_out(a, name: str, width: int, rows: int, dtype=float, single: bool = False
-              ) -> np.ndarray:
+def _laid_out(a, name: str, width: int, rows: int, dtype=float, single: bool = False,
+              finite: bool = True) -> np.ndarray:
     """A given argument checked (shape, finite numbers) and laid out as (rows, width): a view,
-    no copy (a plain indexing view where it is enough: np.broadcast_to costs microseconds)."""
+    no copy (a plain indexing view where it is enough: np.broadcast_to costs microseconds).
+    ``finite`` False: its numbers are left to the caller (:func:`_check_finite`)."""
     a = np.asarray(a, dtype=dtype)
     laid = a.shape == (rows, width)          # mostly: then only its numbers are to check
     if not laid and (a.shape[-1:] != (width,) or a.ndim > 2
                      or (a.ndim == 2 and a.shape[0] not in (1, rows))):
         want = f"({width},)" if single else f"({width},) or (B, {width})"
         raise ValueError(f"{name}: expected shape {want}, got {a.shape}")
-    if dtype is not bool and not np.isfinite(a).all():
-        bad = np.argwhere(~np.isfinite(np.atleast_2d(a)))[0]
-        raise ValueError(f"{name}: not a finite number at row {bad[0]}, column {bad[1]}")
+    if finite and dtype is not bool:
+        _check_finite(a, name)
     if laid:
         return a
     if rows == 1:
         return a.reshape(1, -1)
     return np.broadcast_to(a, (rows, a.shape[-1]))
+
+
+def _check_finite(a: np.ndarray, name: str) -> None:
+    """Refuse ``a`` where it holds a NaN or an infinity, naming the first one's row and column."""
+    if not np.isfinite(a).all():
+        bad = np.argwhere(~np.isfinite(np.atleast_2d(a)))[0]
+        raise ValueError(f"{name}: not a finite number at row {bad[0]}, column {bad[1]}")
+
+
+@numba.njit(cache=True)
+def _all_finite(p_load, q_load, gen_p, gen_v, v_init):  # pragma: no cover (compiled)
+    """Whether every number of the hour's rows is finite (a complex one: both parts): the
+    checks of :func:`_check_finite` on the five arrays in one call. A count without a branch
+    (``abs(x) < inf`` is False for a NaN too): a few times faster than stopping at the first."""
+    n_bad = 0
+    for a in (p_load, q_load, gen_p, gen_v):
+        flat = a.reshape(-1)
+        for i in range(flat.size):
+            n_bad += not (abs(flat[i]) < np.inf)
+    parts = v_init.reshape(-1).view(np.float64)      # each number's real, then imaginary part
+    for i in range(parts.size):
+        n_bad += not (abs(parts[i]) < np.inf)
+    return n_bad == 0
+
+
+def prepare_kernels() -> None:
+    """Load (or compile) :func:`_all_finite` on the arguments :meth:`PreparedRows.solve`
+    hands it (read-only C arrays), before any hour."""
+    f = np.zeros((1, 1))
+    z = np.zeros((1, 1), complex)
+    f.setflags(write=False)
+    z.setflags(write=False)
+    _all_finite(f, f, f, f, z)
 
 
 class PreparedRows:
@@ -190,17 +223,25 @@ class PreparedRows:
         arrays (or any shape ``solve_batch`` takes)."""
         net, rows, own = self.net, self.rows, self._own
         n, g = net.n_bus, net.n_gen
-        p_load = _laid_out(p_load_mw, "p_load_mw", n, rows)
-        q_load = _laid_out(q_load_mvar, "q_load_mvar", n, rows)
-        gp = _laid_out(gen_p_mw, "gen_p_mw", g, rows)
-        gv = _laid_out(gen_vm_pu, "gen_vm_pu", g, rows)
+        p_load = _laid_out(p_load_mw, "p_load_mw", n, rows, finite=False)
+        q_load = _laid_out(q_load_mvar, "q_load_mvar", n, rows, finite=False)
+        gp = _laid_out(gen_p_mw, "gen_p_mw", g, rows, finite=False)
+        gv = _laid_out(gen_vm_pu, "gen_vm_pu", g, rows, finite=False)
         active = _laid_out(gen_in_service, "gen_in_service", g, rows, bool)
-        v0 = _laid_out(v_init, "v_init", n, rows, complex)
-        rows_in = (p_load, q_load, gp, own["gen_q_mvar"], gv, active, own["voltage_control"],
-                   own["slack_vm_pu"], v0)
+        v0 = _laid_out(v_init, "v_init", n, rows, complex, finite=False)
+        # the kernels' read-only C views (what _run would make of them), checked in one call;
+        # the arrays themselves go into the result
+        checked = (p_load, q_load, gp, gv, v0)
+        ro = [_read_only(a) for a in checked]
+        if not _all_finite(*ro):
+            for a, name in zip(checked, ("p_load_mw", "q_load_mvar", "gen_p_mw", "gen_vm_pu",
+                                         "v_init")):
+                _check_finite(a, name)
+        rows_in = (ro[0], ro[1], ro[2], own["gen_q_mvar"], ro[3], _read_only(active),
+                   own["voltage_control"], own["slack_vm_pu"], ro[4])
         v, status, iters, worst, gq, vctl, limited = solve_laid_out(
             net, self.method, rows_in, tol_pu=self.tol_pu, max_iter=self.max_iter,
-            enforce_q_limits=self.enforce_q_limits)
+            enforce_q_limits=self.enforce_q_limits, ready=True)
         return PowerFlowResult(net=net, batched=True, _v=v, _status=status, _iters=iters,
                                _mismatch=worst, _p_load=p_load, _q_load=q_load,
                                _gen_p=gp * active, _gen_q_set=gq, _gen_on=active,
@@ -251,7 +292,8 @@ def _network_rows(net: Network, rows: int) -> dict[str, np.ndarray]:
 
 
 def solve_laid_out(net: Network, method: str, rows_in: tuple, *, tol_pu: float, max_iter: int,
-                   enforce_q_limits: bool = False) -> tuple[np.ndarray, ...]:
+                   enforce_q_limits: bool = False, ready: bool = False
+                   ) -> tuple[np.ndarray, ...]:
     """What :func:`solve_batch` runs once it has checked and laid out its arguments.
 
     For a caller that lays out many calls' arguments once (:class:`twin.grid.screen.PreparedBatch`):
@@ -264,11 +306,13 @@ def solve_laid_out(net: Network, method: str, rows_in: tuple, *, tol_pu: float, 
     Returns ``(v, status, iterations, mismatch_pu, gen_q, voltage_control, q_limited)``: the
     solved state and the units' reactive setpoints and control after ``enforce_q_limits``
     (those given, and no unit limited, without it), the same bits as ``solve_batch``.
+    ``ready``: every array of ``rows_in`` is read-only and C-contiguous already (what the
+    kernels take), so none is to be made so.
     """
     p_load, q_load, gp, gq, gv, active, vctl, slack_vm, v0 = rows_in
     if net._shared_gen_buses:
         _check_shared_setpoints(net, gv, active & vctl)
-    v, status, iters, worst = _run(net, method, rows_in, tol_pu, int(max_iter))
+    v, status, iters, worst = _run(net, method, rows_in, tol_pu, int(max_iter), ready)
     limited = np.zeros(gp.shape, dtype=bool)
     if enforce_q_limits and net.n_gen:
         gq, vctl, limited = _enforce_q_limits(net, method, rows_in, tol_pu, int(max_iter), v,
@@ -276,12 +320,15 @@ def solve_laid_out(net: Network, method: str, rows_in: tuple, *, tol_pu: float, 
     return v, status, iters, worst, gq, vctl, limited
 
 
-def _run(net: Network, method: str, rows_in: tuple, tol: float, max_iter: int):
-    """One call of the chosen kernel on every row of ``rows_in``."""
+def _run(net: Network, method: str, rows_in: tuple, tol: float, max_iter: int,
+         ready: bool = False):
+    """One call of the chosen kernel on every row of ``rows_in`` (``ready``: read-only C
+    arrays already)."""
     # contiguous and read-only: one compiled specialisation of each kernel serves every call
     # (numba compiles a read-only array apart from a writable one, and the rows come as both:
     # the hour's own, the network's defaults)
-    p_load, q_load, gp, gq, gv, active, vctl, slack_vm, v0 = (_read_only(a) for a in rows_in)
+    p_load, q_load, gp, gq, gv, active, vctl, slack_vm, v0 = (
+        rows_in if ready else [_read_only(a) for a in rows_in])
     rows, n = p_load.shape
     inputs = (net.slack, float(net.base_mva), net._gen_bus_int64,
               p_load, q_load, gp, gq, gv, active, vctl, slack_vm, v0)

@@ -290,15 +290,18 @@ class PowerFlowResult:
         return self._out(_gen_q_violation(self, self._gen_q))
 
     # -- the grid's outputs in one pass ----------------------------------------------
-    def derive(self, names: Iterable[str]) -> dict[str, np.ndarray]:
+    def derive(self, names: Iterable[str], keys: Iterable[str] | None = None
+               ) -> dict[str, np.ndarray]:
         """The attributes ``names`` (batched results), each as its property gives it, bit for
         bit, computed in one pass: what two of them share (the voltage magnitudes, the
         branch flows, the injections at the slack and the units' buses) is computed once, and
         only what ``names`` need. An attribute outside the grid's ports (:data:`DERIVED`) is
-        read through its property."""
+        read through its property. ``keys``: what the returned dict calls each of ``names``,
+        in their order (default: the names themselves)."""
         if not self.batched:
             raise ValueError("derive() is for a batched result; a single one has its properties")
-        return _derive(self, tuple(names))
+        names = tuple(names)
+        return _derive(self, names, names if keys is None else tuple(keys))
 
     # -- tables -----------------------------------------------------------------
     def bus_table(self):
@@ -466,7 +469,8 @@ _NEEDS_LARGER_END = {"loading_percent", "branch_overload"}
 _NEEDS_INJ = {"slack_p_mw", "slack_q_mvar", "balance_error_mw", "gen_q_mvar", "gen_q_violation"}
 
 
-def _derive(res: PowerFlowResult, names: tuple[str, ...]) -> dict[str, np.ndarray]:
+def _derive(res: PowerFlowResult, names: tuple[str, ...], keys: tuple[str, ...]
+            ) -> dict[str, np.ndarray]:
     net, v = res.net, res._v
     want = set(names)
     got: dict[str, np.ndarray] = {}
@@ -478,11 +482,12 @@ def _derive(res: PowerFlowResult, names: tuple[str, ...]) -> dict[str, np.ndarra
         got["p_from_mw"], got["q_from_mvar"] = sf.real, sf.imag
         if want & (_NEEDS_LARGER_END | _NEEDS_LOSS):
             # the magnitudes are complex arithmetic (numpy's); the rest is real, compiled
-            s = _s_larger_end(sf, st)
+            # (the larger end's included: np.maximum's choice)
             rate, limit = net._branch_limits
             c = np.ascontiguousarray          # (a batch's voltages may come in F order)
             (got["loading_percent"], got["branch_overload"], got["p_loss_mw"],
-             got["q_loss_mvar"]) = _flow_rows(c(sf), c(st), c(s), rate, limit)
+             got["q_loss_mvar"]) = _flow_rows(c(sf), c(st), c(np.abs(sf)), c(np.abs(st)),
+                                              rate, limit)
     if want & _NEEDS_INJ:
         if net._shared_gen_buses:
             s_slack = res._s_inj[:, k]
@@ -513,7 +518,9 @@ def _derive(res: PowerFlowResult, names: tuple[str, ...]) -> dict[str, np.ndarra
         got["converged"] = res._status == _radial.CONVERGED
     got["n_iter"] = res._iters
     got["gen_p_mw"] = res._gen_p
-    return {n: got[n] if n in DERIVED else getattr(res, n) for n in names}
+    if len(keys) != len(names):
+        raise ValueError(f"derive(): {len(keys)} keys for {len(names)} names")
+    return {k: got[n] if n in DERIVED else getattr(res, n) for k, n in zip(keys, names)}
 
 
 # -- the real arithmetic of the pass, compiled ----------------------------------------------
@@ -522,11 +529,13 @@ def _derive(res: PowerFlowResult, names: tuple[str, ...]) -> dict[str, np.ndarra
 # multiply-add: numba compiles without fastmath), and numpy's pairwise order for row sums
 # (twin.arrays.pairwise_sum): the same bits in one call instead of a dozen numpy calls.
 @numba.njit(cache=True, error_model="numpy")   # x / 0 is numpy's inf or nan, no exception
-def _flow_rows(sf, st, s, rate, limit):  # pragma: no cover (compiled)
-    """The branch results of the complex powers at both ends ``sf``, ``st`` and the larger
-    end's magnitude ``s`` (B, n_branch): ``100 * s / rate``, ``s > limit``, and the rows'
-    sums of ``sf.real + st.real`` and ``sf.imag + st.imag`` (the losses)."""
-    b, m = s.shape
+def _flow_rows(sf, st, s_f, s_t, rate, limit):  # pragma: no cover (compiled)
+    """The branch results of the complex powers at both ends ``sf``, ``st`` and their
+    magnitudes ``s_f``, ``s_t`` (B, n_branch): with ``s`` the larger end's
+    (:func:`_s_larger_end`: np.maximum's choice, a NaN kept), ``100 * s / rate``,
+    ``s > limit``, and the rows' sums of ``sf.real + st.real`` and ``sf.imag + st.imag``
+    (the losses)."""
+    b, m = s_f.shape
     loading = np.empty((b, m))
     overload = np.empty((b, m), np.bool_)
     p_loss = np.empty(b)
@@ -535,8 +544,10 @@ def _flow_rows(sf, st, s, rate, limit):  # pragma: no cover (compiled)
     q_row = np.empty(m)
     for i in range(b):
         for j in range(m):
-            loading[i, j] = 100.0 * s[i, j] / rate[j]
-            overload[i, j] = s[i, j] > limit[j]
+            x, y = s_f[i, j], s_t[i, j]
+            s = x if x > y or x != x else y
+            loading[i, j] = 100.0 * s / rate[j]
+            overload[i, j] = s > limit[j]
             p_row[j] = sf[i, j].real + st[i, j].real
             q_row[j] = sf[i, j].imag + st[i, j].imag
         p_loss[i] = pairwise_sum(p_row, np.int64(0), m)
@@ -598,7 +609,7 @@ def prepare_kernels() -> None:
     ro = np.zeros((1, 1))
     ro.setflags(write=False)
     z1 = np.zeros(1)
-    _flow_rows(c1, c1, z2, z1, z1)
+    _flow_rows(c1, c1, z2, z2, z1, z1)
     _outside(z2, z1, z1)
     _unit_rows(c2, z2, z2, np.zeros(1, np.int64), 0, ro, ro, ro, ro, z2, np.zeros((1, 1), bool),
                z1, z1, z1, z1)
