@@ -178,6 +178,36 @@ def test_prepared_rows_solve_as_the_general_path_bit_for_bit(case, method, enfor
         flow.solve(**dict(args, p_load_mw=args["p_load_mw"][:, :3]))
 
 
+@pytest.mark.parametrize("case,method", [("ieee33", "radial"), ("ieee118", "auto"),
+                                         ("ieee69", "newton")])
+def test_prepared_rows_hold_every_units_q_as_the_general_path_bit_for_bit(case, method):
+    """solve_pq: solve_batch with the units' q given and no unit holding a voltage (what the
+    reactive mapping solves every hour), field by field; a bad q is named."""
+    net = load_case(case)
+    rng = np.random.default_rng(12)
+    b = 3
+    scale = rng.uniform(0.4, 1.4, size=(b, 1))
+    args = dict(p_load_mw=net.p_load_mw * scale, q_load_mvar=net.q_load_mvar * scale,
+                gen_p_mw=rng.uniform(net.gens.p_min_mw, net.gens.p_max_mw, (b, net.n_gen)),
+                gen_q_mvar=rng.uniform(-0.2, 0.2, (b, net.n_gen)),
+                gen_in_service=rng.uniform(size=(b, net.n_gen)) > 0.1,
+                v_init=np.ones((b, net.n_bus), complex) * (1 - 0.01j))
+    options = dict(method=method, tol_mva=1e-8, max_iter=20)
+    want = solve_batch(net, **args, **options, voltage_control=np.zeros((b, net.n_gen), bool))
+    flow = PreparedRows(net, b, **options)
+    for _ in range(2):                                   # and again: nothing carried over
+        got = flow.solve_pq(**args)
+        for f in dataclasses.fields(want):
+            x, y = getattr(want, f.name), getattr(got, f.name)
+            if isinstance(x, np.ndarray):
+                assert same_bits(x, y), f.name
+            elif f.name != "net":
+                assert x == y, f.name
+    bad = dict(args, gen_q_mvar=np.where(np.arange(net.n_gen) == 1, np.inf, args["gen_q_mvar"]))
+    with pytest.raises(ValueError, match=r"gen_q_mvar: not a finite number at row 0, column 1"):
+        flow.solve_pq(**bad)
+
+
 def test_one_pass_at_the_capability_circle_an_unrated_branch_and_shared_inputs():
     """The compiled parts of the pass (twin.grid.results._flow_rows, _unit_rows) where their
     rules bite: inverter units at and beyond their rating (the circle clipped to 0), an unrated

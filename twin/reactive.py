@@ -25,7 +25,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from twin.control import Observation
-from twin.grid import Network, solve_batch
+from twin.grid import Network
+from twin.grid.powerflow import prepared_rows
 
 if TYPE_CHECKING:
     from twin.hour import HourModel
@@ -75,11 +76,12 @@ def v_setpoints(model: "HourModel", obs: Observation, p_mw: np.ndarray, q_mvar: 
     lo, hi = q_window(net, p) if window is None or units is None else window
     q = np.where(on, np.clip(np.asarray(q_mvar, float), lo, hi), 0.0)
     opts = model.pf_options
-    res = solve_batch(net, p_load_mw=obs.p_load_mw, q_load_mvar=obs.q_load_mvar, gen_p_mw=p,
-                      gen_q_mvar=q, gen_in_service=on,
-                      voltage_control=np.zeros(p.shape, dtype=bool),
-                      v_init=model.warm_start(obs), method=opts["method"],
-                      tol_mva=opts["tol_mva"], max_iter=opts["max_iter"])
+    # solve_batch with every unit's q held (voltage_control all False), through the network's
+    # rows prepared for it: the same bits, without laying out the network's own arguments again
+    flow = prepared_rows(net, p.shape[0], method=opts["method"], tol_mva=opts["tol_mva"],
+                         max_iter=opts["max_iter"])
+    res = flow.solve_pq(p_load_mw=obs.p_load_mw, q_load_mvar=obs.q_load_mvar, gen_p_mw=p,
+                        gen_q_mvar=q, gen_in_service=on, v_init=model.warm_start(obs))
     vm = np.asarray(res.vm_pu)[:, net.gens.bus]
     ok = np.asarray(res.converged, bool)[:, None] & on
     return QSetpoints(np.where(ok, vm, 1.0), p, q, on, res)
