@@ -138,6 +138,16 @@ def test_grid_outputs_name_the_ports():
     assert math.isfinite(float(res[0].balance_error_mw))
 
 
+def _assert_same_result(got, want):
+    """Two power-flow results field by field, arrays bit for bit."""
+    for f in dataclasses.fields(want):
+        x, y = getattr(want, f.name), getattr(got, f.name)
+        if isinstance(x, np.ndarray):
+            assert same_bits(x, y), f.name
+        elif f.name != "net":
+            assert x == y, f.name
+
+
 @pytest.mark.parametrize("case,method,enforce", [("ieee33", "radial", False),
                                                  ("ieee118", "auto", True),
                                                  ("ieee69", "newton", False)])
@@ -157,13 +167,7 @@ def test_prepared_rows_solve_as_the_general_path_bit_for_bit(case, method, enfor
                        voltage_control=net.gens.voltage_control)
     flow = PreparedRows(net, b, **options)
     for _ in range(2):                                   # and again: nothing carried over
-        got = flow.solve(**args)
-        for f in dataclasses.fields(want):
-            x, y = getattr(want, f.name), getattr(got, f.name)
-            if isinstance(x, np.ndarray):
-                assert same_bits(x, y), f.name
-            elif f.name != "net":
-                assert x == y, f.name
+        _assert_same_result(flow.solve(**args), want)
     # solve_batch given only the hour's arguments, and the hour's function, take that path
     assert same_bits(solve_batch(net, **args, **options).v, want.v)
     hour = solve_hour(net, p_load_mw=args["p_load_mw"], q_load_mvar=args["q_load_mvar"],
@@ -196,13 +200,7 @@ def test_prepared_rows_hold_every_units_q_as_the_general_path_bit_for_bit(case, 
     want = solve_batch(net, **args, **options, voltage_control=np.zeros((b, net.n_gen), bool))
     flow = PreparedRows(net, b, **options)
     for _ in range(2):                                   # and again: nothing carried over
-        got = flow.solve_pq(**args)
-        for f in dataclasses.fields(want):
-            x, y = getattr(want, f.name), getattr(got, f.name)
-            if isinstance(x, np.ndarray):
-                assert same_bits(x, y), f.name
-            elif f.name != "net":
-                assert x == y, f.name
+        _assert_same_result(flow.solve_pq(**args), want)
     bad = dict(args, gen_q_mvar=np.where(np.arange(net.n_gen) == 1, np.inf, args["gen_q_mvar"]))
     with pytest.raises(ValueError, match=r"gen_q_mvar: not a finite number at row 0, column 1"):
         flow.solve_pq(**bad)

@@ -222,64 +222,53 @@ class PreparedRows:
               v_init) -> PowerFlowResult:
         """``solve_batch(net, p_load_mw=..., ..., v_init=..., <the options>)`` of (rows, ·)
         arrays (or any shape ``solve_batch`` takes)."""
-        net, rows, own = self.net, self.rows, self._own
-        n, g = net.n_bus, net.n_gen
-        p_load = _laid_out(p_load_mw, "p_load_mw", n, rows, finite=False)
-        q_load = _laid_out(q_load_mvar, "q_load_mvar", n, rows, finite=False)
-        gp = _laid_out(gen_p_mw, "gen_p_mw", g, rows, finite=False)
-        gv = _laid_out(gen_vm_pu, "gen_vm_pu", g, rows, finite=False)
-        active = _laid_out(gen_in_service, "gen_in_service", g, rows, bool)
-        v0 = _laid_out(v_init, "v_init", n, rows, complex, finite=False)
-        # the kernels' read-only C views (what _run would make of them), checked in one call;
-        # the arrays themselves go into the result
-        checked = (p_load, q_load, gp, gv, v0)
-        ro = [_read_only(a) for a in checked]
-        if not _all_finite(*ro):
-            for a, name in zip(checked, ("p_load_mw", "q_load_mvar", "gen_p_mw", "gen_vm_pu",
-                                         "v_init")):
-                _check_finite(a, name)
-        rows_in = (ro[0], ro[1], ro[2], own["gen_q_mvar"], ro[3], _read_only(active),
-                   own["voltage_control"], own["slack_vm_pu"], ro[4])
-        v, status, iters, worst, gq, vctl, limited = solve_laid_out(
-            net, self.method, rows_in, tol_pu=self.tol_pu, max_iter=self.max_iter,
-            enforce_q_limits=self.enforce_q_limits, ready=True)
-        return PowerFlowResult(net=net, batched=True, _v=v, _status=status, _iters=iters,
-                               _mismatch=worst, _p_load=p_load, _q_load=q_load,
-                               _gen_p=gp * active, _gen_q_set=gq, _gen_on=active,
-                               _gen_pv=active & vctl, _gen_limited=limited, method=self.method)
-
+        return self._solve(p_load_mw, q_load_mvar, gen_p_mw, (gen_vm_pu, "gen_vm_pu"),
+                           gen_in_service, v_init, held_q=False)
 
     def solve_pq(self, *, p_load_mw, q_load_mvar, gen_p_mw, gen_q_mvar, gen_in_service,
                  v_init) -> PowerFlowResult:
         """``solve_batch(net, ..., gen_q_mvar=..., voltage_control=<False for every unit>,
         <the options>)``: every unit puts out its ``gen_q_mvar`` and no unit holds a voltage
         (the slack's is the network's), bit for bit (the same arrays reach the same kernel)."""
+        return self._solve(p_load_mw, q_load_mvar, gen_p_mw, (gen_q_mvar, "gen_q_mvar"),
+                           gen_in_service, v_init, held_q=True)
+
+    def _solve(self, p_load_mw, q_load_mvar, gen_p_mw, setpoint: tuple, gen_in_service, v_init,
+               *, held_q: bool) -> PowerFlowResult:
+        """:meth:`solve` (``setpoint`` the units' voltages) or :meth:`solve_pq` (their q)."""
         net, rows, own = self.net, self.rows, self._own
         n, g = net.n_bus, net.n_gen
         p_load = _laid_out(p_load_mw, "p_load_mw", n, rows, finite=False)
         q_load = _laid_out(q_load_mvar, "q_load_mvar", n, rows, finite=False)
         gp = _laid_out(gen_p_mw, "gen_p_mw", g, rows, finite=False)
-        gq = _laid_out(gen_q_mvar, "gen_q_mvar", g, rows, finite=False)
+        given = _laid_out(setpoint[0], setpoint[1], g, rows, finite=False)
         active = _laid_out(gen_in_service, "gen_in_service", g, rows, bool)
         v0 = _laid_out(v_init, "v_init", n, rows, complex, finite=False)
-        checked = (p_load, q_load, gp, gq, v0)
+        # the kernels' read-only C views (what _run would make of them), checked in one call;
+        # the arrays themselves go into the result
+        checked = (p_load, q_load, gp, given, v0)
         ro = [_read_only(a) for a in checked]
         if not _all_finite(*ro):
-            for a, name in zip(checked, ("p_load_mw", "q_load_mvar", "gen_p_mw", "gen_q_mvar",
+            for a, name in zip(checked, ("p_load_mw", "q_load_mvar", "gen_p_mw", setpoint[1],
                                          "v_init")):
                 _check_finite(a, name)
-        if self._no_control is None:
-            self._no_control = _read_only(np.zeros((rows, g), dtype=bool))
-        rows_in = (ro[0], ro[1], ro[2], ro[3], own["gen_vm_pu"], _read_only(active),
-                   self._no_control, own["slack_vm_pu"], ro[4])
-        v, status, iters, worst, gq_out, vctl, limited = solve_laid_out(
+        if held_q:
+            if self._no_control is None:
+                self._no_control = _read_only(np.zeros((rows, g), dtype=bool))
+            gq, gv, control = ro[3], own["gen_vm_pu"], self._no_control
+        else:
+            gq, gv, control = own["gen_q_mvar"], ro[3], own["voltage_control"]
+        rows_in = (ro[0], ro[1], ro[2], gq, gv, _read_only(active), control,
+                   own["slack_vm_pu"], ro[4])
+        v, status, iters, worst, gq, vctl, limited = solve_laid_out(
             net, self.method, rows_in, tol_pu=self.tol_pu, max_iter=self.max_iter,
             enforce_q_limits=self.enforce_q_limits, ready=True)
+        if gq is ro[3]:                   # a q given and kept: the result holds it as given
+            gq = given
         return PowerFlowResult(net=net, batched=True, _v=v, _status=status, _iters=iters,
                                _mismatch=worst, _p_load=p_load, _q_load=q_load,
-                               _gen_p=gp * active, _gen_q_set=gq if gq_out is ro[3] else gq_out,
-                               _gen_on=active, _gen_pv=active & vctl, _gen_limited=limited,
-                               method=self.method)
+                               _gen_p=gp * active, _gen_q_set=gq, _gen_on=active,
+                               _gen_pv=active & vctl, _gen_limited=limited, method=self.method)
 
 
 def prepared_rows(net: Network, rows: int, *, method: str = "auto", tol_mva: float = 1e-8,
