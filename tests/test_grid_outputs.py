@@ -207,7 +207,7 @@ def test_prepared_rows_hold_every_units_q_as_the_general_path_bit_for_bit(case, 
 
 
 def test_one_pass_at_the_capability_circle_an_unrated_branch_and_shared_inputs():
-    """The compiled parts of the pass (twin.grid.results._flow_rows, _unit_rows) where their
+    """The compiled parts of the pass (twin.grid._derived._flow_rows, _unit_rows) where their
     rules bite: inverter units at and beyond their rating (the circle clipped to 0), an unrated
     branch (inf: loading 0), and inputs broadcast to the rows (read-only views), bit for bit."""
     base = load_case("ieee33")

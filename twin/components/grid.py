@@ -27,7 +27,7 @@ from twin.arrays import columns
 from twin.components.base import Component, Port
 from twin.grid import Network
 from twin.grid.powerflow import prepare_kernels as prepare_solve_kernels
-from twin.grid.results import prepare_kernels as prepare_result_kernels
+from twin.grid._derived import prepare_kernels as prepare_result_kernels
 from twin.plant import (GRID_RESULTS, POWER_FLOW_DEFAULTS, dispatch, flat_start, grid_outputs,
                         next_start, solve_hour, split_start)
 
